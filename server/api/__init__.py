@@ -1,0 +1,1 @@
+"""The REST API (FastAPI, `/api/v1`) and the static web pages."""

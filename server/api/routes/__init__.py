@@ -1,0 +1,1 @@
+"""Routers, one per resource; each route parses, calls one service function, and answers."""

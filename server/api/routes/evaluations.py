@@ -1,0 +1,47 @@
+"""Evaluation routes."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response, status
+
+from server.api.deps import DbDep, Id, PageDep
+from server.schemas.common import Page
+from server.schemas.evaluations import EvaluationCreate, EvaluationPublic, RolloutPublic
+from server.services import evaluations
+
+router = APIRouter(prefix="/evaluations", tags=["evaluations"])
+
+
+@router.get("")
+def list_evaluations(
+    db: DbDep, paging: PageDep, task_id: Id | None = None, method: str | None = None
+) -> Page[EvaluationPublic]:
+    with db.read() as s:
+        rows, count = evaluations.list_evaluations(s, paging.offset, paging.limit, task_id=task_id, method=method)
+        return Page(data=[EvaluationPublic.model_validate(e) for e in rows], count=count)
+
+
+@router.post("", status_code=status.HTTP_201_CREATED)
+def create_evaluation(db: DbDep, body: EvaluationCreate) -> EvaluationPublic:
+    with db.write() as s:
+        return EvaluationPublic.model_validate(evaluations.create(s, body))
+
+
+@router.get("/{evaluation_id}")
+def get_evaluation(db: DbDep, evaluation_id: Id) -> EvaluationPublic:
+    with db.read() as s:
+        return EvaluationPublic.model_validate(evaluations.get(s, evaluation_id))
+
+
+@router.get("/{evaluation_id}/rollouts")
+def list_rollouts(db: DbDep, evaluation_id: Id, paging: PageDep) -> Page[RolloutPublic]:
+    with db.read() as s:
+        rows, count = evaluations.rollouts(s, evaluation_id, paging.offset, paging.limit)
+        return Page(data=[RolloutPublic.model_validate(r) for r in rows], count=count)
+
+
+@router.delete("/{evaluation_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_evaluation(db: DbDep, evaluation_id: Id) -> Response:
+    with db.write() as s:
+        evaluations.delete(s, evaluation_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

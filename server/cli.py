@@ -1,0 +1,223 @@
+"""The `vmc` command line: serve, worker, db, jobs, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from server.settings import Settings, UnsafeBindError
+
+
+def _settings(args: argparse.Namespace) -> Settings:
+    overrides = {
+        key: getattr(args, key)
+        for key in ("data_dir", "database_url", "host", "port", "api_token", "workers")
+        if getattr(args, key, None) is not None
+    }
+    return Settings(**overrides)
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-dir", type=Path, help="data folder (VMC_DATA_DIR, default ./data)")
+    p.add_argument("--database-url", help="SQLAlchemy URL (VMC_DATABASE_URL, default SQLite in the data folder)")
+
+
+def _db(settings: Settings) -> Any:
+    from server.db.engine import Database
+    from server.db.migrate import upgrade
+
+    settings.ensure_dirs()
+    db = Database.from_url(settings.resolved_database_url)
+    upgrade(db.engine)
+    return db
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from server.supervisor import serve
+
+    serve(_settings(args))
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    from server.queue.worker import Worker
+
+    settings = _settings(args)
+    worker = Worker(settings, _db(settings), kinds=args.kind or None)
+    worker.install_signal_handlers()
+    logging.getLogger("vmc").info("worker %s ready", worker.worker_id)
+    if args.once:
+        worker.run_one()
+    else:
+        worker.run_forever()
+    return 0
+
+
+def cmd_db_upgrade(args: argparse.Namespace) -> int:
+    from server.db.migrate import current_revision
+
+    settings = _settings(args)
+    db = _db(settings)
+    print(f"database {db.engine.url.render_as_string(hide_password=True)} at revision {current_revision(db.engine)}")
+    return 0
+
+
+def _print_json(obj: Any) -> None:
+    print(json.dumps(obj, indent=2, default=str))
+
+
+def _parse_set(pairs: Sequence[str]) -> dict[str, Any]:
+    config: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set expects key=value, got {pair!r}")
+        try:
+            value: Any = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node = config
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return config
+
+
+def cmd_jobs_submit(args: argparse.Namespace) -> int:
+    from server.schemas.jobs import JobCreate
+    from server.services import jobs
+
+    config = json.loads(args.config) if args.config else {}
+    config.update(_parse_set(args.set or []))
+    body = JobCreate(
+        kind=args.kind, config=config, priority=args.priority, max_attempts=args.max_attempts,
+        depends_on=args.depends_on or [],
+    )
+    with _db(_settings(args)).write() as s:
+        _print_json(jobs.to_public(s, [jobs.submit(s, body)])[0].model_dump(mode="json"))
+    return 0
+
+
+def cmd_jobs_list(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from server.db.models import JobStatus
+    from server.services import jobs
+
+    with _db(_settings(args)).read() as s:
+        rows, count = jobs.list_jobs(
+            s, 0, args.limit, kind=args.kind, status=JobStatus(args.status) if args.status else None
+        )
+        table = Table(title=f"jobs ({count} matching)")
+        for col in ("id", "kind", "status", "progress", "attempts", "message"):
+            table.add_column(col)
+        for j in rows:
+            table.add_row(
+                str(j.id), j.kind, j.status.value, f"{j.progress:.0%}", f"{j.attempts}/{j.max_attempts}", j.message
+            )
+    Console().print(table)
+    return 0
+
+
+def cmd_jobs_show(args: argparse.Namespace) -> int:
+    from server.services import jobs
+
+    with _db(_settings(args)).read() as s:
+        _print_json(jobs.to_public(s, [jobs.get(s, args.id)])[0].model_dump(mode="json"))
+    return 0
+
+
+def cmd_jobs_cancel(args: argparse.Namespace) -> int:
+    from server.services import jobs
+
+    with _db(_settings(args)).write() as s:
+        job = jobs.cancel(s, args.id)
+        print(f"job {job.id}: {job.status.value} ({job.message})")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from server.bench import run_bench
+
+    result = run_bench(args.name, _settings(args), args)
+    print(json.dumps(result))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vmc", description="Visuomotor Correspondence: app, workers and tools.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name: str, func: Callable[[argparse.Namespace], int], help_: str, parent: Any = sub) -> Any:
+        p = parent.add_parser(name, help=help_, description=help_)
+        _add_common(p)
+        p.set_defaults(func=func)
+        return p
+
+    p = add("serve", cmd_serve, "start the API, the web pages and local workers")
+    p.add_argument("--host", help="bind address (VMC_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (VMC_PORT, default 8000)")
+    p.add_argument("--token", dest="api_token", help="bearer token for mutating routes (VMC_API_TOKEN)")
+    p.add_argument("--workers", type=int, help="local worker processes (VMC_WORKERS, default 1)")
+
+    p = add("worker", cmd_worker, "run queued jobs until stopped (SIGTERM releases the running job)")
+    p.add_argument("--once", action="store_true", help="run at most one job, then exit")
+    p.add_argument("--kind", action="append", help="only claim jobs of this kind (repeatable)")
+
+    db = sub.add_parser("db", help="database maintenance", description="database maintenance")
+    db_sub = db.add_subparsers(dest="db_command", required=True, metavar="ACTION")
+    add("upgrade", cmd_db_upgrade, "apply migrations up to the newest", db_sub)
+
+    jobs = sub.add_parser("jobs", help="submit and inspect jobs", description="submit and inspect jobs")
+    jobs_sub = jobs.add_subparsers(dest="jobs_command", required=True, metavar="ACTION")
+    p = add("submit", cmd_jobs_submit, "queue a job", jobs_sub)
+    p.add_argument("kind", help="job kind, e.g. count")
+    p.add_argument("--config", help="config as a JSON object")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config field (dots for nesting)")
+    p.add_argument("--priority", type=int, default=0, help="higher runs first")
+    p.add_argument("--max-attempts", type=int, default=3)
+    p.add_argument("--depends-on", type=int, action="append", metavar="JOB_ID", help="parent job (repeatable)")
+    p = add("list", cmd_jobs_list, "list jobs, newest first", jobs_sub)
+    p.add_argument("--kind")
+    p.add_argument("--status", choices=["queued", "running", "succeeded", "failed", "cancelled"])
+    p.add_argument("--limit", type=int, default=50)
+    p = add("show", cmd_jobs_show, "show one job as JSON", jobs_sub)
+    p.add_argument("id", type=int)
+    p = add("cancel", cmd_jobs_cancel, "cancel a job", jobs_sub)
+    p.add_argument("id", type=int)
+
+    p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
+    p.add_argument("name", choices=["queue"], help="benchmark name")
+    p.add_argument("--jobs", type=int, default=200, help="jobs per run (queue)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `vmc` console script."""
+    from server.errors import ServiceError
+
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s %(message)s"
+    )
+    if not args.verbose:
+        logging.getLogger("alembic").setLevel(logging.WARNING)
+    try:
+        return int(args.func(args))
+    except (ValidationError, UnsafeBindError, ServiceError) as exc:
+        print(f"vmc: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

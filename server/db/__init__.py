@@ -1,0 +1,1 @@
+"""Database layer: engine, ORM models (one file per table), migrations."""

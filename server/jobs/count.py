@@ -1,0 +1,42 @@
+"""`count`: counts to N with a checkpoint per step; checks that workers, leases and resume work."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.queue.context import JobContext
+from server.queue.registry import register
+
+
+class CountConfig(BaseModel):
+    """Count from 0 to `steps`, sleeping `step_seconds` per step."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    steps: int = Field(default=10, ge=0, le=1_000_000)
+    step_seconds: float = Field(default=0.0, ge=0, le=60)
+    checkpoint_every: int = Field(default=1, ge=1)
+    fail_at_step: int | None = Field(default=None, ge=0, description="Raise an error at this step (testing).")
+
+
+@register("count", CountConfig, "Count to N with checkpoints: a health check for workers and resume.")
+def run(config: CountConfig, ctx: JobContext) -> dict[str, Any]:
+    """Count, checkpointing every `checkpoint_every` steps, resuming from the newest checkpoint."""
+    latest = ctx.load_checkpoint()
+    start = int(latest["step"]) if latest else 0
+    if latest:
+        ctx.log(f"resuming from checkpoint at step {start}")
+    step = start
+    for step in range(start, config.steps):
+        ctx.check(checkpoint=lambda s=step: {"step": s})
+        if config.fail_at_step is not None and step == config.fail_at_step:
+            raise RuntimeError(f"asked to fail at step {step}")
+        time.sleep(config.step_seconds)
+        if (step + 1) % config.checkpoint_every == 0:
+            ctx.save_checkpoint(step + 1, {"step": step + 1})
+        ctx.metric(step, "count", float(step + 1))
+        ctx.progress((step + 1) / max(config.steps, 1), f"step {step + 1}/{config.steps}")
+    return {"counted": config.steps, "resumed_from": start}

@@ -1,0 +1,215 @@
+"""The context a handler receives: progress, metrics, logs, artifacts, checkpoints, and "should I stop?"."""
+
+from __future__ import annotations
+
+import pickle
+import threading
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from enum import StrEnum
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import delete, select
+
+from server.db.engine import Database
+from server.db.models import Artifact, Metric
+from server.queue import leases
+from sim.atomic_io import atomic_open
+
+CHECKPOINTS_KEPT = 2
+FLUSH_MIN_SECONDS = 1.0
+
+
+class StopReason(StrEnum):
+    cancelled = "cancelled"
+    shutdown = "shutdown"
+    lease_lost = "lease_lost"
+
+
+class JobStopped(Exception):
+    """Raised by `JobContext.check()` when the job must stop now."""
+
+    def __init__(self, reason: StopReason) -> None:
+        super().__init__(f"job stopped: {reason.value}")
+        self.reason = reason
+
+
+class JobContext:
+    """Handed to `run(config, ctx)`. Thread-safe; a background thread flushes and renews the lease."""
+
+    def __init__(
+        self,
+        db: Database,
+        data_dir: Path,
+        job_id: int,
+        worker_id: str,
+        attempt: int,
+        lease_seconds: float,
+        heartbeat_seconds: float,
+    ) -> None:
+        self.db = db
+        self.data_dir = data_dir.resolve()
+        self.job_id = job_id
+        self.worker_id = worker_id
+        self.attempt = attempt
+        self.job_dir = self.data_dir / "jobs" / str(job_id)
+        self.checkpoint_dir = self.job_dir / "checkpoints"
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        self._lease_seconds = lease_seconds
+        self._heartbeat_seconds = heartbeat_seconds
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._done = threading.Event()
+        self._stop: StopReason | None = None
+        self._progress: float | None = None
+        self._message: str | None = None
+        self._metrics: list[tuple[int, str, float]] = []
+        self._last_flush = 0.0
+        self._thread: threading.Thread | None = None
+
+    # -- what handlers call --------------------------------------------------------------------------------
+    def progress(self, fraction: float, message: str | None = None) -> None:
+        """Report progress 0..1 (stored at most about once a second, and at every heartbeat)."""
+        with self._lock:
+            self._progress = fraction
+            if message is not None:
+                self._message = message
+        if time.monotonic() - self._last_flush >= FLUSH_MIN_SECONDS:
+            self._wake.set()
+
+    def metric(self, step: int, name: str, value: float) -> None:
+        """Record one point of a series (loss curves); buffered and written in batches."""
+        with self._lock:
+            self._metrics.append((int(step), name, float(value)))
+
+    def log(self, line: str) -> None:
+        """Append a timestamped line to the job's log file."""
+        stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+        with open(self.job_dir / "log.txt", "a", encoding="utf-8") as f:
+            f.write(f"{stamp} [{self.worker_id}] {line}\n")
+
+    @property
+    def stop_requested(self) -> StopReason | None:
+        """Why the job should stop (cancelled, worker shutting down, lease lost), or None."""
+        return self._stop
+
+    def check(self, checkpoint: Callable[[], Any] | None = None) -> None:
+        """Raise `JobStopped` if the job must stop; on shutdown first save `checkpoint()` when given."""
+        reason = self._stop
+        if reason is None:
+            return
+        if reason is StopReason.shutdown and checkpoint is not None:
+            self.save_checkpoint(-1, checkpoint())
+        raise JobStopped(reason)
+
+    def save_checkpoint(self, step: int, state: Any) -> Path:
+        """Atomically write `state` (picklable; tensors too) as the newest checkpoint; keep the last few.
+
+        `step=-1` means "at the step recorded inside `state`" and is ordered after every numbered checkpoint of
+        the same attempt.
+        """
+        seq = time.time_ns()
+        path = self.checkpoint_dir / f"ckpt_{seq:020d}.pkl"
+        with atomic_open(path, "wb") as f:
+            pickle.dump({"step": step, "state": state}, f, protocol=pickle.HIGHEST_PROTOCOL)
+        old = sorted(self.checkpoint_dir.glob("ckpt_*.pkl"))[:-CHECKPOINTS_KEPT]
+        for stale in old:
+            stale.unlink(missing_ok=True)
+        with self.db.write() as session:
+            rels = [str(p.relative_to(self.data_dir)) for p in old]
+            if rels:
+                session.execute(delete(Artifact).where(Artifact.job_id == self.job_id, Artifact.path.in_(rels)))
+            session.add(
+                Artifact(
+                    job_id=self.job_id,
+                    kind="checkpoint",
+                    path=str(path.relative_to(self.data_dir)),
+                    size_bytes=path.stat().st_size,
+                    meta={"step": step, "attempt": self.attempt},
+                )
+            )
+        return path
+
+    def load_checkpoint(self) -> Any | None:
+        """The state of the newest readable checkpoint, or None when the job starts fresh."""
+        for path in sorted(self.checkpoint_dir.glob("ckpt_*.pkl"), reverse=True):
+            try:
+                with open(path, "rb") as f:
+                    return pickle.load(f)["state"]
+            except (OSError, EOFError, pickle.UnpicklingError, KeyError) as exc:
+                self.log(f"skipping unreadable checkpoint {path.name}: {exc}")
+        return None
+
+    def add_artifact(self, kind: str, path: Path, metadata: dict[str, Any] | None = None) -> int:
+        """Register a file under the data folder as an artifact of this job; returns its id."""
+        resolved = path.resolve()
+        if not resolved.is_relative_to(self.data_dir):
+            raise ValueError(f"artifact {path} is outside the data folder {self.data_dir}")
+        with self.db.write() as session:
+            artifact = Artifact(
+                job_id=self.job_id,
+                kind=kind,
+                path=str(resolved.relative_to(self.data_dir)),
+                size_bytes=resolved.stat().st_size,
+                meta=metadata or {},
+            )
+            session.add(artifact)
+            session.flush()
+            return artifact.id
+
+    # -- what the worker calls -----------------------------------------------------------------------------
+    def request_stop(self, reason: StopReason) -> None:
+        """Ask the handler to stop at its next `check()`; the first reason wins."""
+        if self._stop is None:
+            self._stop = reason
+
+    def start_heartbeats(self) -> None:
+        """Start the thread that renews the lease and flushes progress and metrics."""
+        self._thread = threading.Thread(target=self._beat_loop, name=f"heartbeat-{self.job_id}", daemon=True)
+        self._thread.start()
+
+    def stop_heartbeats(self) -> None:
+        """Stop the heartbeat thread and write whatever is still buffered."""
+        self._done.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.flush()
+
+    def flush(self) -> None:
+        """Write buffered metrics and progress, renew the lease, and learn about cancellation."""
+        with self._lock:
+            metrics, self._metrics = self._metrics, []
+            progress, message = self._progress, self._message
+        self._last_flush = time.monotonic()
+        if metrics:
+            with self.db.write() as session:
+                session.add_all(Metric(job_id=self.job_id, step=s, name=n, value=v) for s, n, v in metrics)
+        beat = leases.heartbeat(self.db, self.job_id, self.worker_id, self._lease_seconds, progress, message)
+        if not beat.lease_held:
+            self.request_stop(StopReason.lease_lost)
+        elif beat.cancel_requested:
+            self.request_stop(StopReason.cancelled)
+
+    def _beat_loop(self) -> None:
+        while not self._done.is_set():
+            self._wake.wait(self._heartbeat_seconds)
+            self._wake.clear()
+            if self._done.is_set():
+                return
+            try:
+                self.flush()
+            except Exception as exc:  # a database hiccup must not kill the job; the lease decides
+                self.log(f"heartbeat failed: {exc!r}")
+
+
+def checkpoint_artifacts(db: Database, job_id: int) -> list[str]:
+    """Paths of a job's registered checkpoints (for tests and the API)."""
+    with db.read() as session:
+        return list(
+            session.scalars(
+                select(Artifact.path).where(Artifact.job_id == job_id, Artifact.kind == "checkpoint")
+            ).all()
+        )

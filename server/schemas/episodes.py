@@ -1,0 +1,56 @@
+"""Episode schemas."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from pydantic import Field
+
+from server.db.models import EpisodeSource, EpisodeSplit, EpisodeStatus
+from server.schemas.common import Orm, Strict
+
+Coordinate = Field(default=None, ge=-100.0, le=100.0, allow_inf_nan=False)
+Yaw = Field(default=None, ge=-360.0, le=360.0, allow_inf_nan=False)
+
+
+class EpisodeCreate(Strict):
+    task_id: int = Field(ge=1, le=2**63 - 1)
+    source: EpisodeSource
+    split: EpisodeSplit = EpisodeSplit.train
+    status: EpisodeStatus = EpisodeStatus.recording
+    success: bool | None = None
+    frame_count: int = Field(default=0, ge=0, le=2**31 - 1)
+    duration_s: float = Field(default=0.0, ge=0.0, le=1e7, allow_inf_nan=False)
+    store_path: str | None = Field(
+        default=None, min_length=1, max_length=400, description="Relative to the data folder; default is chosen."
+    )
+    object_x: float | None = Coordinate
+    object_y: float | None = Coordinate
+    object_yaw_deg: float | None = Yaw
+    seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+
+
+class EpisodeUpdate(Strict):
+    status: EpisodeStatus | None = None
+    split: EpisodeSplit | None = None
+    success: bool | None = None
+    frame_count: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    duration_s: float | None = Field(default=None, ge=0.0, le=1e7, allow_inf_nan=False)
+
+
+class EpisodePublic(Orm):
+    id: int
+    task_id: int
+    status: EpisodeStatus
+    source: EpisodeSource
+    split: EpisodeSplit
+    success: bool | None
+    frame_count: int
+    duration_s: float
+    store_path: str
+    object_x: float | None
+    object_y: float | None
+    object_yaw_deg: float | None
+    seed: int | None
+    created_at: datetime
+    updated_at: datetime

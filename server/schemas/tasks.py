@@ -1,0 +1,36 @@
+"""Task schemas."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import Field
+
+from server.db.models import TaskKind
+from server.schemas.common import Orm, Strict
+
+Name = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\- ]*$")
+
+
+class TaskCreate(Strict):
+    name: str = Name
+    kind: TaskKind
+    config: dict[str, Any] = Field(default_factory=dict)
+    description: str = Field(default="", max_length=10_000)
+
+
+class TaskUpdate(Strict):
+    name: str | None = Name
+    config: dict[str, Any] | None = None
+    description: str | None = Field(default=None, max_length=10_000)
+
+
+class TaskPublic(Orm):
+    id: int
+    name: str
+    kind: TaskKind
+    config: dict[str, Any]
+    description: str
+    created_at: datetime
+    updated_at: datetime

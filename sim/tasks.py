@@ -1,0 +1,114 @@
+"""The paper's four simulated tasks as data: object, configuration distributions, success criterion.
+
+A task is a config, not a subclass. Distances in metres, angles in degrees (`_deg`), the box centre on the table
+is the origin of the (x, y) configuration space.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+TaskKindName = Literal["reach_t", "reach_tr", "push_box", "push_plate"]
+
+
+class _Config(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class TruncatedGaussian(_Config):
+    """Train distribution of the object's (x, y): a Gaussian truncated to a box around its mean."""
+
+    mean_xy: tuple[float, float] = (0.0, 0.0)
+    sigma_xy: tuple[float, float] = (0.05, 0.10)
+    half_extent_xy: tuple[float, float] = (0.05, 0.20)
+    yaw_range_deg: tuple[float, float] = (0.0, 0.0)
+
+
+class Uniform(_Config):
+    """Test distribution: uniform over a box in (x, y) and an interval in yaw."""
+
+    center_xy: tuple[float, float] = (0.0, 0.0)
+    half_extent_xy: tuple[float, float] = (0.05, 0.20)
+    yaw_range_deg: tuple[float, float] = (0.0, 0.0)
+
+
+class Disturbances(_Config):
+    """Random pushes on the object: with `probability` per second, a force impulse of up to `max_force_n`."""
+
+    enabled: bool = False
+    probability_per_s: float = Field(default=0.0, ge=0.0)
+    max_force_n: float = Field(default=0.0, ge=0.0)
+    duration_s: float = Field(default=0.1, gt=0.0)
+
+
+class SuccessCriterion(_Config):
+    """Thresholds on the final errors; `None` means that error is not checked."""
+
+    max_translation_m: float | None = None
+    max_rotation_deg: float | None = None
+    finish_line_x: float | None = Field(default=None, description="Object must end beyond this x (push box).")
+
+
+class TaskConfig(_Config):
+    """Everything that defines one task."""
+
+    kind: TaskKindName
+    object: Literal["sugar_box", "plate"]
+    train: TruncatedGaussian = TruncatedGaussian()
+    test: Uniform = Uniform()
+    success: SuccessCriterion = SuccessCriterion()
+    disturbances: Disturbances = Disturbances()
+    time_limit_s: float = Field(default=10.0, gt=0.0)
+    score_epsilon: float = Field(default=1.0, description="eps of the success map's min(0, eps - error) colour.")
+
+
+def paper_tasks() -> dict[str, tuple[TaskConfig, str]]:
+    """The four tasks of the paper's simulation experiments, by name, with a description."""
+    yaw = (-30.0, 30.0)
+    pushes = Disturbances(enabled=True, probability_per_s=0.5, max_force_n=5.0)
+    return {
+        "reach_t": (
+            TaskConfig(
+                kind="reach_t",
+                object="sugar_box",
+                success=SuccessCriterion(max_translation_m=0.012),
+            ),
+            "Reach T only: move the hand to a target pose relative to the sugar box; the box varies in "
+            "translation. Success within 1.2 cm.",
+        ),
+        "reach_tr": (
+            TaskConfig(
+                kind="reach_tr",
+                object="sugar_box",
+                train=TruncatedGaussian(yaw_range_deg=yaw),
+                test=Uniform(yaw_range_deg=yaw),
+                success=SuccessCriterion(max_translation_m=0.012, max_rotation_deg=2.0),
+            ),
+            "Reach T + R: as Reach T, the box also varies in yaw (uniform in [-30, 30] degrees). "
+            "Success within 1.2 cm and 2 degrees.",
+        ),
+        "push_box": (
+            TaskConfig(
+                kind="push_box",
+                object="sugar_box",
+                success=SuccessCriterion(max_rotation_deg=2.0, finish_line_x=0.25),
+                disturbances=pushes,
+                time_limit_s=20.0,
+            ),
+            "Push box: push the sugar box across the table under random disturbances. Success when it is past "
+            "the finish line with final yaw within 2 degrees of the target.",
+        ),
+        "push_plate": (
+            TaskConfig(
+                kind="push_plate",
+                object="plate",
+                success=SuccessCriterion(max_translation_m=0.01),
+                disturbances=pushes,
+                time_limit_s=20.0,
+            ),
+            "Push plate: push a plate to a goal location under random disturbances. Success when the plate "
+            "centre is within 1 cm of the goal.",
+        ),
+    }
