@@ -10,18 +10,18 @@ from pydantic import Field
 from server.db.models import TaskKind
 from server.schemas.common import Orm, Strict
 
-Name = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\- ]*$")
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\- ]*$"
 
 
 class TaskCreate(Strict):
-    name: str = Name
+    name: str = Field(min_length=1, max_length=100, pattern=NAME_PATTERN)
     kind: TaskKind
     config: dict[str, Any] = Field(default_factory=dict)
     description: str = Field(default="", max_length=10_000)
 
 
 class TaskUpdate(Strict):
-    name: str | None = Name
+    name: str | None = Field(default=None, min_length=1, max_length=100, pattern=NAME_PATTERN)
     config: dict[str, Any] | None = None
     description: str | None = Field(default=None, max_length=10_000)
 

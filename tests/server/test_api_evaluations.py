@@ -1,0 +1,37 @@
+"""Evaluations and their rollouts through the REST API."""
+
+from __future__ import annotations
+
+from fastapi.testclient import TestClient
+
+
+def test_evaluation_with_rollouts(client: TestClient) -> None:
+    task = client.get("/api/v1/tasks", params={"kind": "reach_tr"}).json()["data"][0]
+    rollouts = [
+        {"index": i, "object_x": 0.0, "object_y": 0.01 * i, "object_yaw_deg": float(i), "success": i % 4 != 0,
+         "translation_error_m": 0.001 * i, "rotation_error_deg": 0.1 * i, "termination": "time_limit"}
+        for i in range(8)
+    ]
+    response = client.post(
+        "/api/v1/evaluations", json={"task_id": task["id"], "method": "dd_2d", "rollouts": rollouts}
+    )
+    assert response.status_code == 201, response.text
+    evaluation = response.json()
+    assert evaluation["rollout_count"] == 8 and evaluation["success_count"] == 6
+    assert evaluation["success_rate"] == 0.75
+    page = client.get(f"/api/v1/evaluations/{evaluation['id']}/rollouts", params={"limit": 5}).json()
+    assert page["count"] == 8 and [r["index"] for r in page["data"]] == [0, 1, 2, 3, 4]
+    assert client.get("/api/v1/evaluations", params={"method": "dd_2d"}).json()["count"] == 1
+    assert client.get("/api/v1/evaluations", params={"method": "e2e"}).json()["count"] == 0
+    assert client.delete(f"/api/v1/evaluations/{evaluation['id']}").status_code == 204
+    assert client.get(f"/api/v1/evaluations/{evaluation['id']}/rollouts").status_code == 404
+
+
+def test_evaluation_errors_name_the_field(client: TestClient) -> None:
+    response = client.post("/api/v1/evaluations", json={"task_id": 777})
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "task_id"]
+    task = client.get("/api/v1/tasks").json()["data"][0]
+    bad = {"index": 0, "object_x": 0, "object_y": 0, "object_yaw_deg": 0, "success": True, "episode_id": 55}
+    response = client.post("/api/v1/evaluations", json={"task_id": task["id"], "rollouts": [bad]})
+    assert response.status_code == 422
+    assert response.json()["detail"][0]["loc"] == ["body", "rollouts", "0", "episode_id"]

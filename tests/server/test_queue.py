@@ -1,0 +1,115 @@
+"""The queue's rules, in one process: priority, lineage, leases, retries, failures, cancellation."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from server.db.engine import Database
+from server.db.models import Job, JobStatus
+from server.queue import leases
+from server.queue.worker import Worker
+from server.schemas.jobs import JobCreate
+from server.services import jobs
+from server.settings import Settings
+
+
+def submit(db: Database, **body: object) -> int:
+    with db.write() as s:
+        return jobs.submit(s, JobCreate(kind="count", **body)).id  # type: ignore[arg-type]
+
+
+def status_of(db: Database, job_id: int) -> Job:
+    with db.read() as s:
+        return jobs.get(s, job_id)
+
+
+def wait_for(predicate: object, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():  # type: ignore[operator]
+            return
+        time.sleep(0.05)
+    raise AssertionError("condition not reached in time")
+
+
+def test_higher_priority_first_then_oldest(db: Database) -> None:
+    low = submit(db, priority=0)
+    high = submit(db, priority=10)
+    low_too = submit(db, priority=0)
+    order = [leases.claim_next(db, "w", 30).id for _ in range(3)]  # type: ignore[union-attr]
+    assert order == [high, low, low_too]
+    assert leases.claim_next(db, "w", 30) is None
+
+
+def test_children_wait_for_parents_and_fail_with_them(db: Database, settings: Settings) -> None:
+    parent = submit(db)
+    child = submit(db, depends_on=[parent])
+    grandchild = submit(db, depends_on=[child])
+    claimed = leases.claim_next(db, "w", 30)
+    assert claimed is not None and claimed.id == parent
+    assert leases.claim_next(db, "w", 30) is None  # the child waits while its parent runs
+    assert leases.finish(db, parent, "w", JobStatus.succeeded, result={})
+    assert leases.claim_next(db, "w", 30).id == child  # type: ignore[union-attr]
+    assert leases.finish(db, child, "w", JobStatus.failed, error="boom")
+    grand = status_of(db, grandchild)
+    assert grand.status is JobStatus.failed and f"parent job {child}" in (grand.error or "")
+
+
+def test_expired_lease_requeues_then_gives_up_after_max_attempts(db: Database) -> None:
+    job_id = submit(db, max_attempts=2)
+    first = leases.claim_next(db, "worker-a", lease_seconds=0.05)
+    assert first is not None and first.attempt == 1
+    time.sleep(0.1)
+    second = leases.claim_next(db, "worker-b", lease_seconds=0.05)
+    assert second is not None and second.id == job_id and second.attempt == 2
+    assert not leases.heartbeat(db, job_id, "worker-a", 30).lease_held  # the old holder lost it
+    assert not leases.finish(db, job_id, "worker-a", JobStatus.succeeded)
+    time.sleep(0.1)
+    assert leases.claim_next(db, "worker-c", 30) is None
+    job = status_of(db, job_id)
+    assert job.status is JobStatus.failed
+    assert "lease expired" in (job.error or "") and "2 of 2 attempts" in (job.error or "")
+
+
+def test_handler_error_fails_the_job_with_its_traceback(db: Database, settings: Settings) -> None:
+    job_id = submit(db, config={"steps": 5, "fail_at_step": 2})
+    assert Worker(settings, db).run_one()
+    job = status_of(db, job_id)
+    assert job.status is JobStatus.failed
+    assert "RuntimeError: asked to fail at step 2" in (job.error or "")
+    assert "Traceback" in (job.error or "")
+
+
+def test_running_job_sees_cancellation_at_next_heartbeat(db: Database, settings: Settings) -> None:
+    job_id = submit(db, config={"steps": 100000, "step_seconds": 0.01})
+    worker = Worker(settings, db)
+    thread = threading.Thread(target=worker.run_one)
+    thread.start()
+    wait_for(lambda: status_of(db, job_id).status is JobStatus.running)
+    with db.write() as s:
+        assert jobs.cancel(s, job_id).status is JobStatus.running  # asked, not yet seen
+    thread.join(timeout=30)
+    assert not thread.is_alive()
+    job = status_of(db, job_id)
+    assert job.status is JobStatus.cancelled and job.progress < 1.0
+
+
+def test_stop_releases_the_job_with_a_checkpoint(db: Database, settings: Settings) -> None:
+    job_id = submit(db, config={"steps": 100000, "step_seconds": 0.01, "checkpoint_every": 100000})
+    worker = Worker(settings, db)
+    thread = threading.Thread(target=worker.run_one)
+    thread.start()
+    wait_for(lambda: status_of(db, job_id).progress > 0)
+    worker.stop()
+    thread.join(timeout=30)
+    job = status_of(db, job_id)
+    assert job.status is JobStatus.queued and job.attempts == 0 and job.worker_id is None
+    resumed = Worker(settings, db)
+    thread = threading.Thread(target=resumed.run_one)
+    thread.start()
+    wait_for(lambda: status_of(db, job_id).status is JobStatus.running)
+    resumed.stop()
+    thread.join(timeout=30)
+    log = (settings.data_dir / "jobs" / str(job_id) / "log.txt").read_text()
+    assert "resuming from checkpoint at step" in log
