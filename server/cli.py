@@ -98,7 +98,10 @@ def cmd_jobs_submit(args: argparse.Namespace) -> int:
     config = json.loads(args.config) if args.config else {}
     config.update(_parse_set(args.set or []))
     body = JobCreate(
-        kind=args.kind, config=config, priority=args.priority, max_attempts=args.max_attempts,
+        kind=args.kind,
+        config=config,
+        priority=args.priority,
+        max_attempts=args.max_attempts,
         depends_on=args.depends_on or [],
     )
     with _db(_settings(args)).write() as s:
@@ -122,7 +125,12 @@ def cmd_jobs_list(args: argparse.Namespace) -> int:
             table.add_column(col)
         for j in rows:
             table.add_row(
-                str(j.id), j.kind, j.status.value, f"{j.progress:.0%}", f"{j.attempts}/{j.max_attempts}", j.message
+                str(j.id),
+                j.kind,
+                j.status.value,
+                f"{j.progress:.0%}",
+                f"{j.attempts}/{j.max_attempts}",
+                j.message,
             )
     Console().print(table)
     return 0

@@ -39,9 +39,7 @@ class WorkerPool:
         self._monitor: threading.Thread | None = None
 
     def _spawn(self) -> subprocess.Popen[bytes]:
-        return subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "worker"], env=settings_env(self.settings)
-        )
+        return subprocess.Popen([sys.executable, "-m", "server.cli", "worker"], env=settings_env(self.settings))
 
     def start(self) -> None:
         self.procs = [self._spawn() for _ in range(self.count)]
@@ -84,9 +82,15 @@ def serve(settings: Settings) -> None:
     pool = WorkerPool(settings, settings.workers)
     if settings.workers:
         pool.start()
+    # uvicorn re-raises the signal that stopped it once it is done; catch that so the workers get stopped.
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, _frame: log.info("signal %d: shutting down", signum))
     try:
         app = create_app(settings, prepare_on_start=False)
-        print(f"Visuomotor Correspondence on http://{settings.host}:{settings.port}/ (API docs at /docs)", flush=True)
+        print(
+            f"Visuomotor Correspondence on http://{settings.host}:{settings.port}/ (API docs at /docs)",
+            flush=True,
+        )
         uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
     finally:
         pool.stop()

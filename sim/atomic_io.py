@@ -86,15 +86,11 @@ def atomic_write_bytes(
         f.write(data)
 
 
-def atomic_write_text(
-    path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8", fsync: bool = True
-) -> None:
+def atomic_write_text(path: str | os.PathLike[str], text: str, *, encoding: str = "utf-8", fsync: bool = True) -> None:
     """Replace ``path`` with ``text`` atomically."""
     atomic_write_bytes(path, text.encode(encoding), fsync=fsync)
 
 
-def atomic_write_json(
-    path: str | os.PathLike[str], obj: Any, *, indent: int | None = 2, fsync: bool = True
-) -> None:
+def atomic_write_json(path: str | os.PathLike[str], obj: Any, *, indent: int | None = 2, fsync: bool = True) -> None:
     """Replace ``path`` with ``obj`` as JSON atomically (serialized before anything is written)."""
     atomic_write_text(path, json.dumps(obj, indent=indent) + "\n", fsync=fsync)

@@ -130,18 +130,14 @@ def _check_attrs(attrs: Mapping[str, Any] | None) -> dict[str, Any]:
 def _check_key(key: str) -> None:
     parts = key.split("/")
     if not key or any(not p or p.startswith(".") or p == "zarr.json" for p in parts):
-        raise ValueError(
-            f"frame key {key!r}: must be slash-separated names, none empty, '.'-prefixed or 'zarr.json'"
-        )
+        raise ValueError(f"frame key {key!r}: must be slash-separated names, none empty, '.'-prefixed or 'zarr.json'")
 
 
 def _as_frame_array(key: str, value: Any, spec: _ArraySpec | None) -> np.ndarray:
     """Convert one frame value, checking it against ``spec`` (None for the first frame)."""
     arr = np.asarray(value)
     if arr.dtype.kind in "OUSVMm":
-        raise ValueError(
-            f"frame key {key!r}: dtype {arr.dtype} cannot be stored, use a numeric or bool array"
-        )
+        raise ValueError(f"frame key {key!r}: dtype {arr.dtype} cannot be stored, use a numeric or bool array")
     if spec is None:
         return arr
     if arr.shape != spec.shape:
@@ -201,9 +197,7 @@ class EpisodeWriter:
         self._capacity = 0
 
     @classmethod
-    def create(
-        cls, final_path: str | os.PathLike[str], attrs: Mapping[str, Any] | None = None
-    ) -> EpisodeWriter:
+    def create(cls, final_path: str | os.PathLike[str], attrs: Mapping[str, Any] | None = None) -> EpisodeWriter:
         """Start a new episode; raises FileExistsError if the final or partial path already exists.
 
         Args:
@@ -319,9 +313,7 @@ class EpisodeWriter:
         missing = sorted(self._specs.keys() - frame.keys())
         extra = sorted(frame.keys() - self._specs.keys())
         if missing or extra:
-            raise ValueError(
-                f"frame keys differ from the first frame's: missing {missing}, unexpected {extra}"
-            )
+            raise ValueError(f"frame keys differ from the first frame's: missing {missing}, unexpected {extra}")
         return {key: _as_frame_array(key, frame[key], spec) for key, spec in self._specs.items()}
 
     def _define_arrays(self, values: Mapping[str, np.ndarray]) -> None:
@@ -371,9 +363,7 @@ def _open_group(path: Path, *, writable: bool) -> tuple[zarr.Group, dict[str, An
             raise EpisodeFormatError(f"{path} is a zarr group but not an episode (no schema_version)")
         version = attrs["schema_version"]
         if not isinstance(version, int) or not 1 <= version <= SCHEMA_VERSION:
-            raise EpisodeFormatError(
-                f"{path}: schema_version {version!r}, this code reads 1..{SCHEMA_VERSION}"
-            )
+            raise EpisodeFormatError(f"{path}: schema_version {version!r}, this code reads 1..{SCHEMA_VERSION}")
         specs = {key: _ArraySpec.from_json(obj) for key, obj in dict(attrs.get("arrays", {})).items()}
         int(attrs.get("frame_count", 0))
     except EpisodeFormatError:
@@ -423,9 +413,7 @@ class EpisodeReader:
     def frame(self, index: int, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """Frame ``index`` (negative counts from the end) as ``{key: value}``, all keys or only ``keys``."""
         if not -self._frame_count <= index < self._frame_count:
-            raise IndexError(
-                f"frame {index} out of range for episode {self.path} with {self._frame_count} frames"
-            )
+            raise IndexError(f"frame {index} out of range for episode {self.path} with {self._frame_count} frames")
         index %= self._frame_count
         keys = self.keys() if keys is None else list(keys)
         arrays = [self._zarr(key) for key in keys]  # opened here: zarr's sync API cannot run inside the loop
@@ -437,9 +425,7 @@ class EpisodeReader:
 
     def camera_names(self) -> list[str]:
         """Names of the cameras, i.e. of the groups under ``cameras/``."""
-        return sorted(
-            {key.split("/")[1] for key in self._specs if key.startswith("cameras/") and key.count("/") >= 2}
-        )
+        return sorted({key.split("/")[1] for key in self._specs if key.startswith("cameras/") and key.count("/") >= 2})
 
     def camera_geometry(self, camera: str, index: int) -> CameraGeometry:
         """Intrinsics ``K`` and pose ``X_WC`` of ``camera`` at frame ``index``."""
@@ -458,9 +444,7 @@ class EpisodeReader:
         if key not in self._arrays:
             array = self._group[key]
             if not isinstance(array, zarr.Array) or array.shape[0] < self._frame_count:
-                raise EpisodeFormatError(
-                    f"episode {self.path}: array {key!r} is missing or shorter than frame_count"
-                )
+                raise EpisodeFormatError(f"episode {self.path}: array {key!r} is missing or shorter than frame_count")
             self._arrays[key] = array.async_array
         return self._arrays[key]
 

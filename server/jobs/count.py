@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -29,9 +30,8 @@ def run(config: CountConfig, ctx: JobContext) -> dict[str, Any]:
     start = int(latest["step"]) if latest else 0
     if latest:
         ctx.log(f"resuming from checkpoint at step {start}")
-    step = start
     for step in range(start, config.steps):
-        ctx.check(checkpoint=lambda s=step: {"step": s})
+        ctx.check(checkpoint=partial(dict, step=step))
         if config.fail_at_step is not None and step == config.fail_at_step:
             raise RuntimeError(f"asked to fail at step {step}")
         time.sleep(config.step_seconds)

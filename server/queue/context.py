@@ -209,7 +209,5 @@ def checkpoint_artifacts(db: Database, job_id: int) -> list[str]:
     """Paths of a job's registered checkpoints (for tests and the API)."""
     with db.read() as session:
         return list(
-            session.scalars(
-                select(Artifact.path).where(Artifact.job_id == job_id, Artifact.kind == "checkpoint")
-            ).all()
+            session.scalars(select(Artifact.path).where(Artifact.job_id == job_id, Artifact.kind == "checkpoint")).all()
         )

@@ -93,7 +93,11 @@ def claim_next(db: Database, worker_id: str, lease_seconds: float, kinds: list[s
     now = utcnow()
     parent = aliased(Job)
     waiting = exists().where(
-        and_(JobDependency.job_id == Job.id, JobDependency.parent_id == parent.id, parent.status != JobStatus.succeeded)
+        and_(
+            JobDependency.job_id == Job.id,
+            JobDependency.parent_id == parent.id,
+            parent.status != JobStatus.succeeded,
+        )
     )
     query = select(Job).where(Job.status == JobStatus.queued, ~waiting)
     if kinds:

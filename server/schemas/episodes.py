@@ -22,7 +22,10 @@ class EpisodeCreate(Strict):
     frame_count: int = Field(default=0, ge=0, le=2**31 - 1)
     duration_s: float = Field(default=0.0, ge=0.0, le=1e7, allow_inf_nan=False)
     store_path: str | None = Field(
-        default=None, min_length=1, max_length=400, description="Relative to the data folder; default is chosen."
+        default=None,
+        min_length=1,
+        max_length=400,
+        description="Relative to the data folder; default is chosen.",
     )
     object_x: float | None = Coordinate
     object_y: float | None = Coordinate

@@ -10,7 +10,6 @@ from pydantic import Field
 from server.schemas.common import Orm, Strict
 
 
-
 class RolloutCreate(Strict):
     index: int = Field(ge=0, le=2**31 - 1)
     object_x: float = Field(ge=-100, le=100, allow_inf_nan=False)

@@ -81,7 +81,12 @@ def seed_paper_tasks(session: Session) -> list[str]:
         if name in existing:
             continue
         session.add(
-            Task(name=name, kind=TaskKind(config.kind), config=config.model_dump(mode="json"), description=description)
+            Task(
+                name=name,
+                kind=TaskKind(config.kind),
+                config=config.model_dump(mode="json"),
+                description=description,
+            )
         )
         created.append(name)
     return created

@@ -16,10 +16,20 @@ def test_episode_lifecycle_and_filters(client: TestClient) -> None:
     made = [
         client.post(
             "/api/v1/episodes",
-            json={"task_id": task, "source": source, "split": split, "object_x": 0.01, "object_yaw_deg": 5.0,
-                  "seed": 7},
+            json={
+                "task_id": task,
+                "source": source,
+                "split": split,
+                "object_x": 0.01,
+                "object_yaw_deg": 5.0,
+                "seed": 7,
+            },
         )
-        for task, source, split in [(reach, "expert", "train"), (reach, "teleop", "test"), (plate, "expert", "train")]
+        for task, source, split in [
+            (reach, "expert", "train"),
+            (reach, "teleop", "test"),
+            (plate, "expert", "train"),
+        ]
     ]
     assert all(r.status_code == 201 for r in made), [r.text for r in made]
     first = made[0].json()
@@ -49,7 +59,9 @@ def test_episode_errors(client: TestClient) -> None:
         assert response.json()["detail"][0]["loc"] == ["body", "store_path"]
     ok = client.post("/api/v1/episodes", json={"task_id": reach, "source": "teleop", "store_path": "episodes/a.zarr"})
     assert ok.status_code == 201
-    again = client.post("/api/v1/episodes", json={"task_id": reach, "source": "teleop", "store_path": "episodes/a.zarr"})
+    again = client.post(
+        "/api/v1/episodes", json={"task_id": reach, "source": "teleop", "store_path": "episodes/a.zarr"}
+    )
     assert again.status_code == 409
     assert client.patch(f"/api/v1/episodes/{ok.json()['id']}", json={"status": None}).status_code == 422
     assert client.patch("/api/v1/episodes/424242", json={"success": False}).status_code == 404

@@ -8,13 +8,19 @@ from fastapi.testclient import TestClient
 def test_evaluation_with_rollouts(client: TestClient) -> None:
     task = client.get("/api/v1/tasks", params={"kind": "reach_tr"}).json()["data"][0]
     rollouts = [
-        {"index": i, "object_x": 0.0, "object_y": 0.01 * i, "object_yaw_deg": float(i), "success": i % 4 != 0,
-         "translation_error_m": 0.001 * i, "rotation_error_deg": 0.1 * i, "termination": "time_limit"}
+        {
+            "index": i,
+            "object_x": 0.0,
+            "object_y": 0.01 * i,
+            "object_yaw_deg": float(i),
+            "success": i % 4 != 0,
+            "translation_error_m": 0.001 * i,
+            "rotation_error_deg": 0.1 * i,
+            "termination": "time_limit",
+        }
         for i in range(8)
     ]
-    response = client.post(
-        "/api/v1/evaluations", json={"task_id": task["id"], "method": "dd_2d", "rollouts": rollouts}
-    )
+    response = client.post("/api/v1/evaluations", json={"task_id": task["id"], "method": "dd_2d", "rollouts": rollouts})
     assert response.status_code == 201, response.text
     evaluation = response.json()
     assert evaluation["rollout_count"] == 8 and evaluation["success_count"] == 6

@@ -57,7 +57,10 @@ def test_invalid_input_names_the_field(client: TestClient) -> None:
     assert client.get("/api/v1/tasks", params={"limit": 0}).status_code == 422
     assert client.get("/api/v1/tasks/0").status_code == 422
     assert client.get("/api/v1/tasks/99999").status_code == 404
-    assert client.post("/api/v1/tasks", content=b"{not json", headers={"content-type": "application/json"}).status_code == 422
+    assert (
+        client.post("/api/v1/tasks", content=b"{not json", headers={"content-type": "application/json"}).status_code
+        == 422
+    )
 
 
 def test_a_task_with_episodes_cannot_be_deleted(client: TestClient) -> None:

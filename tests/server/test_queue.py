@@ -16,7 +16,7 @@ from server.settings import Settings
 
 def submit(db: Database, **body: object) -> int:
     with db.write() as s:
-        return jobs.submit(s, JobCreate(kind="count", **body)).id  # type: ignore[arg-type]
+        return jobs.submit(s, JobCreate(kind="count", **body)).id
 
 
 def status_of(db: Database, job_id: int) -> Job:

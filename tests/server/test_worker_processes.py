@@ -59,7 +59,7 @@ def workers(settings: Settings, db: Database) -> Iterator[Workers]:
 
 def submit(db: Database, count: int = 1, **body: object) -> list[int]:
     with db.write() as s:
-        return [jobs.submit(s, JobCreate(kind="count", **body)).id for _ in range(count)]  # type: ignore[arg-type]
+        return [jobs.submit(s, JobCreate(kind="count", **body)).id for _ in range(count)]
 
 
 def get(db: Database, job_id: int) -> Job:
@@ -76,9 +76,7 @@ def wait_until(predicate: object, timeout_s: float = 120.0) -> None:
     raise AssertionError("condition not reached in time")
 
 
-def test_four_workers_run_two_hundred_jobs_exactly_once(
-    db: Database, settings: Settings, workers: Workers
-) -> None:
+def test_four_workers_run_two_hundred_jobs_exactly_once(db: Database, settings: Settings, workers: Workers) -> None:
     ids = submit(db, 200, config={"steps": 1})
     for _ in range(4):
         workers.start()

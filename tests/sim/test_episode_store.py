@@ -341,9 +341,7 @@ frame_arrays = st.tuples(
 )
 def test_any_shapes_and_dtypes_round_trip(specs: dict, n: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    frames = [
-        {key: (rng.random(shape) * 200).astype(dtype) for key, (shape, dtype) in specs.items()} for _ in range(n)
-    ]
+    frames = [{key: (rng.random(shape) * 200).astype(dtype) for key, (shape, dtype) in specs.items()} for _ in range(n)]
     with tempfile.TemporaryDirectory() as tmp:
         reader = EpisodeReader(write_episode(Path(tmp) / "ep.zarr", frames))
         assert len(reader) == n

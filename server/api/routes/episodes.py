@@ -25,7 +25,13 @@ def list_episodes(
 ) -> Page[EpisodePublic]:
     with db.read() as s:
         rows, count = episodes.list_episodes(
-            s, paging.offset, paging.limit, task_id=task_id, status=status, source=source, split=split,
+            s,
+            paging.offset,
+            paging.limit,
+            task_id=task_id,
+            status=status,
+            source=source,
+            split=split,
             success=success,
         )
         return Page(data=[EpisodePublic.model_validate(e) for e in rows], count=count)

@@ -17,7 +17,9 @@ router = APIRouter(tags=["health"])
 def health(db: DbDep) -> dict[str, Any]:
     """Status, database dialect and job counts by status."""
     with db.read() as session:
-        counts = dict((status, n) for status, n in session.execute(select(Job.status, func.count()).group_by(Job.status)).all())
+        counts = dict(
+            (status, n) for status, n in session.execute(select(Job.status, func.count()).group_by(Job.status)).all()
+        )
     return {
         "status": "ok",
         "database": db.engine.dialect.name,

@@ -25,9 +25,7 @@ def list_job_kinds() -> list[JobKindPublic]:
 
 
 @router.get("/jobs")
-def list_jobs(
-    db: DbDep, paging: PageDep, kind: str | None = None, status: JobStatus | None = None
-) -> Page[JobPublic]:
+def list_jobs(db: DbDep, paging: PageDep, kind: str | None = None, status: JobStatus | None = None) -> Page[JobPublic]:
     with db.read() as s:
         rows, count = jobs.list_jobs(s, paging.offset, paging.limit, kind=kind, status=status)
         return Page(data=jobs.to_public(s, rows), count=count)
