@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
     p.add_argument("name", choices=["queue"], help="benchmark name")
-    p.add_argument("--jobs", type=int, default=200, help="jobs per run (queue)")
+    p.add_argument("--jobs", type=int, default=500, help="jobs per run (queue)")
     return parser
 
 

@@ -8,6 +8,7 @@ name survives a power cut. Without fsync the write is still atomic against a cra
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import json
 import os
@@ -57,11 +58,13 @@ def atomic_open(
     """
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_open supports mode 'wb' or 'w', got {mode!r}")
+    if mode == "w":
+        encoding = codecs.lookup(encoding or "utf-8").name  # fails before a temp file exists
     target = Path(path)
     fd, tmp = _create_temp(target)
     try:
         if mode == "w":
-            f: IO[Any] = os.fdopen(fd, "w", encoding=encoding or "utf-8")
+            f: IO[Any] = os.fdopen(fd, "w", encoding=encoding)
         else:
             f = os.fdopen(fd, "wb")
         with f:

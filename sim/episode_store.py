@@ -33,6 +33,7 @@ from types import TracebackType
 from typing import IO, Any, Literal, Self
 
 import numpy as np
+import numpy.typing as npt
 import zarr
 from zarr.core.buffer import Buffer
 from zarr.core.sync import sync
@@ -49,7 +50,7 @@ IMAGE_MIN_BYTES = 1024  # per-frame size from which an array is stored one frame
 LOCK_NAME = ".writer.lock"
 RESERVED_ATTRS = frozenset({"schema_version", "frame_count", "complete", "recovered", "arrays"})
 
-FrameValue = np.ndarray | float | int | bool | np.generic
+FrameValue = npt.ArrayLike  # np.ndarray, scalar or nested sequence
 Frame = Mapping[str, FrameValue]
 
 
@@ -130,7 +131,9 @@ def _check_attrs(attrs: Mapping[str, Any] | None) -> dict[str, Any]:
 def _check_key(key: str) -> None:
     parts = key.split("/")
     if not key or any(not p or p.startswith(".") or p == "zarr.json" for p in parts):
-        raise ValueError(f"frame key {key!r}: must be slash-separated names, none empty, '.'-prefixed or 'zarr.json'")
+        raise ValueError(
+            f"frame key {key!r}: names between slashes must be non-empty, not start with '.', not be zarr.json"
+        )
 
 
 def _as_frame_array(key: str, value: Any, spec: _ArraySpec | None) -> np.ndarray:
@@ -212,8 +215,13 @@ class EpisodeWriter:
         partial.mkdir()  # claims the name: raises FileExistsError if another writer has it
         lock = _take_lock(partial)
         group_attrs = {"schema_version": SCHEMA_VERSION, "frame_count": 0, "complete": False, **user_attrs}
-        # mode "a": the folder is ours (mkdir above) but not empty, it holds the lock.
-        group = zarr.open_group(_AtomicLocalStore(partial), mode="a", zarr_format=3, attributes=group_attrs)
+        try:
+            # mode "a": the folder is ours (mkdir above) but not empty, it holds the lock.
+            group = zarr.open_group(_AtomicLocalStore(partial), mode="a", zarr_format=3, attributes=group_attrs)
+        except BaseException:
+            lock.close()
+            shutil.rmtree(partial)
+            raise
         return cls(final_path, group, lock)
 
     @property
@@ -317,18 +325,20 @@ class EpisodeWriter:
         return {key: _as_frame_array(key, frame[key], spec) for key, spec in self._specs.items()}
 
     def _define_arrays(self, values: Mapping[str, np.ndarray]) -> None:
-        for key, value in values.items():
-            spec = _ArraySpec(value.shape, value.dtype)
-            array = self._group.create_array(
+        specs = {key: _ArraySpec(value.shape, value.dtype) for key, value in values.items()}
+        arrays = {
+            key: self._group.create_array(
                 key,
                 shape=(0, *spec.shape),
                 dtype=spec.dtype,
                 chunks=(_frames_per_chunk(spec), *spec.shape),
                 fill_value=0,
                 config={"write_empty_chunks": True},
-            )
-            self._specs[key] = spec
-            self._arrays[key] = array.async_array
+                overwrite=True,  # a retry after a failed first append
+            ).async_array
+            for key, spec in specs.items()
+        }
+        self._specs, self._arrays = specs, arrays
 
     def _resize(self, frames: int) -> None:
         async def resize_all() -> None:
@@ -485,7 +495,7 @@ def _remove_stray_temps(root: Path) -> None:
 
 
 def _repair(partial: Path) -> tuple[int, str]:
-    """Truncate a partial group to its last whole committed frame; returns (frame_count, note)."""
+    """Truncate a partial group to its last whole committed frame; returns (frame_count, what was done)."""
     try:
         group, attrs, specs = _open_group(partial, writable=True)
     except EpisodeFormatError as e:
@@ -517,8 +527,11 @@ def _repair(partial: Path) -> tuple[int, str]:
     # complete stays true only if finalize had reached its commit and only the rename was missing.
     complete = bool(attrs.get("complete")) and readable == frame_count
     group.update_attributes({"frame_count": readable, "complete": complete, "recovered": True})
-    note = f"{readable} of {frame_count} committed frames readable" if readable < frame_count else ""
-    return readable, note
+    if complete:
+        return readable, "finalized before the crash, only the rename was missing"
+    if readable < frame_count:
+        return readable, f"truncated to {readable} readable of {frame_count} committed frames"
+    return readable, f"truncated to {readable} committed frames"
 
 
 def recover_partial(partial_path: str | os.PathLike[str]) -> RecoveryResult:
@@ -539,16 +552,12 @@ def recover_partial(partial_path: str | os.PathLike[str]) -> RecoveryResult:
         try:
             if final.exists():
                 raise _Unrecoverable(f"{final} already exists; the partial is kept beside it")
-            frame_count, note = _repair(partial)
+            frame_count, reason = _repair(partial)
         except _Unrecoverable as e:
             target, status, frame_count, reason = _unique_corrupt_path(partial), "unrecoverable", 0, str(e)
         else:
             _remove_stray_temps(partial)
-            target, status, reason = (
-                final,
-                "recovered",
-                note or f"truncated to {frame_count} committed frames",
-            )
+            target, status = final, "recovered"
         _fsync_tree(partial)
         os.rename(partial, target)
         (target / LOCK_NAME).unlink(missing_ok=True)

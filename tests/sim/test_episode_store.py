@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 from queue import Empty, Queue
+from typing import Any
 
 import numpy as np
 import pytest
@@ -79,7 +80,7 @@ def test_round_trip_two_cameras(tmp_path: Path) -> None:
     for i in (0, 1, 63, 64, n - 1):
         assert_frame_equal(reader.frame(i), frames[i])
     assert_frame_equal(reader.frame(-1), frames[-1])
-    for key in reader.keys():
+    for key in frames[0]:
         np.testing.assert_array_equal(reader.array(key), np.stack([np.asarray(f[key]) for f in frames]))
     assert reader.array("cameras/left/rgb").dtype == np.uint8
     assert reader.array("cameras/left/depth_mm").dtype == np.uint16
@@ -164,7 +165,7 @@ def test_bad_frame_raises_and_keeps_earlier_frames(tmp_path: Path, corrupt, key:
 
 
 def test_safe_casts_are_accepted(tmp_path: Path) -> None:
-    frames = [
+    frames: list[dict[str, Any]] = [
         {"a": np.zeros(2, np.float64), "b": np.zeros(2, np.uint16), "t": 0.0, "n": np.int16(0)},
         {"a": [3, 4], "b": np.ones(2, np.uint8), "t": 1, "n": 7},
     ]
@@ -229,7 +230,6 @@ def _read_lines(stream, lines: Queue) -> None:
         lines.put(line.strip())
 
 
-@pytest.mark.slow
 def test_sigkilled_writer_is_recovered_to_its_last_whole_frame(tmp_path: Path) -> None:
     final = tmp_path / "episodes" / "ep_000003.zarr"
     proc = subprocess.Popen(
@@ -271,7 +271,7 @@ def test_sigkilled_writer_is_recovered_to_its_last_whole_frame(tmp_path: Path) -
     reader = EpisodeReader(final)
     assert len(reader) == result.frame_count
     assert reader.attrs["recovered"] is True and reader.attrs["complete"] is False
-    for key in reader.keys():
+    for key in make_frame(0):
         values = reader.array(key)
         assert values.shape[0] == result.frame_count, key
         for i in range(result.frame_count):

@@ -1,0 +1,17 @@
+"""`vmc bench <name>`: benchmarks that print one JSON object (figures, never test assertions)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from server.settings import Settings
+
+
+def run_bench(name: str, settings: Settings, args: argparse.Namespace) -> dict[str, Any]:
+    """Run the benchmark called `name` and return its figures."""
+    if name == "queue":
+        from server.bench.queue import bench_queue
+
+        return bench_queue(settings, jobs=args.jobs)
+    raise ValueError(f"unknown benchmark {name!r}")
