@@ -11,7 +11,7 @@ from server.db.migrate import upgrade
 from server.db.models import Episode, EpisodeStatus
 from server.services.tasks import seed_paper_tasks
 from server.settings import Settings
-from sim.episode_store import find_partials, recover_partial
+from sim.episode_store import EpisodeBusyError, find_partials, recover_partial
 
 log = logging.getLogger("vmc.startup")
 
@@ -34,7 +34,11 @@ def recover_episodes(settings: Settings, db: Database) -> list[str]:
     data_dir = settings.data_dir.resolve()
     done = []
     for partial in find_partials(data_dir / "episodes"):
-        outcome = recover_partial(partial)
+        try:
+            outcome = recover_partial(partial)
+        except EpisodeBusyError:
+            log.info("episode store %s is still being written; left alone", partial)
+            continue
         final_rel = str(partial.resolve().relative_to(data_dir))[: -len(PARTIAL_SUFFIX)]
         with db.write() as session:
             episode = session.scalars(select(Episode).where(Episode.store_path == final_rel)).first()
