@@ -20,7 +20,6 @@ past ``frame_count``.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import fcntl
 import itertools
 import json
@@ -30,7 +29,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Literal, Self
+from typing import IO, Any, Self
 
 import numpy as np
 import numpy.typing as npt
@@ -39,7 +38,7 @@ from zarr.core.buffer import Buffer
 from zarr.core.sync import sync
 from zarr.storage import LocalStore
 
-from sim.atomic_io import TMP_SUFFIX, atomic_write_bytes, fsync_dir
+from sim.atomic_io import atomic_write_bytes, fsync_dir
 
 SCHEMA_VERSION = 1
 PARTIAL_SUFFIX = ".partial"
@@ -68,17 +67,6 @@ class CameraGeometry:
 
     K: np.ndarray  # (3, 3)
     X_WC: np.ndarray  # (4, 4) pose of camera C in world W
-
-
-@dataclass(frozen=True)
-class RecoveryResult:
-    """What ``recover_partial`` did with one ``.partial`` group."""
-
-    partial_path: Path
-    path: Path  # the final episode when recovered, the ``.corrupt`` folder otherwise
-    frame_count: int
-    status: Literal["recovered", "unrecoverable"]
-    reason: str
 
 
 @dataclass(frozen=True)
@@ -159,7 +147,7 @@ def _frames_per_chunk(spec: _ArraySpec) -> int:
     return 1 if frame_bytes >= IMAGE_MIN_BYTES else SMALL_CHUNK_FRAMES
 
 
-def _fsync_tree(root: Path) -> None:
+def fsync_tree(root: Path) -> None:
     for folder, _dirs, files in os.walk(root):
         for name in files:
             fd = os.open(os.path.join(folder, name), os.O_RDONLY)
@@ -170,7 +158,7 @@ def _fsync_tree(root: Path) -> None:
         fsync_dir(folder)
 
 
-def _take_lock(folder: Path) -> IO[bytes]:
+def take_writer_lock(folder: Path) -> IO[bytes]:
     """Hold an exclusive flock on ``folder/LOCK_NAME``; the kernel drops it when the process dies."""
     f = open(folder / LOCK_NAME, "ab")  # noqa: SIM115 (held for the writer's lifetime)
     try:
@@ -213,7 +201,7 @@ class EpisodeWriter:
             raise FileExistsError(f"episode {final_path} already exists")
         partial.parent.mkdir(parents=True, exist_ok=True)
         partial.mkdir()  # claims the name: raises FileExistsError if another writer has it
-        lock = _take_lock(partial)
+        lock = take_writer_lock(partial)
         group_attrs = {"schema_version": SCHEMA_VERSION, "frame_count": 0, "complete": False, **user_attrs}
         try:
             # mode "a": the folder is ours (mkdir above) but not empty, it holds the lock.
@@ -269,7 +257,7 @@ class EpisodeWriter:
         self._resize(self._frame_count)
         self._group.update_attributes({**user_attrs, "frame_count": self._frame_count, "complete": True})
         if fsync:
-            _fsync_tree(self.path)
+            fsync_tree(self.path)
         # Renamed while the lock is held, so recovery never sees this partial as abandoned.
         os.rename(self.path, self.final_path)
         self._release_lock(self.final_path)
@@ -363,7 +351,7 @@ def write_episode(
         return writer.finalize()
 
 
-def _open_group(path: Path, *, writable: bool) -> tuple[zarr.Group, dict[str, Any], dict[str, _ArraySpec]]:
+def open_group(path: Path, *, writable: bool) -> tuple[zarr.Group, dict[str, Any], dict[str, _ArraySpec]]:
     """Open an episode group; raises EpisodeFormatError when it is not one."""
     store = _AtomicLocalStore(path) if writable else LocalStore(path, read_only=True)
     try:
@@ -395,7 +383,7 @@ class EpisodeReader:
 
     def refresh(self) -> None:
         """Re-read the metadata, e.g. to see frames committed since a partial episode was opened."""
-        self._group, self._attrs, self._specs = _open_group(self.path, writable=False)
+        self._group, self._attrs, self._specs = open_group(self.path, writable=False)
         self._frame_count = int(self._attrs.get("frame_count", 0))
         self._arrays: dict[str, zarr.AsyncArray[Any]] = {}
 
@@ -457,118 +445,3 @@ class EpisodeReader:
                 raise EpisodeFormatError(f"episode {self.path}: array {key!r} is missing or shorter than frame_count")
             self._arrays[key] = array.async_array
         return self._arrays[key]
-
-
-def find_partials(root: str | os.PathLike[str]) -> list[Path]:
-    """All ``*.partial`` folders under ``root``, sorted (does not descend into episode groups)."""
-    found: list[Path] = []
-    for folder, dirs, files in os.walk(root):
-        if "zarr.json" in files:
-            dirs.clear()
-            continue
-        for name in dirs:
-            if name.endswith(PARTIAL_SUFFIX):
-                found.append(Path(folder) / name)
-        dirs[:] = [d for d in dirs if not d.endswith(PARTIAL_SUFFIX)]
-    return sorted(found)
-
-
-class _Unrecoverable(Exception):
-    pass
-
-
-def _unique_corrupt_path(partial: Path) -> Path:
-    stem = partial.name.removesuffix(PARTIAL_SUFFIX)
-    candidate = partial.with_name(stem + CORRUPT_SUFFIX)
-    k = 1
-    while candidate.exists():
-        candidate = partial.with_name(f"{stem}.{k}{CORRUPT_SUFFIX}")
-        k += 1
-    return candidate
-
-
-def _remove_stray_temps(root: Path) -> None:
-    for folder, _dirs, files in os.walk(root):
-        for name in files:
-            if name.startswith(".") and name.endswith(TMP_SUFFIX):
-                os.unlink(os.path.join(folder, name))
-
-
-def _repair(partial: Path) -> tuple[int, str]:
-    """Truncate a partial group to its last whole committed frame; returns (frame_count, what was done)."""
-    try:
-        group, attrs, specs = _open_group(partial, writable=True)
-    except EpisodeFormatError as e:
-        raise _Unrecoverable(str(e)) from e
-    frame_count = int(attrs.get("frame_count", 0))
-    if frame_count <= 0 or not specs:
-        raise _Unrecoverable("no committed frames")
-    arrays: dict[str, zarr.Array] = {}
-    for key, spec in specs.items():
-        try:
-            array = group[key]
-        except Exception as e:
-            raise _Unrecoverable(f"array {key!r} unreadable: {type(e).__name__}: {e}") from e
-        if not isinstance(array, zarr.Array) or array.shape[1:] != spec.shape or array.dtype != spec.dtype:
-            raise _Unrecoverable(f"array {key!r} does not match the episode's array spec")
-        arrays[key] = array
-    readable = min([frame_count, *(a.shape[0] for a in arrays.values())])
-    while readable > 0:  # writes are atomic, so this steps back only on damage from outside the writer
-        try:
-            for array in arrays.values():
-                array[readable - 1]
-            break
-        except Exception:
-            readable -= 1
-    if readable == 0:
-        raise _Unrecoverable("no readable frames")
-    for array in arrays.values():
-        array.resize((readable, *array.shape[1:]))
-    # complete stays true only if finalize had reached its commit and only the rename was missing.
-    complete = bool(attrs.get("complete")) and readable == frame_count
-    group.update_attributes({"frame_count": readable, "complete": complete, "recovered": True})
-    if complete:
-        return readable, "finalized before the crash, only the rename was missing"
-    if readable < frame_count:
-        return readable, f"truncated to {readable} readable of {frame_count} committed frames"
-    return readable, f"truncated to {readable} committed frames"
-
-
-def recover_partial(partial_path: str | os.PathLike[str]) -> RecoveryResult:
-    """Turn a ``.partial`` left by a crashed writer into an episode truncated to its last whole frame.
-
-    The recovered episode is renamed to the final name with attrs ``complete: false, recovered: true``. If no
-    frame can be read, the folder is renamed to ``.corrupt`` (data is never deleted) and the status is
-    ``"unrecoverable"``. Raises EpisodeBusyError if a live writer still holds the partial.
-    """
-    partial = Path(partial_path)
-    if not partial.name.endswith(PARTIAL_SUFFIX):
-        raise ValueError(f"{partial} is not a {PARTIAL_SUFFIX} folder")
-    if not partial.is_dir():
-        raise FileNotFoundError(f"no partial episode at {partial}")
-    final = partial.with_name(partial.name.removesuffix(PARTIAL_SUFFIX))
-    status: Literal["recovered", "unrecoverable"]
-    with contextlib.closing(_take_lock(partial)):
-        try:
-            if final.exists():
-                raise _Unrecoverable(f"{final} already exists; the partial is kept beside it")
-            frame_count, reason = _repair(partial)
-        except _Unrecoverable as e:
-            target, status, frame_count, reason = _unique_corrupt_path(partial), "unrecoverable", 0, str(e)
-        else:
-            _remove_stray_temps(partial)
-            target, status = final, "recovered"
-        _fsync_tree(partial)
-        os.rename(partial, target)
-        (target / LOCK_NAME).unlink(missing_ok=True)
-    fsync_dir(target.parent)
-    return RecoveryResult(partial, target, frame_count, status, reason)
-
-
-def recover_partials(root: str | os.PathLike[str]) -> list[RecoveryResult]:
-    """Recover every ``.partial`` under ``root`` that no live writer holds (start-up of the app)."""
-    results = []
-    for partial in find_partials(root):
-        with contextlib.suppress(EpisodeBusyError):
-            results.append(recover_partial(partial))
-    return results

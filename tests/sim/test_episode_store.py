@@ -22,16 +22,14 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from sim.atomic_io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
+from sim.episode_recovery import find_partials, recover_partial, recover_partials
 from sim.episode_store import (
     SCHEMA_VERSION,
     EpisodeBusyError,
     EpisodeFormatError,
     EpisodeReader,
     EpisodeWriter,
-    find_partials,
     partial_path_for,
-    recover_partial,
-    recover_partials,
     write_episode,
 )
 from tests.sim._episode_writer_proc import make_frame
