@@ -1,0 +1,145 @@
+"""Typed scenario config: which models, where the cameras are, control and physics rates, task, seed.
+
+Scenario files are YAML; `load_scenario` turns one into a `Scenario` and names the offending field on error.
+Lengths in metres, angles in degrees (`_deg`), rates in Hz.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from sim.tasks import TaskConfig, paper_tasks
+
+Vec3 = tuple[float, float, float]
+
+D415_FOCAL_PX_AT_640 = 615.0  # RealSense D415 colour stream at 640 x 480, roughly
+
+
+class _Config(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CameraConfig(_Config):
+    """An off-board RGB-D camera looking from `eye_W` at `target_W` (world frame)."""
+
+    name: str = Field(pattern=r"^[a-z][a-z0-9_]*$")
+    eye_W: Vec3
+    target_W: Vec3
+    width: int = Field(default=640, ge=16, le=4096)
+    height: int = Field(default=480, ge=16, le=4096)
+    focal_px: float | None = Field(default=None, gt=0, description="Default: a D415's focal length, scaled.")
+    depth_range_m: tuple[float, float] = (0.1, 3.0)
+
+    @property
+    def focal(self) -> float:
+        """Focal length in pixels (fx = fy)."""
+        return self.focal_px if self.focal_px is not None else D415_FOCAL_PX_AT_640 * self.width / 640.0
+
+
+class ControllerConfig(_Config):
+    """Differential IK and the clamps applied to every command (teleop and policies alike)."""
+
+    control_rate_hz: float = Field(default=10.0, gt=0, le=1000, description="Rate of actions (and recording).")
+    ik_rate_hz: float = Field(default=100.0, gt=0, le=2000, description="Rate of the differential IK integrator.")
+    max_step_translation_m: float = Field(default=0.02, gt=0, description="Per-action translation limit.")
+    max_step_rotation_deg: float = Field(default=4.0, gt=0, description="Per-action rotation limit.")
+    workspace_min_W: Vec3 = (0.25, -0.45, 0.0)
+    workspace_max_W: Vec3 = (0.95, 0.45, 0.6)
+    gripper_min_width_m: float = Field(default=0.0, ge=0)
+    gripper_max_width_m: float = Field(default=0.11, le=0.11)
+    joint_speed_fraction: float = Field(default=1.0, gt=0, le=1.0, description="Fraction of the iiwa's limits.")
+
+
+class Scenario(_Config):
+    """Everything the station builder needs."""
+
+    task: TaskConfig
+    cameras: list[CameraConfig] = Field(default_factory=lambda: default_cameras())
+    render: bool = Field(default=True, description="False builds no cameras (fast rollouts without images).")
+    controller: ControllerConfig = ControllerConfig()
+    physics_step_s: float = Field(default=0.002, gt=0, le=0.01)
+    object_nominal_W: Vec3 = Field(default=(0.6, 0.0, 0.0), description="Table point of configuration (0, 0).")
+    q0_deg: tuple[float, float, float, float, float, float, float] = (0.0, 40.0, 0.0, -80.0, 0.0, 60.0, 0.0)
+    initial_gripper_width_m: float = Field(default=0.05, ge=0, le=0.11)
+    seed: int = Field(default=0, ge=0)
+
+    @model_validator(mode="after")
+    def _unique_cameras(self) -> Scenario:
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        return self
+
+    def with_resolution(self, width: int, height: int) -> Scenario:
+        """The same scenario with every camera at `width` x `height` (focal length scaled with width)."""
+        cams = [c.model_copy(update={"width": width, "height": height}) for c in self.cameras]
+        return self.model_copy(update={"cameras": cams})
+
+
+def default_cameras(width: int = 640, height: int = 480) -> list[CameraConfig]:
+    """Two cameras on either side of the table, looking down at the workspace with overlapping views."""
+    target = (0.6, 0.0, 0.02)
+    return [
+        CameraConfig(name="left", eye_W=(0.95, 0.55, 0.65), target_W=target, width=width, height=height),
+        CameraConfig(name="right", eye_W=(0.95, -0.55, 0.65), target_W=target, width=width, height=height),
+    ]
+
+
+def scenario_for_task(name: str, **overrides: Any) -> Scenario:
+    """The default scenario of one of the paper's tasks (`reach_t`, `reach_tr`, `push_box`, `push_plate`)."""
+    tasks = paper_tasks()
+    if name not in tasks:
+        raise ValueError(f"unknown task {name!r}; known: {', '.join(tasks)}")
+    return Scenario(task=tasks[name][0], **overrides)
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the file and the field."""
+
+
+def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
+    """Validate a parsed YAML/JSON document as a `Scenario`; a `task:` given as a name uses that paper task."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
+    data = dict(data)
+    if isinstance(data.get("task"), str):
+        name = data["task"]
+        tasks = paper_tasks()
+        if name not in tasks:
+            raise ScenarioError(f"{source}: task: unknown task {name!r}; known: {', '.join(tasks)}")
+        data["task"] = tasks[name][0].model_dump()
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in err['loc']) or '(top level)'}: {err['msg']}" for err in exc.errors()
+        )
+        raise ScenarioError(f"{source}: {problems}") from exc
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load a YAML scenario file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ScenarioError(f"{path}: not valid YAML: {exc}") from exc
+    return parse_scenario(data, str(path))
+
+
+def loads_scenario(text: str) -> Scenario:
+    """Parse a YAML scenario given as a string (tests build scenarios inline)."""
+    try:
+        return parse_scenario(yaml.safe_load(text))
+    except yaml.YAMLError as exc:
+        raise ScenarioError(f"<scenario>: not valid YAML: {exc}") from exc
+
+
