@@ -141,5 +141,3 @@ def loads_scenario(text: str) -> Scenario:
         return parse_scenario(yaml.safe_load(text))
     except yaml.YAMLError as exc:
         raise ScenarioError(f"<scenario>: not valid YAML: {exc}") from exc
-
-

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.common.value import Value
 from pydrake.geometry import (
     ClippingRange,
     ColorRenderCamera,
@@ -35,6 +36,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import (
     AddMultibodyPlant,
     ExternallyAppliedSpatialForce,
+    ExternallyAppliedSpatialForce_,
     MultibodyPlant,
     MultibodyPlantConfig,
 )
@@ -46,7 +48,6 @@ from pydrake.systems.sensors import CameraInfo, RgbdSensor
 from sim.models import model_path
 from sim.scenario import CameraConfig, Scenario
 
-FLANGE_Z_IN_LINK7_M = 0.045
 IIWA_JOINTS = 7
 RENDERER = "vtk"
 
@@ -102,6 +103,7 @@ class Station:
     object_body: Body
     ee_frame: Frame
     ik: DifferentialInverseKinematicsIntegrator
+    iiwa_command: StateInterpolatorWithDiscreteDerivative
     cameras: list[CameraSpec]
     label_object: int
     label_robot: tuple[int, ...]
@@ -112,17 +114,19 @@ class Station:
 
 
 class GripperCommand(LeafSystem):
-    """Width command (1) -> desired state of the two finger joints [q_left, q_right, v_left, v_right]."""
+    """Width command (1) -> desired state of the two finger joints [q_left, q_right, v_left, v_right].
 
-    def __init__(self, signs: tuple[float, float]) -> None:
+    In wsg50.sdf each finger's joint position is its distance from the centre plane: width = q_left + q_right.
+    """
+
+    def __init__(self) -> None:
         super().__init__()
-        self._signs = np.asarray(signs, float)
         self.DeclareVectorInputPort("width", 1)
         self.DeclareVectorOutputPort("desired_state", 4, self.CalcDesiredState)
 
     def CalcDesiredState(self, context: Context, output: BasicVector) -> None:
         half = float(np.clip(self.get_input_port(0).Eval(context)[0], 0.0, 0.11)) / 2.0
-        output.SetFromVector(np.concatenate([self._signs * half, np.zeros(2)]))
+        output.SetFromVector(np.array([half, half, 0.0, 0.0]))
 
 
 class ObjectWrench(LeafSystem):
@@ -133,7 +137,9 @@ class ObjectWrench(LeafSystem):
         self._body_index = body.index()
         self.DeclareVectorInputPort("wrench_W", 6)
         self.DeclareAbstractOutputPort(
-            "spatial_forces", lambda: _forces_value([]), self.CalcForces  # type: ignore[arg-type]
+            "spatial_forces",
+            lambda: Value[list[ExternallyAppliedSpatialForce_[float]]](),
+            self.CalcForces,
         )
 
     def CalcForces(self, context: Context, output: object) -> None:
@@ -143,18 +149,6 @@ class ObjectWrench(LeafSystem):
         force.p_BoBq_B = np.zeros(3)
         force.F_Bq_W = SpatialForce(tau=wrench[:3], f=wrench[3:])
         output.set_value([force])  # type: ignore[attr-defined]
-
-
-def _forces_value(forces: list[ExternallyAppliedSpatialForce]) -> object:
-    from pydrake.common.value import AbstractValue
-
-    return AbstractValue.Make(forces)
-
-
-def _finger_signs(plant: MultibodyPlant, wsg: ModelInstanceIndex) -> tuple[float, float]:
-    # The finger joint positions grow as the gripper opens (left +, right -) in our wsg50.sdf.
-    del plant, wsg
-    return (1.0, -1.0)
 
 
 def build_station(scenario: Scenario) -> Station:
@@ -168,14 +162,11 @@ def build_station(scenario: Scenario) -> Station:
     parser.SetAutoRenaming(True)
     (iiwa,) = parser.AddModels(str(model_path("iiwa14")))
     (wsg,) = parser.AddModels(str(model_path("wsg50")))
-    (table,) = parser.AddModels(str(model_path("table")))
+    parser.AddModels(str(model_path("table")))  # static: no weld needed
     object_name = scenario.task.object
     (obj,) = parser.AddModels(str(model_path(object_name)))
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("iiwa_link_0", iiwa))
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("table", table) if _has_frame(plant, "table", table)
-                     else plant.GetBodyByName(_first_body_name(plant, table), table).body_frame())
-    X_7G = RigidTransform([0.0, 0.0, FLANGE_Z_IN_LINK7_M])
-    plant.WeldFrames(plant.GetFrameByName("iiwa_link_7", iiwa), plant.GetFrameByName("body", wsg), X_7G)
+    plant.WeldFrames(plant.GetFrameByName("iiwa_link_7_flange", iiwa), plant.GetFrameByName("body", wsg))
     for robot in (iiwa, wsg):
         plant.set_gravity_enabled(robot, False)
     plant.Finalize()
@@ -201,20 +192,17 @@ def build_station(scenario: Scenario) -> Station:
     params.set_nominal_joint_position(np.deg2rad(np.asarray(scenario.q0_deg, float)))
     params.set_joint_centering_gain(0.02 * np.eye(IIWA_JOINTS))
     ik_dt = 1.0 / control.ik_rate_hz
-    ik = builder.AddNamedSystem(
-        "diff_ik",
-        DifferentialInverseKinematicsIntegrator(
-            controller_plant, ee_frame, ik_dt, params, log_only_when_result_state_changes=True
-        ),
+    ik = DifferentialInverseKinematicsIntegrator(
+        controller_plant, ee_frame, ik_dt, params, log_only_when_result_state_changes=True
     )
-    to_state = builder.AddNamedSystem(
-        "iiwa_command", StateInterpolatorWithDiscreteDerivative(IIWA_JOINTS, ik_dt, suppress_initial_transient=True)
-    )
+    builder.AddNamedSystem("diff_ik", ik)
+    to_state = StateInterpolatorWithDiscreteDerivative(IIWA_JOINTS, ik_dt, suppress_initial_transient=True)
+    builder.AddNamedSystem("iiwa_command", to_state)
     builder.Connect(ik.get_output_port(), to_state.get_input_port())
     builder.Connect(to_state.get_output_port(), plant.get_desired_state_input_port(iiwa))
     builder.ExportInput(ik.GetInputPort("X_AE_desired"), "X_WE_cmd")
 
-    gripper = builder.AddNamedSystem("wsg_command", GripperCommand(_finger_signs(plant, wsg)))
+    gripper = builder.AddNamedSystem("wsg_command", GripperCommand())
     builder.Connect(gripper.get_output_port(), plant.get_desired_state_input_port(wsg))
     builder.ExportInput(gripper.get_input_port(), "gripper_width_cmd")
 
@@ -249,6 +237,7 @@ def build_station(scenario: Scenario) -> Station:
         object_body=object_body,
         ee_frame=ee_frame,
         ik=ik,
+        iiwa_command=to_state,
         cameras=cameras,
         label_object=int(object_body.index()),
         label_robot=robot_labels,
@@ -259,15 +248,13 @@ def _add_camera(builder: DiagramBuilder, scene_graph: SceneGraph, cam: CameraCon
     X_WC = look_at(cam.eye_W, cam.target_W)
     near, far = cam.depth_range_m
     core = RenderCameraCore(RENDERER, camera_info(cam), ClippingRange(0.05, far + 1.0), RigidTransform())
-    sensor = builder.AddNamedSystem(
-        f"camera_{cam.name}",
-        RgbdSensor(
-            scene_graph.world_frame_id(),
-            X_WC,
-            ColorRenderCamera(core, False),
-            DepthRenderCamera(core, DepthRange(near, far)),
-        ),
+    sensor = RgbdSensor(
+        scene_graph.world_frame_id(),
+        X_WC,
+        ColorRenderCamera(core, False),
+        DepthRenderCamera(core, DepthRange(near, far)),
     )
+    builder.AddNamedSystem(f"camera_{cam.name}", sensor)
     builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
     builder.ExportOutput(sensor.color_image_output_port(), f"{cam.name}_rgb")
     builder.ExportOutput(sensor.depth_image_16U_output_port(), f"{cam.name}_depth_mm")
@@ -286,10 +273,6 @@ def _grasp_in_link7(plant: MultibodyPlant, iiwa: ModelInstanceIndex, wsg: ModelI
     link7 = plant.GetFrameByName("iiwa_link_7", iiwa)
     grasp = plant.GetFrameByName("grasp", wsg)
     return plant.CalcRelativeTransform(context, link7, grasp)
-
-
-def _has_frame(plant: MultibodyPlant, name: str, model: ModelInstanceIndex) -> bool:
-    return bool(plant.HasFrameNamed(name, model))
 
 
 def _first_body_name(plant: MultibodyPlant, model: ModelInstanceIndex) -> str:

@@ -41,6 +41,9 @@ class Disturbances(_Config):
     probability_per_s: float = Field(default=0.0, ge=0.0)
     max_force_n: float = Field(default=0.0, ge=0.0)
     duration_s: float = Field(default=0.1, gt=0.0)
+    active_until_fraction: float = Field(
+        default=0.6, ge=0.0, le=1.0, description="No new pushes after this fraction of the time limit."
+    )
 
 
 class SuccessCriterion(_Config):
@@ -60,6 +63,7 @@ class TaskConfig(_Config):
     test: Uniform = Uniform()
     success: SuccessCriterion = SuccessCriterion()
     disturbances: Disturbances = Disturbances()
+    goal_xy: tuple[float, float] = Field(default=(0.10, 0.0), description="Push goal, from the nominal point.")
     time_limit_s: float = Field(default=10.0, gt=0.0)
     score_epsilon: float = Field(default=1.0, description="eps of the success map's min(0, eps - error) colour.")
 
@@ -67,7 +71,7 @@ class TaskConfig(_Config):
 def paper_tasks() -> dict[str, tuple[TaskConfig, str]]:
     """The four tasks of the paper's simulation experiments, by name, with a description."""
     yaw = (-30.0, 30.0)
-    pushes = Disturbances(enabled=True, probability_per_s=0.5, max_force_n=5.0)
+    pushes = Disturbances(enabled=True, probability_per_s=0.3, max_force_n=2.0)
     return {
         "reach_t": (
             TaskConfig(

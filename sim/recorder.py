@@ -1,0 +1,62 @@
+"""Turn simulation steps into episode-store frames: what a policy may see, and ground truth kept apart.
+
+Keys (per frame):
+  time, q, gripper_width_m, o_robot (13), X_WE (4x4), X_WE_cmd (4x4), action (7)
+  cameras/<name>/rgb (H,W,3 uint8), depth_mm (H,W uint16), K (3x3), X_WC (4x4)
+  ground_truth/X_WO (4x4), ground_truth/object_points_W (N,3),
+  ground_truth/cameras/<name>/object_points_uv (N,2), ground_truth/cameras/<name>/label (H,W int32)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydrake.math import RigidTransform
+
+from sim.commands import action_from_setpoint
+from sim.object_points import object_points_O, project
+from sim.simulation import Observation
+from sim.station import CameraSpec
+
+GROUND_TRUTH = "ground_truth"
+
+
+def step_frame(
+    obs: Observation,
+    X_WE_cmd: RigidTransform,
+    width_cmd_m: float,
+    cameras: list[CameraSpec],
+    object_name: str,
+) -> dict[str, Any]:
+    """The frame recorded for observation `obs` and the (clamped) command issued from it."""
+    frame: dict[str, Any] = {
+        "time": obs.time_s,
+        "q": obs.q,
+        "gripper_width_m": obs.gripper_width_m,
+        "o_robot": obs.o_robot,
+        "X_WE": obs.X_WE.GetAsMatrix4(),
+        "X_WE_cmd": X_WE_cmd.GetAsMatrix4(),
+        "action": action_from_setpoint(obs.X_WE, X_WE_cmd, width_cmd_m),
+        f"{GROUND_TRUTH}/X_WO": obs.X_WO.GetAsMatrix4(),
+    }
+    points_W = (obs.X_WO.rotation().matrix() @ object_points_O(object_name).T).T + obs.X_WO.translation()
+    frame[f"{GROUND_TRUTH}/object_points_W"] = points_W
+    for cam in cameras:
+        images = obs.cameras.get(cam.name)
+        if images is None:
+            continue
+        frame[f"cameras/{cam.name}/rgb"] = images.rgb
+        frame[f"cameras/{cam.name}/depth_mm"] = images.depth_mm
+        frame[f"cameras/{cam.name}/K"] = cam.K
+        frame[f"cameras/{cam.name}/X_WC"] = cam.X_WC
+        frame[f"{GROUND_TRUTH}/cameras/{cam.name}/object_points_uv"] = project(points_W, cam.K, cam.X_WC)
+        frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label
+    return frame
+
+
+def camera_attrs(cameras: list[CameraSpec], label_object: int, label_robot: tuple[int, ...]) -> dict[str, Any]:
+    """Episode attributes describing the cameras and the label values of the object and the robot."""
+    return {
+        "cameras": {c.name: {"width": c.width, "height": c.height} for c in cameras},
+        "labels": {"object": label_object, "robot": list(label_robot)},
+    }

@@ -1,0 +1,182 @@
+"""A running station: reset to an object configuration, apply actions at the control rate, observe.
+
+This is the loop that teleoperation, the scripted experts, recording and policy rollouts all share.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, cast
+
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.multibody.math import SpatialVelocity
+from pydrake.systems.analysis import Simulator
+
+from sim.commands import clamp_setpoint, robot_observation, setpoint_from_action
+from sim.scenario import Scenario
+from sim.station import Station, build_station
+from sim.task_runtime import ObjectConfig
+
+
+@dataclass
+class CameraFrame:
+    """One camera's images at one step."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_mm: np.ndarray  # (H, W) uint16, 0 = no reading
+    label: np.ndarray  # (H, W) int32 body-index labels
+
+
+@dataclass
+class Observation:
+    """Everything known at one control step (ground truth included; recorders keep it apart)."""
+
+    time_s: float
+    q: np.ndarray  # (7,) arm joint positions
+    gripper_width_m: float
+    X_WE: RigidTransform
+    o_robot: np.ndarray  # (13,)
+    X_WO: RigidTransform  # object pose
+    cameras: dict[str, CameraFrame] = field(default_factory=dict)
+
+
+class StationSim:
+    """Owns a station diagram, its simulator and context."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.station: Station = build_station(scenario)
+        self.simulator = Simulator(self.station.diagram)
+        self.context = self.simulator.get_mutable_context()
+        self._default_context = self.station.diagram.CreateDefaultContext()
+        self.control_dt = 1.0 / scenario.controller.control_rate_hz
+        d = self.station.diagram
+        self._plant_context = self.station.plant.GetMyMutableContextFromRoot(self.context)
+        self._X_cmd_port = d.GetInputPort("X_WE_cmd")
+        self._width_port = d.GetInputPort("gripper_width_cmd")
+        self._wrench_port = d.GetInputPort("object_wrench_W")
+        self.X_WE_cmd = RigidTransform()
+        self.width_cmd = scenario.initial_gripper_width_m
+        self._R_WE_start = RotationMatrix()
+        self.object_config = ObjectConfig(0.0, 0.0, 0.0)
+
+    # -- state -----------------------------------------------------------------------------------------------
+    def object_pose_for(self, config: ObjectConfig) -> RigidTransform:
+        """World pose of the object at `config`, resting on the table."""
+        nx, ny, _ = self.scenario.object_nominal_W
+        return RigidTransform(
+            RollPitchYaw(0.0, 0.0, np.deg2rad(config.yaw_deg)), [nx + config.x, ny + config.y, self._rest_height()]
+        )
+
+    def _rest_height(self) -> float:
+        from sim.objects import object_rest_height_m
+
+        return float(object_rest_height_m(self.scenario.task.object))
+
+    def reset(self, config: ObjectConfig) -> Observation:
+        """Put the arm home, the gripper at its initial width, the object at `config`; time starts at 0."""
+        plant, st = self.station.plant, self.station
+        self.context.SetTimeStateAndParametersFrom(self._default_context)
+        plant.SetPositions(self._plant_context, st.iiwa, st.q0())
+        plant.SetVelocities(self._plant_context, st.iiwa, np.zeros(7))
+        half = self.scenario.initial_gripper_width_m / 2.0
+        plant.SetPositions(self._plant_context, st.wsg, np.array([half, half]))
+        plant.SetVelocities(self._plant_context, st.wsg, np.zeros(2))
+        plant.SetFreeBodyPose(self._plant_context, st.object_body, self.object_pose_for(config))
+        plant.SetFreeBodySpatialVelocity(self._plant_context, st.object_body, SpatialVelocity(np.zeros(3), np.zeros(3)))
+        st.ik.SetPositions(st.ik.GetMyMutableContextFromRoot(self.context), st.q0())
+        st.iiwa_command.set_initial_position(st.iiwa_command.GetMyMutableContextFromRoot(self.context), st.q0())
+        self.object_config = config
+        X_WE = self.hand_pose()
+        self.X_WE_cmd = X_WE
+        self.width_cmd = self.scenario.initial_gripper_width_m
+        self._R_WE_start = X_WE.rotation()
+        self._hold()
+        self.set_object_wrench(np.zeros(6))
+        self.simulator.Initialize()
+        return self.observe()
+
+    def hand_pose(self) -> RigidTransform:
+        """Measured end-effector pose X_WE (the gripper's grasp frame)."""
+        plant = self.station.plant
+        return plant.CalcRelativeTransform(
+            self._plant_context, plant.world_frame(), plant.GetFrameByName("grasp", self.station.wsg)
+        )
+
+    def gripper_width(self) -> float:
+        """Measured finger opening in metres."""
+        q = self.station.plant.GetPositions(self._plant_context, self.station.wsg)
+        return float(q[0] + q[1])
+
+    def object_pose(self) -> RigidTransform:
+        """True object pose X_WO."""
+        return self.station.plant.EvalBodyPoseInWorld(self._plant_context, self.station.object_body)
+
+    # -- commands --------------------------------------------------------------------------------------------
+    def _hold(self) -> None:
+        self._X_cmd_port.FixValue(self.context, self.X_WE_cmd)
+        self._width_port.FixValue(self.context, np.array([self.width_cmd]))
+
+    def set_object_wrench(self, wrench_W: np.ndarray) -> None:
+        """Apply a wrench [tau; f] (world frame, at the object's centre of mass) until changed."""
+        self._wrench_port.FixValue(self.context, np.asarray(wrench_W, float))
+
+    def command_setpoint(self, X_WE_cmd: RigidTransform, width_m: float) -> bool:
+        """Set the global setpoint through the clamps; returns whether a clamp changed it."""
+        clamped = clamp_setpoint(self.hand_pose(), X_WE_cmd, width_m, self.scenario.controller)
+        self.X_WE_cmd, self.width_cmd = clamped.X_WE_cmd, clamped.width_m
+        self._hold()
+        return clamped.clamped
+
+    def apply_action(self, action: np.ndarray) -> bool:
+        """Turn a relative action into a clamped setpoint; returns whether a clamp changed it."""
+        X_WE_cmd, width = setpoint_from_action(self.hand_pose(), action)
+        return self.command_setpoint(X_WE_cmd, width)
+
+    def advance(self, duration_s: float | None = None) -> None:
+        """Simulate for `duration_s` (default: one control period) holding the current commands."""
+        dt = self.control_dt if duration_s is None else duration_s
+        self.simulator.AdvanceTo(self.context.get_time() + dt)
+
+    def step(self, action: np.ndarray, render: bool = True) -> Observation:
+        """Apply `action`, simulate one control period, observe."""
+        self.apply_action(action)
+        self.advance()
+        return self.observe(render=render)
+
+    # -- observation -----------------------------------------------------------------------------------------
+    def observe(self, render: bool = True) -> Observation:
+        """The current observation; camera images only when `render` and the station has cameras."""
+        st = self.station
+        X_WE = self.hand_pose()
+        width = self.gripper_width()
+        obs = Observation(
+            time_s=float(self.context.get_time()),
+            q=st.plant.GetPositions(self._plant_context, st.iiwa).copy(),
+            gripper_width_m=width,
+            X_WE=X_WE,
+            o_robot=robot_observation(X_WE, self._R_WE_start, width),
+            X_WO=self.object_pose(),
+        )
+        if render:
+            for cam in st.cameras:
+                obs.cameras[cam.name] = self._render(cam.name)
+        return obs
+
+    def _render(self, name: str) -> CameraFrame:
+        d = self.station.diagram
+        rgba = cast(Any, d.GetOutputPort(f"{name}_rgb").Eval(self.context)).data
+        depth = cast(Any, d.GetOutputPort(f"{name}_depth_mm").Eval(self.context)).data
+        label = cast(Any, d.GetOutputPort(f"{name}_label").Eval(self.context)).data
+        return CameraFrame(
+            rgb=np.array(rgba[:, :, :3], dtype=np.uint8),
+            depth_mm=_clean_depth(np.array(depth[:, :, 0], dtype=np.uint16)),
+            label=np.array(label[:, :, 0], dtype=np.int32),
+        )
+
+
+def _clean_depth(depth_mm: np.ndarray) -> np.ndarray:
+    # Drake writes 65535 for "too far" and 0 for "too close"; our convention is 0 = no reading.
+    depth_mm[depth_mm == np.iinfo(np.uint16).max] = 0
+    return depth_mm
