@@ -31,11 +31,10 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 def _db(settings: Settings) -> Any:
     from server.db.engine import Database
-    from server.db.migrate import upgrade
+    from server.startup import ensure_database
 
-    settings.ensure_dirs()
     db = Database.from_url(settings.resolved_database_url)
-    upgrade(db.engine)
+    ensure_database(settings, db)
     return db
 
 
@@ -153,6 +152,35 @@ def cmd_jobs_cancel(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demos_generate(args: argparse.Namespace) -> int:
+    from datetime import UTC, datetime
+
+    from tqdm import tqdm
+
+    from server.services.demos import GenerateDemosConfig, generate_demos
+
+    settings = _settings(args)
+    config = GenerateDemosConfig(
+        task=args.task,
+        episodes=args.episodes,
+        split=args.split,
+        seed=args.seed,
+        resolution=tuple(args.resolution) if args.resolution else None,
+        disturbances=args.disturbances,
+        render=not args.no_render,
+    )
+    prefix = args.prefix or f"cli_{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
+    with tqdm(total=config.episodes, desc=f"{config.task} demos", unit="episode") as bar:
+
+        def step(progress: Any) -> None:
+            bar.update(1)
+            bar.set_postfix(success=progress.success)
+
+        summary = generate_demos(_db(settings), settings.data_dir, config, prefix, on_episode=step)
+    print(json.dumps(summary))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from server.bench import run_bench
 
@@ -203,6 +231,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("id", type=int)
     p = add("cancel", cmd_jobs_cancel, "cancel a job", jobs_sub)
     p.add_argument("id", type=int)
+
+    demos = sub.add_parser("demos", help="scripted-expert demonstrations", description="expert demonstrations")
+    demos_sub = demos.add_subparsers(dest="demos_command", required=True, metavar="ACTION")
+    p = add("generate", cmd_demos_generate, "record expert demonstrations (episode i from seed + i)", demos_sub)
+    p.add_argument("--task", default="reach_tr", help="task name (default reach_tr)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--split", choices=["train", "test"], default="train")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resolution", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"), help="camera resolution")
+    p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
+    p.add_argument("--no-render", action="store_true", help="record without camera images")
+    p.add_argument("--prefix", help="folder under episodes/<task>/ (re-using one resumes it)")
 
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
     p.add_argument("name", choices=["queue"], help="benchmark name")

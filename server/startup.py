@@ -20,14 +20,19 @@ PARTIAL_SUFFIX = ".partial"
 
 
 def prepare(settings: Settings, db: Database) -> None:
-    """Make the data folder and database ready; safe to run any number of times."""
+    """Make the data folder and database ready and recover crashed recordings; safe to run any number of times."""
+    ensure_database(settings, db)
+    recover_episodes(settings, db)
+
+
+def ensure_database(settings: Settings, db: Database) -> None:
+    """Data folders, migrations up to the newest, the paper's four tasks."""
     settings.ensure_dirs()
     upgrade(db.engine)
     with db.write() as session:
         created = seed_paper_tasks(session)
     if created:
         log.info("created the paper's tasks: %s", ", ".join(created))
-    recover_episodes(settings, db)
 
 
 def recover_episodes(settings: Settings, db: Database) -> list[str]:

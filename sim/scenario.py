@@ -82,10 +82,10 @@ class Scenario(_Config):
 
 def default_cameras(width: int = 640, height: int = 480) -> list[CameraConfig]:
     """Two cameras on either side of the table, looking down at the workspace with overlapping views."""
-    target = (0.6, 0.0, 0.02)
+    target = (0.6, 0.0, 0.0)
     return [
-        CameraConfig(name="left", eye_W=(0.95, 0.55, 0.65), target_W=target, width=width, height=height),
-        CameraConfig(name="right", eye_W=(0.95, -0.55, 0.65), target_W=target, width=width, height=height),
+        CameraConfig(name="left", eye_W=(0.98, 0.38, 0.5), target_W=target, width=width, height=height),
+        CameraConfig(name="right", eye_W=(0.98, -0.38, 0.5), target_W=target, width=width, height=height),
     ]
 
 

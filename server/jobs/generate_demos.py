@@ -1,0 +1,24 @@
+"""`generate_demos`: record scripted-expert demonstrations into the episode store and the episodes table."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from server.queue.context import JobContext
+from server.queue.registry import register
+from server.services.demos import DemoProgress, GenerateDemosConfig, generate_demos
+
+
+@register("generate_demos", GenerateDemosConfig, "Record expert demonstrations (episode i from seed + i).")
+def run(config: GenerateDemosConfig, ctx: JobContext) -> dict[str, Any]:
+    """Record the episodes; a restarted job skips the complete ones and re-records the cut-short one."""
+
+    def report(p: DemoProgress) -> None:
+        ctx.progress(p.done / p.total, f"episode {p.done}/{p.total} ({'success' if p.success else 'failure'})")
+        ctx.metric(p.done - 1, "expert_success", float(p.success))
+
+    def stop() -> bool:
+        ctx.check()  # raises on cancel/shutdown; the finished episodes are already saved
+        return False
+
+    return generate_demos(ctx.db, ctx.data_dir, config, f"job{ctx.job_id}", on_episode=report, should_stop=stop)

@@ -1,0 +1,150 @@
+"""Generate expert demonstrations: episode i comes from seed + i, is written to the store, and gets a row.
+
+Shared by the `generate_demos` job kind and `vmc demos generate`. Re-running with the same `prefix` (a restarted
+job) skips episodes already complete and re-records any that were cut short, so nothing is duplicated or lost.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import select
+
+from server.db.engine import Database
+from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
+from server.errors import InvalidInputError
+from server.services import tasks as task_service
+
+
+class GenerateDemosConfig(BaseModel):
+    """Which demonstrations to record."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    task: str = Field(default="reach_tr", min_length=1, max_length=100, description="Task name.")
+    episodes: int = Field(default=10, ge=1, le=100_000)
+    split: Literal["train", "test"] = "train"
+    seed: int = Field(default=0, ge=0, le=2**31 - 1, description="Episode i uses seed + i.")
+    resolution: tuple[int, int] | None = Field(default=None, description="(width, height) of both cameras.")
+    disturbances: bool | None = Field(default=None, description="Override the task's disturbances on/off.")
+    render: bool = Field(default=True, description="Record camera images (False: robot and object state only).")
+
+
+@dataclass(frozen=True)
+class DemoProgress:
+    """Reported after each episode."""
+
+    done: int
+    total: int
+    success: bool
+    episode_id: int
+
+
+def _scenario(config: GenerateDemosConfig, task_config: dict[str, Any]) -> Any:
+    from sim.scenario import Scenario
+    from sim.tasks import TaskConfig
+
+    task = TaskConfig.model_validate(task_config)
+    if config.disturbances is not None:
+        task = task.model_copy(
+            update={"disturbances": task.disturbances.model_copy(update={"enabled": config.disturbances})}
+        )
+    scenario = Scenario(task=task, render=config.render, seed=config.seed)
+    if config.resolution is not None:
+        scenario = scenario.with_resolution(*config.resolution)
+    return scenario
+
+
+def generate_demos(
+    db: Database,
+    data_dir: Path,
+    config: GenerateDemosConfig,
+    prefix: str,
+    on_episode: Callable[[DemoProgress], None] = lambda _p: None,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> dict[str, Any]:
+    """Record `config.episodes` expert episodes under `episodes/<task>/<prefix>/`; returns a summary."""
+    from sim.episodes import run_episode
+    from sim.experts import expert_for
+    from sim.simulation import StationSim
+    from sim.task_runtime import configurations
+
+    with db.read() as s:
+        try:
+            task_row = task_service.get_by_name(s, config.task)
+        except Exception:
+            raise InvalidInputError("config.task", f"no task named {config.task!r}") from None
+        task_id, task_config = task_row.id, dict(task_row.config)
+    scenario = _scenario(config, task_config)
+    sim = StationSim(scenario)
+    expert = expert_for(scenario.task, scenario.object_nominal_W)
+    configs = configurations(scenario.task, config.split, config.seed, config.episodes)
+    data_dir = data_dir.resolve()
+    successes, ids = 0, []
+    for i, object_config in enumerate(configs):
+        if should_stop():
+            break
+        rel = f"episodes/{config.task}/{prefix}/ep_{i:05d}.zarr"
+        episode_id, done = _episode_row(db, task_id, rel, config, i, object_config)
+        if done:
+            ids.append(episode_id)
+            continue
+        final = data_dir / rel
+        _clear_leftovers(final)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        result = run_episode(
+            sim,
+            object_config,
+            expert,
+            seed=config.seed + i,
+            record_to=final,
+            attrs={"episode_id": episode_id, "split": config.split, "source": "expert"},
+        )
+        with db.write() as s:
+            episode = s.get(Episode, episode_id)
+            assert episode is not None
+            episode.status = EpisodeStatus.complete
+            episode.success = result.outcome.success
+            episode.frame_count = result.steps
+            episode.duration_s = result.sim_time_s
+        successes += result.outcome.success
+        ids.append(episode_id)
+        on_episode(DemoProgress(i + 1, config.episodes, result.outcome.success, episode_id))
+    return {"episodes": len(ids), "episode_ids": ids, "recorded_successes": successes, "task": config.task}
+
+
+def _episode_row(
+    db: Database, task_id: int, rel: str, config: GenerateDemosConfig, index: int, object_config: Any
+) -> tuple[int, bool]:
+    """The row for episode `index` (created if missing) and whether it is already complete."""
+    with db.write() as s:
+        episode = s.scalars(select(Episode).where(Episode.store_path == rel)).first()
+        if episode is None:
+            episode = Episode(
+                task_id=task_id,
+                source=EpisodeSource.expert,
+                split=EpisodeSplit(config.split),
+                status=EpisodeStatus.recording,
+                store_path=rel,
+                object_x=object_config.x,
+                object_y=object_config.y,
+                object_yaw_deg=object_config.yaw_deg,
+                seed=config.seed + index,
+            )
+            s.add(episode)
+            s.flush()
+        return episode.id, episode.status is EpisodeStatus.complete
+
+
+def _clear_leftovers(final: Path) -> None:
+    # A re-recorded episode is reproducible from its seed, so whatever a crash left behind can go.
+    from sim.episode_store import partial_path_for
+
+    for leftover in (final, partial_path_for(final)):
+        if leftover.exists():
+            shutil.rmtree(leftover)
