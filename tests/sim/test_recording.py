@@ -1,0 +1,64 @@
+"""Recorded episodes: every key a learner needs, ground truth kept apart, reproducible from the seed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sim.episode_store import EpisodeReader
+from sim.episodes import run_episode
+from sim.experts import expert_for
+from sim.scenario import Scenario, scenario_for_task
+from sim.simulation import StationSim
+from sim.task_runtime import configurations
+
+
+def _scenario() -> Scenario:
+    base = scenario_for_task("reach_tr").with_resolution(64, 48)
+    pushes = base.task.disturbances.model_copy(update={"enabled": True, "probability_per_s": 5.0, "max_force_n": 2.0})
+    task = base.task.model_copy(update={"disturbances": pushes, "time_limit_s": 2.0})
+    return base.model_copy(update={"task": task})
+
+
+def _record(sim: StationSim, path: Path, seed: int) -> EpisodeReader:
+    config = configurations(sim.scenario.task, "train", seed, 1)[0]
+    expert = expert_for(sim.scenario.task, sim.scenario.object_nominal_W)
+    result = run_episode(sim, config, expert, seed=seed, record_to=path, stop_when_done=False)
+    assert result.path == path
+    return EpisodeReader(path)
+
+
+def test_an_episode_records_observations_actions_cameras_and_ground_truth(tmp_path: Path) -> None:
+    sim = StationSim(_scenario())
+    reader = _record(sim, tmp_path / "ep.zarr", seed=5)
+    assert len(reader) == 20  # 2 s at 10 Hz
+    keys = set(reader.keys())
+    for key in ("o_robot", "X_WE", "X_WE_cmd", "action", "q", "gripper_width_m", "time"):
+        assert key in keys
+    for cam in ("left", "right"):
+        assert {f"cameras/{cam}/{k}" for k in ("rgb", "depth_mm", "K", "X_WC")} <= keys
+        assert f"ground_truth/cameras/{cam}/label" in keys and f"ground_truth/cameras/{cam}/object_points_uv" in keys
+    frame = reader.frame(3)
+    assert frame["cameras/left/rgb"].shape == (48, 64, 3) and frame["cameras/left/rgb"].dtype == np.uint8
+    assert frame["cameras/left/depth_mm"].dtype == np.uint16
+    assert frame["o_robot"].shape == (13,) and frame["action"].shape == (7,)
+    assert reader.attrs["seed"] == 5 and "success" in reader.attrs and reader.attrs["pushes"]
+    # The action is the step from the hand pose to the stored global setpoint.
+    X_WE, X_cmd = frame["X_WE"], frame["X_WE_cmd"]
+    np.testing.assert_allclose(frame["action"][:3], X_cmd[:3, 3] - X_WE[:3, 3], atol=1e-9)
+    # The robot observation starts with the hand origin in world frame and ends with the gripper width.
+    np.testing.assert_allclose(frame["o_robot"][:3], X_WE[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(frame["o_robot"][12], frame["gripper_width_m"], atol=1e-9)
+
+
+def test_the_same_seed_gives_the_same_episode(tmp_path: Path) -> None:
+    first = _record(StationSim(_scenario()), tmp_path / "a.zarr", seed=2)
+    sim = StationSim(_scenario())
+    _record(sim, tmp_path / "warmup.zarr", seed=9)  # a reused simulator must not remember the last episode
+    second = _record(sim, tmp_path / "b.zarr", seed=2)
+    assert first.keys() == second.keys()
+    for key in first.keys():
+        np.testing.assert_array_equal(first.array(key), second.array(key), err_msg=key)
+    other = _record(sim, tmp_path / "c.zarr", seed=3)
+    assert not np.array_equal(first.array("ground_truth/X_WO"), other.array("ground_truth/X_WO"))
