@@ -57,8 +57,9 @@ def test_the_same_seed_gives_the_same_episode(tmp_path: Path) -> None:
     sim = StationSim(_scenario())
     _record(sim, tmp_path / "warmup.zarr", seed=9)  # a reused simulator must not remember the last episode
     second = _record(sim, tmp_path / "b.zarr", seed=2)
-    assert first.keys() == second.keys()
-    for key in first.keys():
+    keys = first.keys()
+    assert keys == second.keys()
+    for key in keys:
         np.testing.assert_array_equal(first.array(key), second.array(key), err_msg=key)
     other = _record(sim, tmp_path / "c.zarr", seed=3)
     assert not np.array_equal(first.array("ground_truth/X_WO"), other.array("ground_truth/X_WO"))
