@@ -4,13 +4,14 @@ Keys (per frame):
   time, q, gripper_width_m, o_robot (13), X_WE (4x4), X_WE_cmd (4x4), action (7)
   cameras/<name>/rgb (H,W,3 uint8), depth_mm (H,W uint16), K (3x3), X_WC (4x4)
   ground_truth/X_WO (4x4), ground_truth/object_points_W (N,3),
-  ground_truth/cameras/<name>/object_points_uv (N,2), ground_truth/cameras/<name>/label (H,W int32)
+  ground_truth/cameras/<name>/object_points_uv (N,2), ground_truth/cameras/<name>/label (H,W int16)
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from pydrake.math import RigidTransform
 
 from sim.commands import action_from_setpoint
@@ -50,7 +51,7 @@ def step_frame(
         frame[f"cameras/{cam.name}/K"] = cam.K
         frame[f"cameras/{cam.name}/X_WC"] = cam.X_WC
         frame[f"{GROUND_TRUTH}/cameras/{cam.name}/object_points_uv"] = project(points_W, cam.K, cam.X_WC)
-        frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label
+        frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label.astype(np.int16)  # labels < 32768
     return frame
 
 

@@ -14,4 +14,8 @@ def run_bench(name: str, settings: Settings, args: argparse.Namespace) -> dict[s
         from server.bench.queue import bench_queue
 
         return bench_queue(settings, jobs=args.jobs)
+    if name == "sim":
+        from server.bench.sim import bench_sim
+
+        return bench_sim(task=args.task, episodes=args.episodes)
     raise ValueError(f"unknown benchmark {name!r}")
