@@ -181,6 +181,41 @@ def cmd_demos_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_here(settings: Settings, kind: str, config: dict[str, Any]) -> int:
+    """Queue a job and run it in this process with a progress bar (it shows in the dashboard like any job)."""
+    from tqdm import tqdm
+
+    from server.queue.worker import Worker
+    from server.schemas.jobs import JobCreate
+    from server.services import jobs
+
+    db = _db(settings)
+    with db.write() as s:
+        job_id = jobs.submit(s, JobCreate(kind=kind, config=config, priority=100)).id
+    with tqdm(total=1000, desc=f"{kind} (job {job_id})", bar_format="{l_bar}{bar}| {postfix}") as bar:
+
+        def show(fraction: float, message: str | None) -> None:
+            bar.n = int(1000 * fraction)
+            bar.set_postfix_str(message or "", refresh=True)
+
+        worker = Worker(settings, db, on_progress=show)
+        worker.install_signal_handlers()
+        worker.run_one(job_id)
+    with db.read() as s:
+        job = jobs.to_public(s, [jobs.get(s, job_id)])[0]
+    print(json.dumps({"job": job.id, "status": job.status, "message": job.message, "result": job.result}, default=str))
+    return 0 if job.status == "succeeded" else 1
+
+
+def cmd_train_descriptors(args: argparse.Namespace) -> int:
+    config = json.loads(args.config) if args.config else {}
+    config.update(_parse_set(args.set or []))
+    for key in ("task", "preset", "steps", "max_episodes", "seed"):
+        if getattr(args, key) is not None:
+            config[key] = getattr(args, key)
+    return _run_here(_settings(args), "train_descriptors", config)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from server.bench import run_bench
 
@@ -243,6 +278,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
     p.add_argument("--no-render", action="store_true", help="record without camera images")
     p.add_argument("--prefix", help="folder under episodes/<task>/ (re-using one resumes it)")
+
+    train = sub.add_parser("train", help="train models here, as jobs", description="train models here, as jobs")
+    train_sub = train.add_subparsers(dest="train_command", required=True, metavar="WHAT")
+    p = add("descriptors", cmd_train_descriptors, "train dense descriptors on recorded demonstrations", train_sub)
+    p.add_argument("--task", help="task whose episodes to use (default reach_tr)")
+    p.add_argument("--preset", choices=["cpu", "paper"])
+    p.add_argument("--steps", type=int)
+    p.add_argument("--max-episodes", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--config", help="the whole config as JSON")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config field")
 
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
     p.add_argument("name", choices=["queue", "sim"], help="benchmark name")

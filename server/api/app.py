@@ -11,7 +11,7 @@ from fastapi.staticfiles import StaticFiles
 
 from server.api.deps import require_token
 from server.api.errors import BodySizeLimit, install_error_handlers
-from server.api.routes import artifacts, episodes, evaluations, health, jobs, tasks
+from server.api.routes import artifacts, episodes, evaluations, health, heatmaps, jobs, tasks
 from server.db.engine import Database
 from server.settings import Settings
 from server.startup import prepare
@@ -41,7 +41,7 @@ def create_app(settings: Settings, *, prepare_on_start: bool = True) -> FastAPI:
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
 
     api = APIRouter(prefix="/api/v1", dependencies=[Depends(require_token)])
-    for module in (health, tasks, episodes, jobs, evaluations, artifacts):
+    for module in (health, tasks, episodes, jobs, evaluations, artifacts, heatmaps):
         api.include_router(module.router)
     app.include_router(api)
     if WEB_DIR.is_dir():

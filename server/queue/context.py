@@ -48,8 +48,10 @@ class JobContext:
         attempt: int,
         lease_seconds: float,
         heartbeat_seconds: float,
+        on_progress: Callable[[float, str | None], None] | None = None,
     ) -> None:
         self.db = db
+        self._on_progress = on_progress
         self.data_dir = data_dir.resolve()
         self.job_id = job_id
         self.worker_id = worker_id
@@ -76,6 +78,8 @@ class JobContext:
             self._progress = fraction
             if message is not None:
                 self._message = message
+        if self._on_progress is not None:
+            self._on_progress(fraction, message)
         if time.monotonic() - self._last_flush >= FLUSH_MIN_SECONDS:
             self._wake.set()
 

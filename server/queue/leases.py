@@ -88,8 +88,10 @@ def requeue_expired(db: Database, session: Session, now: datetime) -> list[int]:
     return [job.id for job in expired]
 
 
-def claim_next(db: Database, worker_id: str, lease_seconds: float, kinds: list[str] | None = None) -> ClaimedJob | None:
-    """Atomically take the highest-priority runnable job (all parents succeeded), or None."""
+def claim_next(
+    db: Database, worker_id: str, lease_seconds: float, kinds: list[str] | None = None, job_id: int | None = None
+) -> ClaimedJob | None:
+    """Atomically take the highest-priority runnable job (all parents succeeded), or None; or just `job_id`."""
     now = utcnow()
     parent = aliased(Job)
     waiting = exists().where(
@@ -102,6 +104,8 @@ def claim_next(db: Database, worker_id: str, lease_seconds: float, kinds: list[s
     query = select(Job).where(Job.status == JobStatus.queued, ~waiting)
     if kinds:
         query = query.where(Job.kind.in_(kinds))
+    if job_id is not None:
+        query = query.where(Job.id == job_id)
     query = _locked(db, query.order_by(Job.priority.desc(), Job.id).limit(1))
     with db.write() as session:
         requeue_expired(db, session, now)

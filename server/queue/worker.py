@@ -13,6 +13,7 @@ import socket
 import threading
 import traceback
 import uuid
+from collections.abc import Callable
 from types import FrameType
 
 from server.db.engine import Database
@@ -33,10 +34,17 @@ def new_worker_id() -> str:
 class Worker:
     """Runs jobs from the queue in this process."""
 
-    def __init__(self, settings: Settings, db: Database, kinds: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        settings: Settings,
+        db: Database,
+        kinds: list[str] | None = None,
+        on_progress: Callable[[float, str | None], None] | None = None,
+    ) -> None:
         self.settings = settings
         self.db = db
         self.kinds = kinds
+        self.on_progress = on_progress
         self.worker_id = new_worker_id()
         self._stopping = threading.Event()
         self._current: JobContext | None = None
@@ -62,9 +70,9 @@ class Worker:
             if not self.run_one():
                 self._stopping.wait(self.settings.worker_poll_seconds)
 
-    def run_one(self) -> bool:
-        """Claim and run one job; False when the queue had nothing runnable."""
-        claimed = leases.claim_next(self.db, self.worker_id, self.settings.worker_lease_seconds, self.kinds)
+    def run_one(self, job_id: int | None = None) -> bool:
+        """Claim and run one job (or only `job_id`); False when there was nothing runnable."""
+        claimed = leases.claim_next(self.db, self.worker_id, self.settings.worker_lease_seconds, self.kinds, job_id)
         if claimed is None:
             return False
         ctx = JobContext(
@@ -75,6 +83,7 @@ class Worker:
             claimed.attempt,
             self.settings.worker_lease_seconds,
             self.settings.worker_heartbeat_seconds,
+            on_progress=self.on_progress,
         )
         self._current = ctx
         if self._stopping.is_set():

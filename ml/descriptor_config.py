@@ -1,0 +1,92 @@
+"""The `train_descriptors` config: which episodes, a preset (cpu / paper) and overrides, the seed.
+
+`resolve()` fills every preset-dependent field, so the stored config says exactly what ran.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+if TYPE_CHECKING:  # the network module imports torch; job registration must not
+    from ml.descriptor_net import DescriptorNetConfig
+
+PRESETS: dict[str, dict[str, object]] = {
+    # Minutes on a 2-core CPU: small images, a few thousand cheap steps.
+    "cpu": {
+        "image_size": (160, 120),
+        "steps": 1500,
+        "backbone": "resnet34",
+        "output_stride": 8,
+        "matches_per_pair": 1000,
+        "lr_decay_every": 250,
+    },
+    # Dense Object Nets' defaults (GPU): 640 x 480, ResNet-34 stride 8, 3500 steps.
+    "paper": {
+        "image_size": (640, 480),
+        "steps": 3500,
+        "backbone": "resnet34",
+        "output_stride": 8,
+        "matches_per_pair": 5000,
+        "lr_decay_every": 250,
+    },
+}
+
+
+class DescriptorTrainingConfig(BaseModel):
+    """Everything a descriptor-training run needs; `None` fields come from the preset."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    task: str = Field(default="reach_tr", min_length=1, max_length=100, description="Task whose episodes to use.")
+    split: Literal["train", "test"] = "train"
+    episode_ids: list[int] | None = Field(default=None, max_length=100_000, description="Default: all complete.")
+    max_episodes: int | None = Field(default=None, ge=2)
+    held_out_episodes: int = Field(default=2, ge=1, description="Kept out of training for the quality metrics.")
+    preset: Literal["cpu", "paper"] = "cpu"
+    image_size: tuple[int, int] | None = Field(default=None, description="(width, height) the network sees.")
+    steps: int | None = Field(default=None, ge=1, le=10_000_000)
+    backbone: Literal["resnet34", "resnet18"] | None = None
+    output_stride: Literal[8, 32] | None = None
+    descriptor_dim: int = Field(default=3, ge=1, le=256)
+    pretrained: Literal["auto", "imagenet", "none"] = "auto"
+    lr: float = Field(default=1e-4, gt=0)
+    weight_decay: float = Field(default=1e-4, ge=0)
+    lr_decay: float = Field(default=0.9, gt=0, le=1)
+    lr_decay_every: int | None = Field(default=None, ge=1)
+    matches_per_pair: int | None = Field(default=None, ge=1)
+    non_matches_per_match: int = Field(default=150, ge=1)
+    non_match_fraction_on_mask: float = Field(default=0.5, ge=0, le=1)
+    margin: float = Field(default=0.5, gt=0)
+    augment: bool = True
+    photometric_max_diff: float | None = Field(default=60.0, gt=0, description="Drop matches whose colours differ.")
+    static_scene_pairs: bool = Field(default=False, description="Also pair one camera's frames over time.")
+    checkpoint_every: int = Field(default=250, ge=1)
+    eval_pixels_per_pair: int = Field(default=100, ge=1)
+    eval_pairs: int = Field(default=20, ge=1)
+    seed: int = Field(default=0, ge=0)
+
+    def resolve(self) -> DescriptorTrainingConfig:
+        """A copy with every preset-dependent field filled in."""
+        preset = PRESETS[self.preset]
+        filled = {k: preset[k] for k in preset if getattr(self, k) is None}
+        return self.model_copy(update=filled)
+
+    def network(self) -> DescriptorNetConfig:
+        """The network config of a resolved training config."""
+        from ml.descriptor_net import DescriptorNetConfig
+
+        r = self.resolve()
+        return DescriptorNetConfig(
+            backbone=r.backbone or "resnet34",
+            descriptor_dim=r.descriptor_dim,
+            output_stride=r.output_stride or 8,
+            pretrained=r.pretrained,
+        )
+
+    @property
+    def size(self) -> tuple[int, int]:
+        size = self.resolve().image_size
+        assert size is not None
+        return size

@@ -1,0 +1,228 @@
+"""Train dense descriptors on demonstrations (pixelwise contrastive loss), checkpoint, resume, evaluate.
+
+The function is independent of the job queue: callers pass callbacks for metrics, checkpoints and stopping.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ml.contrastive_loss import ContrastiveLossConfig, pixelwise_contrastive_loss
+from ml.correspondence_pairs import CorrespondencePairs
+from ml.descriptor_config import DescriptorTrainingConfig
+from ml.descriptor_model import DescriptorModel, save_descriptor_model
+from ml.descriptor_net import DenseDescriptorNet
+from ml.descriptor_quality import cdf_plot_png, cross_episode_case, cross_view_case
+from ml.frames import FrameImages, load_frame, open_episode
+
+
+def _noop_metrics(step: int, metrics: dict[str, float]) -> None:
+    del step, metrics
+
+
+def _noop_state(step: int, state: dict[str, Any]) -> None:
+    del step, state
+
+
+def _noop_check(checkpoint: Callable[[], dict[str, Any]]) -> None:
+    del checkpoint
+
+
+@dataclass
+class TrainingHooks:
+    """How a training run reports and is stopped (the job context, or a progress bar)."""
+
+    on_metrics: Callable[[int, dict[str, float]], None] = _noop_metrics
+    save_state: Callable[[int, dict[str, Any]], None] = _noop_state
+    check: Callable[[Callable[[], dict[str, Any]]], None] = _noop_check
+    log: Callable[[str], None] = field(default=lambda _line: None)
+
+
+def _make_net(config: DescriptorTrainingConfig) -> DenseDescriptorNet:
+    torch.manual_seed(config.seed)
+    return DenseDescriptorNet(config.network())
+
+
+def train_descriptors(
+    config: DescriptorTrainingConfig,
+    train_paths: list[Path],
+    eval_paths: list[Path],
+    out_dir: Path,
+    resume: dict[str, Any] | None = None,
+    hooks: TrainingHooks | None = None,
+) -> dict[str, Any]:
+    """Train, save the model to `out_dir/descriptor_model.pt`, evaluate; returns the summary."""
+    hooks = hooks or TrainingHooks()
+    cfg = config.resolve()
+    assert cfg.steps is not None and cfg.matches_per_pair is not None and cfg.lr_decay_every is not None
+    net = _make_net(cfg)
+    net.train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
+    rng = np.random.default_rng(cfg.seed)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    start = 0
+    if resume is not None:
+        net.load_state_dict(resume["net"])
+        optimizer.load_state_dict(resume["optimizer"])
+        schedule.load_state_dict(resume["schedule"])
+        rng.bit_generator.state = resume["rng"]
+        generator.set_state(resume["generator"])
+        start = int(resume["step"])
+        hooks.log(f"resumed descriptor training at step {start}")
+    loss_config = ContrastiveLossConfig(margin_masked=cfg.margin, margin_background=cfg.margin)
+    t_load = time.perf_counter()
+    pairs = CorrespondencePairs(
+        train_paths,
+        cfg.size,
+        matches_per_pair=cfg.matches_per_pair,
+        non_matches_per_match=cfg.non_matches_per_match,
+        fraction_on_mask=cfg.non_match_fraction_on_mask,
+        augment=cfg.augment,
+        photometric_max_diff=cfg.photometric_max_diff,
+        static_scene_pairs=cfg.static_scene_pairs,
+    )
+    hooks.log(
+        f"loaded {pairs.frame_count} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s"
+    )
+
+    def state(step: int) -> dict[str, Any]:
+        return {
+            "step": step,
+            "net": net.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "schedule": schedule.state_dict(),
+            "rng": rng.bit_generator.state,
+            "generator": generator.get_state(),
+        }
+
+    for step in range(start, cfg.steps):
+        hooks.check(lambda step=step: state(step))
+        pair = None
+        while pair is None:
+            pair = pairs.sample(rng, generator)
+        des = net(torch.stack([pair.image_a, pair.image_b]))
+        terms = pixelwise_contrastive_loss(
+            des[0], des[1], (pair.uv_a, pair.uv_b), pair.non_match_masked, pair.non_match_background, loss_config
+        )
+        optimizer.zero_grad(set_to_none=True)
+        terms.total.backward()
+        optimizer.step()
+        schedule.step()
+        hooks.on_metrics(
+            step,
+            {
+                "loss": float(terms.total),
+                "match_loss": float(terms.match_loss),
+                "masked_non_match_loss": float(terms.masked_non_match_loss),
+                "background_non_match_loss": float(terms.background_non_match_loss),
+                "matches": float(terms.num_matches),
+                "hard_masked_non_matches": float(terms.num_hard_masked),
+                "hard_background_non_matches": float(terms.num_hard_background),
+                "lr": float(schedule.get_last_lr()[0]),
+                "progress": (step + 1) / cfg.steps,
+            },
+        )
+        if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
+            hooks.save_state(step + 1, state(step + 1))
+    net.eval()
+    model = DescriptorModel(net=net, config=cfg, stats=_descriptor_stats(net, pairs))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model_path = save_descriptor_model(model, out_dir / "descriptor_model.pt")
+    quality = evaluate_quality(model, eval_paths, cfg) if eval_paths else {}
+    plot_path = None
+    if quality:
+        plot_path = out_dir / "correspondence_quality.png"
+        from sim.atomic_io import atomic_write_bytes
+
+        atomic_write_bytes(plot_path, quality.pop("_plot_png"))
+    return {
+        "steps": cfg.steps,
+        "model_path": str(model_path),
+        "plot_path": str(plot_path) if plot_path else None,
+        "train_episodes": len(train_paths),
+        "held_out_episodes": len(eval_paths),
+        "initialized_from": net.initialized_from,
+        "quality": quality,
+    }
+
+
+@torch.no_grad()
+def _descriptor_stats(net: DenseDescriptorNet, pairs: CorrespondencePairs, frames: int = 8) -> dict[str, list[float]]:
+    """Per-channel mean and std of descriptors on the object masks of a few training frames."""
+    values = []
+    for episode in pairs.views[:frames]:
+        view = episode[len(episode) // 2][pairs.cameras[0]]
+        des = net(view.frame.rgb_tensor()[None])[0]
+        mask = torch.from_numpy(view.mask)
+        if mask.any():
+            values.append(des[:, mask].T)
+    if not values:
+        return {"mean": [], "std": []}
+    allv = torch.cat(values)
+    return {"mean": allv.mean(0).tolist(), "std": allv.std(0).tolist()}
+
+
+def _describer(net: DenseDescriptorNet) -> Callable[[FrameImages], torch.Tensor]:
+    cache: dict[tuple[str, int, str], torch.Tensor] = {}
+
+    @torch.no_grad()
+    def describe(frame: FrameImages) -> torch.Tensor:
+        key = (frame.episode, frame.index, frame.camera)
+        if key not in cache:
+            cache[key] = net(frame.rgb_tensor()[None])[0]
+        return cache[key]
+
+    return describe
+
+
+def evaluate_quality(
+    model: DescriptorModel, eval_paths: list[Path], config: DescriptorTrainingConfig
+) -> dict[str, Any]:
+    """Quality of `model` and of the same network untrained, on held-out episodes (ground truth from the sim)."""
+    rng = np.random.default_rng(config.seed + 1)
+    readers = [open_episode(p) for p in eval_paths]
+    cameras = sorted(readers[0].camera_names())
+    size = config.size
+    frames: dict[tuple[int, int, str], FrameImages] = {}
+
+    def frame(e: int, t: int, c: str) -> FrameImages:
+        if (e, t, c) not in frames:
+            frames[(e, t, c)] = load_frame(readers[e], t, c, size, ground_truth=True)
+        return frames[(e, t, c)]
+
+    view_pairs, episode_pairs = [], []
+    for _ in range(config.eval_pairs):
+        e = int(rng.integers(len(readers)))
+        t = int(rng.integers(len(readers[e])))
+        view_pairs.append((frame(e, t, cameras[0]), frame(e, t, cameras[1])))
+        if len(readers) >= 2:
+            e1, e2 = rng.choice(len(readers), 2, replace=False)
+            c = cameras[int(rng.integers(len(cameras)))]
+            episode_pairs.append(
+                (
+                    frame(int(e1), int(rng.integers(len(readers[e1]))), c),
+                    frame(int(e2), int(rng.integers(len(readers[e2]))), c),
+                )
+            )
+    untrained = _make_net(config).eval()
+    results: dict[str, Any] = {}
+    curves = {}
+    for label, net in (("trained", model.net), ("untrained", untrained)):
+        describe = _describer(net)
+        a = cross_view_case(view_pairs, describe, config.eval_pixels_per_pair, np.random.default_rng(config.seed + 2))
+        b = cross_episode_case(
+            episode_pairs, describe, config.eval_pixels_per_pair, np.random.default_rng(config.seed + 3)
+        )
+        results[label] = {"cross_view": a.summary(), "cross_episode": b.summary()}
+        curves[f"{label}: other camera"] = results[label]["cross_view"]
+        curves[f"{label}: other episode"] = results[label]["cross_episode"]
+    results["_plot_png"] = cdf_plot_png(curves, "best-match error on held-out episodes")
+    return results
