@@ -49,10 +49,8 @@ def run_episode(
     started = time.perf_counter()
     disturber = Disturber(task.disturbances, seed)
     controller.reset()
-    render = record_to is not None and bool(sim.station.cameras)
+    render = record_to is not None and bool(sim.cameras)
     obs = sim.reset(config)
-    if render:
-        obs = sim.observe(render=True)
     dt = sim.control_dt
     steps_max = round(task.time_limit_s / dt)
     quiet_after = task.disturbances.active_until_fraction * task.time_limit_s
@@ -63,7 +61,7 @@ def run_episode(
             "object_config": config.as_dict(),
             "seed": seed,
             "control_rate_hz": sim.scenario.controller.control_rate_hz,
-            **camera_attrs(sim.station.cameras, sim.station.label_object, sim.station.label_robot),
+            **camera_attrs(sim.cameras, sim.station.label_object, sim.station.label_robot),
             **(attrs or {}),
         }
         writer = EpisodeWriter.create(record_to, meta)
@@ -72,10 +70,11 @@ def run_episode(
     try:
         for step in range(1, steps_max + 1):
             steps = step
+            if render:
+                sim.begin_render()  # images of this step render while the physics of the step runs
             action = controller.select_action(obs)
             sim.apply_action(action)
-            if writer is not None:
-                writer.append(step_frame(obs, sim.X_WE_cmd, sim.width_cmd, sim.station.cameras, task.object))
+            X_WE_cmd, width_cmd = sim.X_WE_cmd, sim.width_cmd
             push = disturber.maybe_push(obs.time_s, dt) if obs.time_s < quiet_after else None
             if push is not None:
                 sim.set_object_wrench(push.wrench_W())
@@ -85,7 +84,11 @@ def run_episode(
                     sim.advance(dt - push.duration_s)
             else:
                 sim.advance()
-            obs = sim.observe(render=render)
+            if render:
+                obs.cameras = sim.end_render()
+            if writer is not None:
+                writer.append(step_frame(obs, X_WE_cmd, width_cmd, sim.cameras, task.object))
+            obs = sim.observe(render=False)
             if stop_when_done and controller.done:
                 termination = "expert_done"
                 break

@@ -14,8 +14,9 @@ from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.analysis import Simulator
 
 from sim.commands import clamp_setpoint, robot_observation, setpoint_from_action
+from sim.render_pool import RenderPool
 from sim.scenario import Scenario
-from sim.station import Station, build_station
+from sim.station import CameraSpec, Station, build_station, camera_spec
 from sim.task_runtime import ObjectConfig
 
 
@@ -44,9 +45,18 @@ class Observation:
 class StationSim:
     """Owns a station diagram, its simulator and context."""
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, parallel_render: bool = False) -> None:
+        """With `parallel_render`, cameras render in one process each (sim/render_pool.py), beside physics."""
         self.scenario = scenario
-        self.station: Station = build_station(scenario)
+        self._pool: RenderPool | None = None
+        rendering = scenario.render and bool(scenario.cameras)
+        if parallel_render and rendering:
+            self.station: Station = build_station(scenario.model_copy(update={"render": False}))
+            self._pool = RenderPool(scenario)
+        else:
+            self.station = build_station(scenario)
+        self.cameras: list[CameraSpec] = [camera_spec(c) for c in scenario.cameras] if rendering else []
+        self._rendered: dict[str, CameraFrame] | None = None
         self.simulator = Simulator(self.station.diagram)
         self.context = self.simulator.get_mutable_context()
         self._default_context = self.station.diagram.CreateDefaultContext()
@@ -95,7 +105,7 @@ class StationSim:
         self._hold()
         self.set_object_wrench(np.zeros(6))
         self.simulator.Initialize()
-        return self.observe()
+        return self.observe(render=False)
 
     def hand_pose(self) -> RigidTransform:
         """Measured end-effector pose X_WE (the gripper's grasp frame)."""
@@ -159,10 +169,35 @@ class StationSim:
             o_robot=robot_observation(X_WE, self._R_WE_start, width),
             X_WO=self.object_pose(),
         )
-        if render:
-            for cam in st.cameras:
-                obs.cameras[cam.name] = self._render(cam.name)
+        if render and self.cameras:
+            self.begin_render()
+            obs.cameras = self.end_render()
         return obs
+
+    def begin_render(self) -> None:
+        """Start rendering every camera at the current state (in the render processes, if any)."""
+        if self._pool is not None:
+            self._pool.submit(self.station.plant.GetPositions(self._plant_context))
+        else:
+            self._rendered = {cam.name: self._render(cam.name) for cam in self.cameras}
+
+    def end_render(self) -> dict[str, CameraFrame]:
+        """The images started by `begin_render` (waits for the render processes)."""
+        if self._pool is not None:
+            return {
+                name: CameraFrame(rgb, depth, label.astype(np.int32))
+                for name, (rgb, depth, label) in self._pool.collect().items()
+            }
+        if self._rendered is None:
+            raise RuntimeError("begin_render() first")
+        images, self._rendered = self._rendered, None
+        return images
+
+    def close(self) -> None:
+        """Stop the render processes, if any."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
 
     def _render(self, name: str) -> CameraFrame:
         d = self.station.diagram

@@ -244,6 +244,11 @@ def build_station(scenario: Scenario) -> Station:
     )
 
 
+def camera_spec(cam: CameraConfig) -> CameraSpec:
+    """Intrinsics and pose of a configured camera (known exactly, whether or not it renders here)."""
+    return CameraSpec(cam.name, intrinsics(cam), look_at(cam.eye_W, cam.target_W).GetAsMatrix4(), cam.width, cam.height)
+
+
 def _add_camera(builder: DiagramBuilder, scene_graph: SceneGraph, cam: CameraConfig) -> CameraSpec:
     X_WC = look_at(cam.eye_W, cam.target_W)
     near, far = cam.depth_range_m

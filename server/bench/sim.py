@@ -19,12 +19,14 @@ from sim.simulation import StationSim
 from sim.task_runtime import configurations
 
 
-def _mode(task: str, episodes: int, resolution: tuple[int, int] | None, record: bool) -> dict[str, Any]:
+def _mode(
+    task: str, episodes: int, resolution: tuple[int, int] | None, record: bool, parallel: bool = False
+) -> dict[str, Any]:
     scenario = scenario_for_task(task, render=resolution is not None)
     if resolution is not None:
         scenario = scenario.with_resolution(*resolution)
     t0 = time.perf_counter()
-    sim = StationSim(scenario)
+    sim = StationSim(scenario, parallel_render=parallel)
     build_s = time.perf_counter() - t0
     expert = expert_for(scenario.task, scenario.object_nominal_W)
     sim_s = wall_s = 0.0
@@ -37,9 +39,11 @@ def _mode(task: str, episodes: int, resolution: tuple[int, int] | None, record: 
             wall_s += result.wall_time_s
             steps += result.steps
             successes += result.outcome.success
+    sim.close()
     return {
         "cameras": "none" if resolution is None else f"2 x {resolution[0]}x{resolution[1]}",
         "recording": record,
+        "render_processes": len(scenario.cameras) if parallel and resolution is not None else 0,
         "episodes": episodes,
         "expert_successes": successes,
         "sim_seconds": round(sim_s, 2),
@@ -56,7 +60,9 @@ def bench_sim(task: str = "push_box", episodes: int = 2) -> dict[str, Any]:
     modes = [
         _mode(task, episodes, None, record=False),
         _mode(task, episodes, (640, 480), record=True),
+        _mode(task, episodes, (640, 480), record=True, parallel=True),
         _mode(task, episodes, CPU_RESOLUTION, record=True),
+        _mode(task, episodes, CPU_RESOLUTION, record=True, parallel=True),
     ]
     return {
         "bench": "sim",
@@ -65,6 +71,9 @@ def bench_sim(task: str = "push_box", episodes: int = 2) -> dict[str, Any]:
         "task": task,
         "control_rate_hz": 10.0,
         "modes": modes,
-        "recording_640x480_real_time_factor": modes[1]["real_time_factor"],
-        "target_met": modes[1]["real_time_factor"] >= 1.0,
+        "recording_640x480_real_time_factor": {
+            "in_process": modes[1]["real_time_factor"],
+            "render_processes": modes[2]["real_time_factor"],
+        },
+        "target_1x_met": max(modes[1]["real_time_factor"], modes[2]["real_time_factor"]) >= 1.0,
     }

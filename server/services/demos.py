@@ -33,6 +33,7 @@ class GenerateDemosConfig(BaseModel):
     resolution: tuple[int, int] | None = Field(default=None, description="(width, height) of both cameras.")
     disturbances: bool | None = Field(default=None, description="Override the task's disturbances on/off.")
     render: bool = Field(default=True, description="Record camera images (False: robot and object state only).")
+    parallel_render: bool = Field(default=True, description="Render each camera in its own process.")
 
 
 @dataclass(frozen=True)
@@ -69,10 +70,7 @@ def generate_demos(
     should_stop: Callable[[], bool] = lambda: False,
 ) -> dict[str, Any]:
     """Record `config.episodes` expert episodes under `episodes/<task>/<prefix>/`; returns a summary."""
-    from sim.episodes import run_episode
-    from sim.experts import expert_for
     from sim.simulation import StationSim
-    from sim.task_runtime import configurations
 
     with db.read() as s:
         try:
@@ -81,7 +79,28 @@ def generate_demos(
             raise InvalidInputError("config.task", f"no task named {config.task!r}") from None
         task_id, task_config = task_row.id, dict(task_row.config)
     scenario = _scenario(config, task_config)
-    sim = StationSim(scenario)
+    sim = StationSim(scenario, parallel_render=config.parallel_render)
+    try:
+        return _record_all(db, data_dir, config, prefix, sim, task_id, on_episode, should_stop)
+    finally:
+        sim.close()
+
+
+def _record_all(
+    db: Database,
+    data_dir: Path,
+    config: GenerateDemosConfig,
+    prefix: str,
+    sim: Any,
+    task_id: int,
+    on_episode: Callable[[DemoProgress], None],
+    should_stop: Callable[[], bool],
+) -> dict[str, Any]:
+    from sim.episodes import run_episode
+    from sim.experts import expert_for
+    from sim.task_runtime import configurations
+
+    scenario = sim.scenario
     expert = expert_for(scenario.task, scenario.object_nominal_W)
     configs = configurations(scenario.task, config.split, config.seed, config.episodes)
     data_dir = data_dir.resolve()

@@ -81,7 +81,7 @@ few = settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck
 def test_true_object_points_project_onto_the_object_label(sim: StationSim, config: ObjectConfig) -> None:
     obs = _observe(sim, config)
     points_W = (obs.X_WO.rotation().matrix() @ object_points_O("sugar_box").T).T + obs.X_WO.translation()
-    for cam in sim.station.cameras:
+    for cam in sim.cameras:
         frame = obs.cameras[cam.name]
         seen = _visible(points_W, frame.depth_mm, cam.K, cam.X_WC)
         assert seen.sum() >= 4, f"too few object points visible in {cam.name}"
@@ -102,7 +102,7 @@ def test_depth_reprojection_from_one_camera_lands_on_the_same_object_point_in_th
     sim: StationSim, config: ObjectConfig
 ) -> None:
     obs = _observe(sim, config)
-    a, b = sim.station.cameras
+    a, b = sim.cameras
     fa, fb = obs.cameras[a.name], obs.cameras[b.name]
     vs, us = np.nonzero((fa.label == sim.station.label_object) & (fa.depth_mm > 0))
     uv_a = np.column_stack([us, vs])
@@ -176,3 +176,23 @@ def test_clamps_bound_every_command(action: list[float], x: float, y: float, z: 
     dR = clamped.X_WE_cmd.rotation() @ X_WE.rotation().inverse()
     assert np.rad2deg(np.linalg.norm(rotation_vector(dR))) <= limits.max_step_rotation_deg + 1e-6
     assert limits.gripper_min_width_m <= clamped.width_m <= limits.gripper_max_width_m
+
+
+def test_parallel_rendering_gives_the_same_images() -> None:
+    scenario = loads_scenario(SCENARIO_YAML)
+    here, pooled = StationSim(scenario), StationSim(scenario, parallel_render=True)
+    try:
+        for sim in (here, pooled):
+            sim.reset(ObjectConfig(0.02, -0.05, 12.0))
+            sim.command_setpoint(sim.hand_pose(), 0.04)
+            sim.advance()
+        here.begin_render()
+        pooled.begin_render()
+        a, b = here.end_render(), pooled.end_render()
+        assert a.keys() == b.keys() == {"left", "right"}
+        for name in a:
+            np.testing.assert_array_equal(a[name].rgb, b[name].rgb)
+            np.testing.assert_array_equal(a[name].depth_mm, b[name].depth_mm)
+            np.testing.assert_array_equal(a[name].label, b[name].label)
+    finally:
+        pooled.close()
