@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ml.augment import AugmentConfig, random_affine, warp_image, warp_points
-from ml.contrastive_loss import sample_non_matches
+from ml.contrastive_loss import NonMatches, sample_non_matches
 from ml.correspondence import find_correspondences, photometric_consistent, sample_pixels
 from ml.frames import FrameImages, load_frame, open_episode
 from ml.masks import object_mask
@@ -27,8 +27,8 @@ class TrainingPair:
     image_b: torch.Tensor  # (3, H, W)
     uv_a: torch.Tensor  # (M, 2) long
     uv_b: torch.Tensor  # (M, 2) long
-    non_match_masked: tuple[torch.Tensor, torch.Tensor]  # (indices into matches, uv in B)
-    non_match_background: tuple[torch.Tensor, torch.Tensor]
+    non_match_masked: NonMatches  # (index of the match, uv in B) on B's object mask
+    non_match_background: NonMatches
 
 
 @dataclass

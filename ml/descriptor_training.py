@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ml.contrastive_loss import ContrastiveLossConfig, pixelwise_contrastive_loss
+from ml.contrastive_loss import ContrastiveLossConfig, PixelPairs, pixelwise_contrastive_loss
 from ml.correspondence_pairs import CorrespondencePairs
 from ml.descriptor_config import DescriptorTrainingConfig
 from ml.descriptor_model import DescriptorModel, save_descriptor_model
@@ -110,7 +110,12 @@ def train_descriptors(
             pair = pairs.sample(rng, generator)
         des = net(torch.stack([pair.image_a, pair.image_b]))
         terms = pixelwise_contrastive_loss(
-            des[0], des[1], (pair.uv_a, pair.uv_b), pair.non_match_masked, pair.non_match_background, loss_config
+            des[0],
+            des[1],
+            PixelPairs(pair.uv_a, pair.uv_b),
+            pair.non_match_masked,
+            pair.non_match_background,
+            loss_config,
         )
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()

@@ -67,14 +67,20 @@ def look_at(eye_W: tuple[float, float, float], target_W: tuple[float, float, flo
 
 
 def intrinsics(camera: CameraConfig) -> np.ndarray:
-    """The 3x3 intrinsics K of `camera`, with Drake's principal point convention."""
-    info = camera_info(camera)
-    return np.array([[info.focal_x(), 0.0, info.center_x()], [0.0, info.focal_y(), info.center_y()], [0, 0, 1.0]])
+    """The 3x3 intrinsics K of `camera`: pixel (u, v) integer at the pixel's centre, principal point centred."""
+    f = camera.focal
+    return np.array([[f, 0.0, camera.width / 2.0 - 0.5], [0.0, f, camera.height / 2.0 - 0.5], [0.0, 0.0, 1.0]])
 
 
 def camera_info(camera: CameraConfig) -> CameraInfo:
+    """Drake's camera model for `camera`.
+
+    Drake's renderer samples pixel (u, v) along the ray through (u + 0.5, v + 0.5) of its CameraInfo, so the
+    principal point handed to Drake is half a pixel right and down of the one in K (measured: the table plane
+    back-projects 2 mm too high at 160 x 120 without this).
+    """
     f = camera.focal
-    return CameraInfo(camera.width, camera.height, f, f, camera.width / 2.0 - 0.5, camera.height / 2.0 - 0.5)
+    return CameraInfo(camera.width, camera.height, f, f, camera.width / 2.0, camera.height / 2.0)
 
 
 @dataclass(frozen=True)

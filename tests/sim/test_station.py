@@ -196,3 +196,14 @@ def test_parallel_rendering_gives_the_same_images() -> None:
             np.testing.assert_array_equal(a[name].label, b[name].label)
     finally:
         pooled.close()
+
+
+def test_the_table_back_projects_onto_its_plane(sim: StationSim) -> None:
+    obs = _observe(sim, ObjectConfig(0.0, 0.3, 0.0))
+    table = int(sim.station.plant.GetBodyByName("table_top").index())
+    for cam in sim.cameras:
+        frame = obs.cameras[cam.name]
+        vs, us = np.nonzero((frame.label == table) & (frame.depth_mm > 0))
+        p_W = _backproject(frame.depth_mm, cam.K, cam.X_WC, np.column_stack([us, vs]))
+        # depth is stored in whole millimetres: the plane is recovered to about a millimetre
+        assert abs(float(np.median(p_W[:, 2]))) < 1.5e-3

@@ -1,0 +1,154 @@
+"""Dense descriptor network f_dense: RGB image -> D-dimensional descriptor image [PDC: Resnet34_8s].
+
+A torchvision ResNet without its pooling and classifier, dilated so that layer3 and layer4 keep the stride-8
+resolution of layer2, a 1x1 convolution to D channels, and bilinear upsampling back to the input size.
+
+ImageNet weights are used only when torchvision's weight file is already in the local torch hub cache; nothing is
+ever downloaded.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+from urllib.parse import urlparse
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor, nn
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+_WEIGHTS = {
+    "resnet34": torchvision.models.ResNet34_Weights.IMAGENET1K_V1,
+    "resnet18": torchvision.models.ResNet18_Weights.IMAGENET1K_V1,
+}
+_BUILDERS = {
+    "resnet34": torchvision.models.resnet34,
+    "resnet18": torchvision.models.resnet18,
+}
+
+
+class DescriptorNetConfig(BaseModel):
+    """Architecture of the dense descriptor network; saved resolved beside every checkpoint."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    backbone: Literal["resnet34", "resnet18"] = "resnet34"
+    descriptor_dim: int = Field(default=3, ge=1, le=1024)
+    output_stride: Literal[8, 32] = 8
+    # "auto": ImageNet weights if torchvision's file is in the local hub cache, else random init.
+    # "imagenet": the cached file is required. "none": random init.
+    pretrained: Literal["auto", "imagenet", "none"] = "auto"
+    # L2-normalize descriptors (PDC trains unnormalized descriptors).
+    normalize: bool = False
+
+
+def imagenet_weights_path(backbone: Literal["resnet34", "resnet18"]) -> Path:
+    """Where torchvision's ImageNet weight file for `backbone` lives in the local torch hub cache."""
+    filename = Path(urlparse(_WEIGHTS[backbone].url).path).name
+    return Path(torch.hub.get_dir()) / "checkpoints" / filename
+
+
+def _dilate_layer(layer: nn.Sequential, dilation: int) -> None:
+    """Turn a strided ResNet stage into a stride-1 stage with dilated 3x3 convolutions (DeepLab style).
+
+    As torchvision does for Bottleneck nets, the first block's first conv keeps the previous stage's dilation
+    (`dilation // 2`); every later 3x3 conv uses `dilation`. Padding equals dilation so sizes are preserved.
+    """
+    for index, block in enumerate(layer):
+        for name, module in block.named_modules():
+            if not isinstance(module, nn.Conv2d):
+                continue
+            if module.stride != (1, 1):
+                module.stride = (1, 1)
+            if module.kernel_size == (3, 3):
+                d = dilation // 2 if (index == 0 and name == "conv1") else dilation
+                module.dilation = (d, d)
+                module.padding = (d, d)
+
+
+class DenseDescriptorNet(nn.Module):
+    """Fully convolutional ResNet producing a descriptor image of the input's size.
+
+    `forward(image)` takes (B, 3, H, W) RGB in [0, 1] (ImageNet normalization happens inside) and returns
+    (B, D, H, W); `forward_coarse` returns the (B, D, ceil(H/s), ceil(W/s)) map before upsampling.
+    """
+
+    initialized_from: str  # "imagenet" or "random"
+    weights_path: Path | None  # the ImageNet file that was loaded, if any
+
+    def __init__(self, config: DescriptorNetConfig | None = None) -> None:
+        super().__init__()
+        self.config = config if config is not None else DescriptorNetConfig()
+        resnet = _BUILDERS[self.config.backbone](weights=None)
+        self.initialized_from, self.weights_path = self._maybe_load_imagenet(resnet)
+
+        if self.config.output_stride == 8:
+            _dilate_layer(resnet.layer3, dilation=2)
+            _dilate_layer(resnet.layer4, dilation=4)
+        self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
+        self.layer1 = resnet.layer1
+        self.layer2 = resnet.layer2
+        self.layer3 = resnet.layer3
+        self.layer4 = resnet.layer4
+        self.head = nn.Conv2d(resnet.fc.in_features, self.config.descriptor_dim, kernel_size=1)
+
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.config.descriptor_dim
+
+    @property
+    def output_stride(self) -> int:
+        return self.config.output_stride
+
+    def _maybe_load_imagenet(self, resnet: nn.Module) -> tuple[str, Path | None]:
+        mode = self.config.pretrained
+        if mode == "none":
+            return "random", None
+        path = imagenet_weights_path(self.config.backbone)
+        if not path.is_file():
+            if mode == "imagenet":
+                url = _WEIGHTS[self.config.backbone].url
+                raise FileNotFoundError(
+                    f"pretrained='imagenet' needs the torchvision weight file {path.name} at {path} "
+                    f"(downloads are never attempted). Copy it there from {url}, or use pretrained='auto'/'none'."
+                )
+            return "random", None
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            resnet.load_state_dict(state)
+        except Exception as exc:  # a present but unusable file is an error, never a silent fallback
+            raise RuntimeError(f"could not load ImageNet weights from {path}: {exc}") from exc
+        return "imagenet", path
+
+    def forward_coarse(self, image: Tensor) -> Tensor:
+        """Descriptors at the network's output stride: (B, 3, H, W) in [0, 1] -> (B, D, H/s, W/s)."""
+        if image.ndim != 4 or image.shape[1] != 3:
+            raise ValueError(f"expected an image batch (B, 3, H, W), got {tuple(image.shape)}")
+        if not image.is_floating_point():
+            raise TypeError(f"expected float RGB in [0, 1], got {image.dtype} (divide uint8 images by 255)")
+        x = (image - self.mean) / self.std
+        x = self.stem(x)
+        x = self.layer1(x)
+        x = self.layer2(x)
+        x = self.layer3(x)
+        x = self.layer4(x)
+        des = self.head(x)
+        return F.normalize(des, dim=1) if self.config.normalize else des
+
+    def upsample(self, coarse: Tensor, size: tuple[int, int]) -> Tensor:
+        """Bilinear upsampling of a coarse descriptor map to `size` = (H, W) (align_corners=False)."""
+        des = F.interpolate(coarse, size=size, mode="bilinear", align_corners=False)
+        return F.normalize(des, dim=1) if self.config.normalize else des
+
+    def forward(self, image: Tensor) -> Tensor:
+        """Full-resolution descriptor image: (B, 3, H, W) in [0, 1] -> (B, D, H, W)."""
+        h, w = image.shape[-2:]
+        return self.upsample(self.forward_coarse(image), (int(h), int(w)))

@@ -1,0 +1,43 @@
+"""Episodes recorded by the real simulator, shared by the ml tests (generated once per session)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sim.episode_store import EpisodeReader
+
+# Reach T+R at the CPU preset's resolution. 1.5 s (15 frames at 10 Hz) is enough: the hand comes down from
+# high above the box (frames 0-6) and hovers about 1 cm above it (frames 7-14).
+EPISODE_TIME_S = 1.5
+HIGH_FRAMES = (0, 3)  # hand well above the box
+CLOSE_FRAMES = (7, 8, 14)  # finger tips within about a centimetre of the box top
+
+
+@pytest.fixture(scope="session")
+def reach_episodes(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Two recorded reach_tr episodes (160 x 120, both cameras) from different box configurations."""
+    from sim.episodes import run_episode
+    from sim.experts import expert_for
+    from sim.scenario import scenario_for_task
+    from sim.simulation import StationSim
+    from sim.task_runtime import configurations
+
+    folder = tmp_path_factory.mktemp("reach_tr_episodes")
+    scenario = scenario_for_task("reach_tr").with_resolution(160, 120)
+    scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"time_limit_s": EPISODE_TIME_S})})
+    sim = StationSim(scenario)
+    expert = expert_for(scenario.task, scenario.object_nominal_W)
+    paths = []
+    for i, config in enumerate(configurations(scenario.task, "train", 0, 2)):
+        path = folder / f"ep_{i}.zarr"
+        run_episode(sim, config, expert, seed=i, record_to=path, stop_when_done=False)
+        paths.append(path)
+    return paths
+
+
+@pytest.fixture(scope="session")
+def reach_readers(reach_episodes: list[Path]) -> list[EpisodeReader]:
+    """Readers of `reach_episodes`."""
+    return [EpisodeReader(path) for path in reach_episodes]
