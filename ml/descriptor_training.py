@@ -124,10 +124,10 @@ def train_descriptors(
         hooks.on_metrics(
             step,
             {
-                "loss": float(terms.total),
-                "match_loss": float(terms.match_loss),
-                "masked_non_match_loss": float(terms.masked_non_match_loss),
-                "background_non_match_loss": float(terms.background_non_match_loss),
+                "loss": float(terms.total.detach()),
+                "match_loss": float(terms.match_loss.detach()),
+                "masked_non_match_loss": float(terms.masked_non_match_loss.detach()),
+                "background_non_match_loss": float(terms.background_non_match_loss.detach()),
                 "matches": float(terms.num_matches),
                 "hard_masked_non_matches": float(terms.num_hard_masked),
                 "hard_background_non_matches": float(terms.num_hard_background),

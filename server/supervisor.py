@@ -39,7 +39,9 @@ class WorkerPool:
         self._monitor: threading.Thread | None = None
 
     def _spawn(self) -> subprocess.Popen[bytes]:
-        return subprocess.Popen([sys.executable, "-m", "server.cli", "worker"], env=settings_env(self.settings))
+        env = settings_env(self.settings)
+        env["VMC_WORKER_PARENT_PID"] = str(os.getpid())  # the worker exits if `vmc serve` dies without stopping it
+        return subprocess.Popen([sys.executable, "-m", "server.cli", "worker"], env=env)
 
     def start(self) -> None:
         self.procs = [self._spawn() for _ in range(self.count)]
@@ -57,6 +59,8 @@ class WorkerPool:
     def stop(self) -> None:
         """SIGTERM every worker (they release their jobs), then wait; kill what outlives the lease."""
         self._stopping.set()
+        if self._monitor is not None:
+            self._monitor.join()  # no restart can race the shutdown
         for proc in self.procs:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)

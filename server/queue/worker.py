@@ -65,8 +65,12 @@ class Worker:
             self._current.request_stop(StopReason.shutdown)
 
     def run_forever(self) -> None:
-        """Run jobs until stopped."""
+        """Run jobs until stopped (or until the `vmc serve` that started this worker is gone)."""
+        parent = os.environ.get("VMC_WORKER_PARENT_PID")
         while not self._stopping.is_set():
+            if parent is not None and os.getppid() != int(parent):
+                log.warning("worker %s: parent process %s is gone; exiting", self.worker_id, parent)
+                return
             if not self.run_one():
                 self._stopping.wait(self.settings.worker_poll_seconds)
 
