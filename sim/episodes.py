@@ -75,7 +75,8 @@ def run_episode(
             action = controller.select_action(obs)
             sim.apply_action(action)
             X_WE_cmd, width_cmd = sim.X_WE_cmd, sim.width_cmd
-            push = disturber.maybe_push(obs.time_s, dt) if obs.time_s < quiet_after else None
+            quiet = obs.time_s >= quiet_after or controller.done  # no pushes after the task is done
+            push = None if quiet else disturber.maybe_push(obs.time_s, dt)
             if push is not None:
                 sim.set_object_wrench(push.wrench_W())
                 sim.advance(push.duration_s)

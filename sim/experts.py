@@ -1,9 +1,11 @@
 """Scripted experts: hand-designed policies on the true object state, in the same action space as policies.
 
 - reach: static feedback, the setpoint is the target (the per-step clamps shape the motion);
-- push box: dynamic state feedback, a phase machine (approach, descend, push, retreat) with an integral term that
-  steers the box back onto its line after disturbances;
+- push box: dynamic state feedback, a phase machine (approach, push, retreat) with an integral of the box's yaw
+  that squares it again after disturbances;
 - push plate: static state feedback, a function of the current plate and hand positions only.
+The hand executes each 10 Hz setpoint step as a burst (done in ~30 ms, overshooting ~20%) and struck objects slide
+on, so both push experts take small steps where precision matters.
 All return `action_from_setpoint(...)` of a global setpoint, and set `done` once the task is achieved and settled.
 """
 
@@ -24,7 +26,37 @@ PUSH_HEIGHT_M = 0.047  # grasp-frame height while pushing: finger tips (4 cm bel
 SAFE_HEIGHT_M = 0.15  # height for moving over objects
 FINGER_HALF_M = 0.01  # half the fingers' thickness along the palm's y axis
 SETTLE_STEPS = 3
+LOW_TOL_M = 0.01  # the hand counts as "at push height" within this much above it
 R_DOWN = R_OE_DOWN
+
+# Push box
+BOX_FINGER_WIDTH_M = 0.06  # fingers 6 cm apart: two contacts on the 8.9 cm back face
+BOX_STANDOFF_M = 0.015  # descend this far behind the box
+BOX_YAW_READY_RAD = np.deg2rad(6.0)  # descend once turned to within this (the elbow's limit leaves ~4 deg when
+# the box has been pushed close to the robot)
+BOX_LOST_M = 0.03  # hand this far off its place behind the box: approach again
+BOX_PLACE_TOL_M = 0.006  # push only with the hand within this of its place across the push
+BOX_PUSH_STEP_M = 0.008  # advance per step while pushing, and at most this far past the contact
+BOX_FINISH_STEP_M = 0.003  # the same within `BOX_SLOW_ZONE_M` of the finish line
+BOX_SLOW_ZONE_M = 0.03
+BOX_YAW_KP, BOX_YAW_KI = 0.5, 0.5  # finger-line yaw = -(KP yaw + KI integral of yaw), 1/s for KI
+BOX_YAW_I_MAX = np.deg2rad(5.0)  # anti-windup bound of the yaw integral (rad s)
+BOX_LINE_YAW_MAX_RAD = np.deg2rad(10.0)
+BOX_FINISH_MARGIN_M = 0.01  # push until the centre is this far past the finish line
+BOX_YAW_DONE_RAD = np.deg2rad(1.0)  # and the box square to within this (the success threshold is 2 deg)
+BOX_RETREAT_STEP_M = 0.01
+BOX_RETREAT_STEPS = 5
+
+# Push plate
+GOAL_TOL_M = 0.004  # plate centre this close to the goal: stop (the success threshold is 1 cm)
+BACKOFF_M = 0.01  # once there, the hand backs off this far from the rim
+ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while circling the plate: rim + finger + 1.5 cm
+ORBIT_STEP_M = 0.015  # arc length per step while circling
+ORBIT_MAX_BEARING_RAD = np.deg2rad(120.0)  # circle round at most this far; beyond, go over the plate
+DESCEND_TOL_M = 0.015
+PUSH_LINE_TOL_M = 0.012  # the face is 4 cm wide: within this of the push line the contact stays on it
+# A struck plate slides about 3x the hand's travel past contact (up to ~5 cm at full speed): step = d / 6
+PUSH_STEP_DIVISOR, PUSH_STEP_MIN_M, PUSH_STEP_MAX_M = 6.0, 0.0015, 0.02
 
 
 class Controller(Protocol):
@@ -65,58 +97,116 @@ class ReachExpert:
 
 
 class PushBoxExpert:
-    """Push the box in +x past the finish line, keeping its yaw at zero despite disturbances."""
+    """Push the box in +x past the finish line and leave it square (yaw 0) despite disturbances.
+
+    Dynamic state feedback: a phase machine and an integral of the box's yaw. The fingers, opened to
+    `BOX_FINGER_WIDTH_M`, stand side by side behind the box; the leading finger (on the side of the back corner
+    that sticks out furthest, the +y one for a positive yaw) is centred just inside that corner, so a push in +x
+    turns the box back towards yaw 0 and a square box is pushed centred, on both fingers.
+    - approach: fly at `SAFE_HEIGHT_M` to above a point `BOX_STANDOFF_M` behind the box, then descend;
+    - push: advance `BOX_PUSH_STEP_M` per step (`BOX_FINISH_STEP_M` near the finish line) and at most that far past
+      the contact, the finger line at yaw -(K_P yaw + K_I integral of yaw), which squares the box and removes a
+      steady bias. If the hand is off its place (the box was pushed sideways), it first backs off and re-centres:
+      pushing off-centre would turn the box the wrong way;
+    - retreat, once the box has been `BOX_FINISH_MARGIN_M` past the line and square for `SETTLE_STEPS` steps:
+      back off and up (approach again if disturbed meanwhile); `done` after `BOX_RETREAT_STEPS` steps.
+    """
 
     def __init__(self, task: TaskConfig, nominal_W: tuple[float, float, float]) -> None:
         self.task = task
-        self.dims = object_dimensions(task.object)
+        length, width, _ = object_dimensions(task.object)
+        self.back_corner_B = np.array([-length / 2.0, width / 2.0])  # the +y back corner in the box frame
         self.line_x = nominal_W[0] + (task.success.finish_line_x or 0.0)
-        self.line_y = nominal_W[1]
         self.reset()
 
     def reset(self) -> None:
         self.phase = "approach"
-        self.integral_y = 0.0
+        self.yaw_integral = 0.0  # rad s
         self.done = False
-        self._settled = 0
+        self._last_time_s: float | None = None
+        self._finished_steps = 0
+        self._retreat_steps = 0
+
+    def place(self, p_box_W: np.ndarray, box_yaw: float) -> np.ndarray:
+        """The hand's (x, y) touching the box: the leading finger 4.5 mm inside the leading back corner.
+
+        4.5 mm is where the fingers' centres (4 cm off the hand's) meet a square box's 4.45 cm half width, so
+        for yaw 0 this is the back face's centre.
+        """
+        side = 1.0 if box_yaw >= 0.0 else -1.0
+        c, s = np.cos(box_yaw), np.sin(box_yaw)
+        corner_B = self.back_corner_B * np.array([1.0, side])
+        corner = p_box_W[:2] + np.array([c * corner_B[0] - s * corner_B[1], s * corner_B[0] + c * corner_B[1]])
+        return np.array([corner[0] - FINGER_HALF_M, corner[1] - side * self.back_corner_B[1]])
 
     def select_action(self, obs: Observation) -> np.ndarray:
         p_box = obs.X_WO.translation()
-        yaw = np.deg2rad(yaw_deg(obs.X_WO))
-        back = p_box[0] - self.dims[0] / 2.0 - 0.02  # a little behind the box's back face
+        box_yaw = float(np.deg2rad(yaw_deg(obs.X_WO)))
         hand = obs.X_WE.translation()
-        hand_yaw = np.pi / 2.0  # fingers side by side along y: two contacts keep the box square
-        width = 0.06
+        place = self.place(p_box, box_yaw)
+        ready = place - np.array([BOX_STANDOFF_M, 0.0])
+        gap = float(place[0] - hand[0])  # how far the hand is behind its contact position
+        lateral = float(place[1] - hand[1])
+        line_yaw = float(
+            np.clip(
+                -(BOX_YAW_KP * box_yaw + BOX_YAW_KI * self.yaw_integral), -BOX_LINE_YAW_MAX_RAD, BOX_LINE_YAW_MAX_RAD
+            )
+        )
+        low = hand[2] < PUSH_HEIGHT_M + LOW_TOL_M / 2.0
+        finished = p_box[0] > self.line_x + BOX_FINISH_MARGIN_M and abs(box_yaw) < BOX_YAW_DONE_RAD
+        self._finished_steps = self._finished_steps + 1 if finished else 0  # held while the box comes to rest
+        if self.phase == "retreat" and not finished:
+            self.phase = "approach"  # disturbed on the way out: push again
+            self._retreat_steps = 0
+        if self.phase == "push" and (abs(lateral) > BOX_LOST_M or gap < -BOX_LOST_M or not low):
+            self.phase = "approach"
+        if self.phase == "push" and self._finished_steps >= SETTLE_STEPS:
+            self.phase = "retreat"
+        # Fingers side by side along y: the palm's y axis along +x, turned by the finger line's yaw.
+        yaw = _nearest_half_turn(np.pi / 2.0 + line_yaw, hand_yaw(obs.X_WE))
         if self.phase == "approach":
-            goal = np.array([back - 0.03, p_box[1], SAFE_HEIGHT_M])
-            if np.linalg.norm(hand[:2] - goal[:2]) < 0.01:
-                self.phase = "descend"
-        if self.phase == "descend":
-            goal = np.array([back - 0.03, p_box[1], PUSH_HEIGHT_M])
-            if abs(hand[2] - PUSH_HEIGHT_M) < 0.005:
+            turned = abs(hand_yaw(obs.X_WE) - yaw) < BOX_YAW_READY_RAD  # the open fingers span 10 cm
+            near = float(np.linalg.norm(hand[:2] - ready)) < DESCEND_TOL_M and turned
+            goal = np.array([*ready, PUSH_HEIGHT_M if near else max(SAFE_HEIGHT_M, hand[2])])
+            if near and low:
                 self.phase = "push"
         if self.phase == "push":
-            # Dynamic feedback: the integral of the box's lateral error bends the push; yaw follows the hand.
-            err_y = self.line_y - p_box[1]
-            self.integral_y = float(np.clip(self.integral_y + err_y * 0.1, -0.05, 0.05))
-            lateral = 0.5 * err_y + 0.5 * self.integral_y
-            goal = np.array([hand[0] + 0.015, p_box[1] + lateral - 0.3 * yaw * 0.0, PUSH_HEIGHT_M])
-            hand_yaw = np.pi / 2.0 - 1.0 * yaw * 0.0
-            if p_box[0] > self.line_x + 0.01 and abs(np.rad2deg(yaw)) < 1.0:
-                self.phase = "retreat"
+            dt = 0.0 if self._last_time_s is None else obs.time_s - self._last_time_s
+            self.yaw_integral = float(np.clip(self.yaw_integral + box_yaw * dt, -BOX_YAW_I_MAX, BOX_YAW_I_MAX))
+            if abs(lateral) > BOX_PLACE_TOL_M:
+                x = min(hand[0], place[0] - BOX_STANDOFF_M)  # clear of the box while re-centring
+            else:
+                # Each step is executed as a burst that jolts the box's yaw by ~1-2 deg at 8 mm: go gently over
+                # the last stretch, where the yaw has to settle within the threshold.
+                step = BOX_FINISH_STEP_M if p_box[0] > self.line_x - BOX_SLOW_ZONE_M else BOX_PUSH_STEP_M
+                x = hand[0] + min(gap + step, max(step, gap - BOX_PUSH_STEP_M))
+            goal = np.array([x, place[1], PUSH_HEIGHT_M])
         if self.phase == "retreat":
-            goal = np.array([hand[0] - 0.05, hand[1], SAFE_HEIGHT_M])
-            self._settled += 1
-            self.done = self._settled >= 5
-        return action_from_setpoint(obs.X_WE, down_pose(goal, hand_yaw), width)
+            goal = np.array([hand[0] - BOX_RETREAT_STEP_M, hand[1], hand[2] + BOX_RETREAT_STEP_M])
+            self._retreat_steps += 1
+            self.done = self._retreat_steps >= BOX_RETREAT_STEPS
+        self._last_time_s = obs.time_s
+        return action_from_setpoint(obs.X_WE, down_pose(goal, yaw), BOX_FINGER_WIDTH_M)
 
 
 class PushPlateExpert:
-    """Push the plate's centre onto the goal with the closed fingers' flat side (static state feedback)."""
+    """Push the plate's centre onto the goal with the closed fingers' flat face (static state feedback).
+
+    With e = goal - plate, d = |e| and u = e / d, the hand's face normal is u and its place is behind the plate on
+    the line through it. The action is a function of the current plate and hand positions only, by region:
+    - plate within `GOAL_TOL_M` of the goal: back off from the rim and hold; `done` after `SETTLE_STEPS` such steps;
+    - hand low and on the push line: push, advancing `push_step(d)` per step and at most that far past the contact
+      point. Each setpoint step is executed as a short burst (peak hand speed about step / 20 ms) and the plate,
+      struck, slides on to about three times the hand's travel past contact, so steps shrink with d;
+    - hand low, beside or behind the plate: circle it at `ORBIT_RADIUS_M` towards the push line;
+    - hand low in front of the plate (between it and the goal): lift to `SAFE_HEIGHT_M`;
+    - hand high: fly to above the push line's orbit point, then descend.
+    """
 
     def __init__(self, task: TaskConfig, nominal_W: tuple[float, float, float]) -> None:
         self.task = task
         self.radius = object_dimensions(task.object)[0] / 2.0
+        self.contact = self.radius + FINGER_HALF_M  # hand-to-centre distance when the fingers touch the rim
         self.goal = np.asarray(push_goal_W(task, nominal_W))
         self.done = False
         self._settled = 0
@@ -128,38 +218,76 @@ class PushPlateExpert:
     def select_action(self, obs: Observation) -> np.ndarray:
         plate = obs.X_WO.translation()[:2]
         hand = obs.X_WE.translation()
+        low = hand[2] < PUSH_HEIGHT_M + LOW_TOL_M
         to_goal = self.goal - plate
         dist = float(np.linalg.norm(to_goal))
-        u = to_goal / dist if dist > 1e-6 else np.array([1.0, 0.0])
-        # The closed fingers' flat face (half thickness FINGER_HALF_M) faces the push direction u.
-        yaw = _wrap(np.arctan2(u[1], u[0]) - np.pi / 2.0)
-        contact = plate - (self.radius + FINGER_HALF_M) * u
-        ready = plate - (self.radius + FINGER_HALF_M + 0.03) * u
-        along = float(np.dot(hand[:2] - plate, u))
-        lateral = float(np.linalg.norm((hand[:2] - plate) - along * u))
-        low = hand[2] < PUSH_HEIGHT_M + 0.01
-        if dist < 0.003:
+        if dist < GOAL_TOL_M:
+            # There: the push line is ill-defined this close, so back off radially, keeping the hand's yaw.
             self._settled += 1
-            goal = np.array([*(plate - (self.radius + FINGER_HALF_M + 0.02) * u), PUSH_HEIGHT_M])
-        elif low and along < -(self.radius + 0.005) and lateral < 0.01:
-            self._settled = 0
-            goal = np.array([*(contact + float(np.clip(0.5 * dist - 0.003, -0.005, 0.01)) * u), PUSH_HEIGHT_M])
-        elif float(np.linalg.norm(hand[:2] - ready)) < 0.01:
-            self._settled = 0
-            goal = np.array([*ready, PUSH_HEIGHT_M])
-        elif low:
-            self._settled = 0
-            goal = np.array([hand[0], hand[1], SAFE_HEIGHT_M])  # up first, clear of the plate
-        else:
-            self._settled = 0
-            goal = np.array([*ready, SAFE_HEIGHT_M])
-        self.done = self._settled >= SETTLE_STEPS
+            self.done = self._settled >= SETTLE_STEPS
+            away = _unit(hand[:2] - plate)
+            goal = np.array([*(plate + (self.contact + BACKOFF_M) * away), PUSH_HEIGHT_M if low else hand[2]])
+            return action_from_setpoint(obs.X_WE, down_pose(goal, hand_yaw(obs.X_WE)), 0.0)
+        self._settled = 0
+        self.done = False
+        u = to_goal / dist
+        yaw = _nearest_half_turn(float(np.arctan2(u[1], u[0])) - np.pi / 2.0, hand_yaw(obs.X_WE))
+        goal = self._setpoint(plate, u, dist, hand, low)
         return action_from_setpoint(obs.X_WE, down_pose(goal, yaw), 0.0)
 
+    def _setpoint(self, plate: np.ndarray, u: np.ndarray, dist: float, hand: np.ndarray, low: bool) -> np.ndarray:
+        """The hand's next position for a plate `dist` from the goal in direction `u`."""
+        ready_xy = plate - ORBIT_RADIUS_M * u
+        if not low:
+            if float(np.linalg.norm(hand[:2] - ready_xy)) < DESCEND_TOL_M:
+                return np.array([*ready_xy, PUSH_HEIGHT_M])
+            return np.array([*ready_xy, max(SAFE_HEIGHT_M, hand[2])])
+        rel = hand[:2] - plate
+        behind = -float(np.dot(rel, u))  # how far behind the centre the hand is, along the push line
+        lateral = _cross(u, rel)  # signed distance of the hand from the push line
+        if abs(lateral) < PUSH_LINE_TOL_M and behind > self.radius:
+            step = push_step(dist)
+            along = max(self.contact - step, behind - step)
+            return np.array([*(plate - along * u), PUSH_HEIGHT_M])
+        bearing = float(np.arctan2(lateral, behind))  # 0: on the push line, behind the plate
+        if abs(bearing) < ORBIT_MAX_BEARING_RAD:
+            r = float(np.hypot(behind, lateral))
+            r_next = r + float(np.clip(ORBIT_RADIUS_M - r, -ORBIT_STEP_M, ORBIT_STEP_M))
+            b = bearing - float(np.clip(bearing, -ORBIT_STEP_M / r_next, ORBIT_STEP_M / r_next))
+            xy = plate + r_next * (-np.cos(b) * u + np.sin(b) * _perp(u))
+            return np.array([*xy, PUSH_HEIGHT_M])
+        return np.array([hand[0], hand[1], SAFE_HEIGHT_M])  # in front of the plate: up, then over it
 
-def _wrap(angle: float) -> float:
-    """Angle wrapped to [-pi/2, pi/2): the hand is symmetric under a half turn, so pick the nearer."""
-    return float((angle + np.pi / 2.0) % np.pi - np.pi / 2.0)
+
+def push_step(dist_m: float) -> float:
+    """How far the hand advances per push step, and at most past the contact point, `dist_m` from the goal."""
+    return float(np.clip(dist_m / PUSH_STEP_DIVISOR, PUSH_STEP_MIN_M, PUSH_STEP_MAX_M))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-9 else np.array([-1.0, 0.0])
+
+
+def hand_yaw(X_WE: RigidTransform) -> float:
+    """The yaw of a down-pointing hand pose (inverse of `down_pose`'s yaw)."""
+    y_W = X_WE.rotation().matrix()[:, 1]
+    return float(np.arctan2(-y_W[0], y_W[1]))
+
+
+def _nearest_half_turn(yaw: float, reference: float) -> float:
+    """`yaw` plus a multiple of pi, nearest `reference`: the symmetric fingers work the same after a half turn."""
+    return float(reference + (yaw - reference + np.pi / 2.0) % np.pi - np.pi / 2.0)
+
+
+def _perp(u: np.ndarray) -> np.ndarray:
+    """`u` turned by +90 degrees about world z."""
+    return np.array([-u[1], u[0]])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> float:
+    """z component of the planar cross product a x b."""
+    return float(a[0] * b[1] - a[1] * b[0])
 
 
 def expert_for(task: TaskConfig, nominal_W: tuple[float, float, float]) -> Controller:

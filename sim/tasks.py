@@ -71,7 +71,12 @@ class TaskConfig(_Config):
 def paper_tasks() -> dict[str, tuple[TaskConfig, str]]:
     """The four tasks of the paper's simulation experiments, by name, with a description."""
     yaw = (-30.0, 30.0)
-    pushes = Disturbances(enabled=True, probability_per_s=0.3, max_force_n=2.0)
+    # Pushes (magnitude uniform in [0.5, 1] x max, 0.1 s) sized to the object's sliding friction mu m g:
+    # plate 0.44 * 0.3 kg * g = 1.3 N, so 2.5 N max moves a resting plate up to ~4 cm; box 0.5 * 0.514 kg * g =
+    # 2.5 N, so 4 N max moves a resting box up to ~2.5 cm (most pushes) and deflects it whenever it is sliding.
+    # Stronger box pushes (5 N) can throw it back out of the arm's reach (the elbow limit, ~0.4 m).
+    plate_pushes = Disturbances(enabled=True, probability_per_s=0.3, max_force_n=2.5)
+    box_pushes = Disturbances(enabled=True, probability_per_s=0.3, max_force_n=4.0)
     return {
         "reach_t": (
             TaskConfig(
@@ -97,22 +102,27 @@ def paper_tasks() -> dict[str, tuple[TaskConfig, str]]:
             TaskConfig(
                 kind="push_box",
                 object="sugar_box",
-                success=SuccessCriterion(max_rotation_deg=2.0, finish_line_x=0.25),
-                disturbances=pushes,
+                success=SuccessCriterion(max_rotation_deg=2.0, finish_line_x=0.20),
+                disturbances=box_pushes,
                 time_limit_s=20.0,
             ),
-            "Push box: push the sugar box across the table under random disturbances. Success when it is past "
-            "the finish line with final yaw within 2 degrees of the target.",
+            "Push box: push the sugar box in +x across a finish line 20 cm beyond the nominal point (the box "
+            "travels 15-25 cm; further out the hand would leave the arm's reach) under random pushes of 2-4 N "
+            "(its sliding friction is 2.5 N). Success when it is past the finish line with final yaw within "
+            "2 degrees of the target (0).",
         ),
         "push_plate": (
             TaskConfig(
                 kind="push_plate",
                 object="plate",
                 success=SuccessCriterion(max_translation_m=0.01),
-                disturbances=pushes,
+                goal_xy=(0.0, 0.0),
+                disturbances=plate_pushes,
                 time_limit_s=20.0,
             ),
-            "Push plate: push a plate to a goal location under random disturbances. Success when the plate "
-            "centre is within 1 cm of the goal.",
+            "Push plate: push a plate to a goal at the centre of the start distribution under random pushes "
+            "of 1.25-2.5 N (its sliding friction is 1.3 N). The goal is central so that the hand can reach "
+            "round the plate to push it back after a disturbance; 10 cm further out, that side of the plate is "
+            "beyond the arm's reach. Success when the plate centre is within 1 cm of the goal.",
         ),
     }

@@ -1,0 +1,86 @@
+"""The scripted experts in the real station (Drake, no cameras): each task's expert succeeds on train
+configurations with the task's disturbances on, finishes before the time limit, and the disturbances really move
+the object. The >= 95% rate over 50 configurations is measured offline, not here (too slow for CI)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim.episodes import run_episode
+from sim.experts import PushPlateExpert, expert_for
+from sim.scenario import Scenario, scenario_for_task
+from sim.simulation import Observation, StationSim
+from sim.task_runtime import configurations
+
+EPISODES = {"reach_t": 3, "reach_tr": 3, "push_box": 5, "push_plate": 5}
+
+
+class Recorder:
+    """Wraps a controller and keeps every observation it saw and action it chose."""
+
+    def __init__(self, inner: PushPlateExpert) -> None:
+        self.inner = inner
+        self.seen: list[tuple[Observation, np.ndarray]] = []
+
+    @property
+    def done(self) -> bool:
+        return self.inner.done
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def select_action(self, obs: Observation) -> np.ndarray:
+        action = self.inner.select_action(obs)
+        self.seen.append((obs, action))
+        return action
+
+
+@pytest.mark.parametrize("task", list(EPISODES))
+def test_the_expert_succeeds_on_train_configurations(task: str) -> None:
+    scenario = scenario_for_task(task, render=False)
+    if task.startswith("push"):
+        assert scenario.task.disturbances.enabled
+    sim = StationSim(scenario)
+    expert = expert_for(scenario.task, scenario.object_nominal_W)
+    for i, config in enumerate(configurations(scenario.task, "train", seed=0, count=EPISODES[task])):
+        result = run_episode(sim, config, expert, seed=i)
+        assert result.outcome.success, f"{task} episode {i} ({config}): {result.outcome.detail}"
+        assert result.termination == "expert_done", f"{task} episode {i} ran to the time limit"
+
+
+def test_the_plate_expert_is_static_state_feedback() -> None:
+    # The same observation gives the same action, whatever the expert saw before: a fresh expert replays it.
+    scenario = scenario_for_task("push_plate", render=False)
+    recorder = Recorder(PushPlateExpert(scenario.task, scenario.object_nominal_W))
+    config = configurations(scenario.task, "train", seed=0, count=1)[0]
+    result = run_episode(StationSim(scenario), config, recorder, seed=0)
+    assert result.outcome.success and len(recorder.seen) > 20
+    fresh = PushPlateExpert(scenario.task, scenario.object_nominal_W)
+    for obs, action in recorder.seen[::-1]:
+        np.testing.assert_allclose(fresh.select_action(obs), action, atol=1e-12)
+
+
+def _pushed_often(scenario: Scenario, enabled: bool) -> Scenario:
+    # The task's own push strength, but often and early: the expert's hand is still on its way over then.
+    pushes = scenario.task.disturbances.model_copy(
+        update={"enabled": enabled, "probability_per_s": 4.0, "active_until_fraction": 1.0}
+    )
+    task = scenario.task.model_copy(update={"disturbances": pushes, "time_limit_s": 1.5})
+    return scenario.model_copy(update={"task": task})
+
+
+@pytest.mark.parametrize("task", ["push_box", "push_plate"])
+def test_disturbances_move_the_object(task: str) -> None:
+    base = scenario_for_task(task, render=False)
+    config = configurations(base.task, "train", seed=0, count=1)[0]
+    final = {}
+    for enabled in (False, True):
+        scenario = _pushed_often(base, enabled)
+        sim = StationSim(scenario)
+        result = run_episode(sim, config, expert_for(scenario.task, scenario.object_nominal_W), seed=3)
+        assert bool(result.pushes) == enabled
+        final[enabled] = sim.object_pose().translation()
+    start = StationSim(base).object_pose_for(config).translation()
+    assert np.linalg.norm(final[False][:2] - start[:2]) < 1e-3  # untouched without pushes
+    assert np.linalg.norm(final[True][:2] - final[False][:2]) > 0.01
