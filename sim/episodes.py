@@ -68,10 +68,12 @@ def run_episode(
     termination = "time_limit"
     steps = 0
     try:
+        # Pipelined: the images of step k render (in the render processes, if any) while step k-1 is written
+        # and step k's physics runs; the main process only waits when rendering is the slower of the two.
+        if render:
+            sim.begin_render()
         for step in range(1, steps_max + 1):
             steps = step
-            if render:
-                sim.begin_render()  # images of this step render while the physics of the step runs
             action = controller.select_action(obs)
             sim.apply_action(action)
             X_WE_cmd, width_cmd = sim.X_WE_cmd, sim.width_cmd
@@ -85,11 +87,15 @@ def run_episode(
                     sim.advance(dt - push.duration_s)
             else:
                 sim.advance()
+            finished = (stop_when_done and controller.done) or step == steps_max
             if render:
                 obs.cameras = sim.end_render()
+            next_obs = sim.observe(render=False)
+            if render and not finished:
+                sim.begin_render()
             if writer is not None:
                 writer.append(step_frame(obs, X_WE_cmd, width_cmd, sim.cameras, task.object))
-            obs = sim.observe(render=False)
+            obs = next_obs
             if stop_when_done and controller.done:
                 termination = "expert_done"
                 break
