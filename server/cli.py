@@ -291,10 +291,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config field")
 
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
-    p.add_argument("name", choices=["queue", "sim"], help="benchmark name")
+    p.add_argument("name", choices=["queue", "sim", "descriptors"], help="benchmark name")
     p.add_argument("--jobs", type=int, default=500, help="jobs per run (queue)")
     p.add_argument("--task", default="push_box", help="task to simulate (sim)")
     p.add_argument("--episodes", type=int, default=2, help="expert episodes per mode (sim)")
+    p.add_argument("--steps", type=int, default=10, help="training steps of each kind (descriptors)")
     return parser
 
 

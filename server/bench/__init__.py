@@ -18,4 +18,8 @@ def run_bench(name: str, settings: Settings, args: argparse.Namespace) -> dict[s
         from server.bench.sim import bench_sim
 
         return bench_sim(task=args.task, episodes=args.episodes)
+    if name == "descriptors":
+        from server.bench.descriptors import bench_descriptors
+
+        return bench_descriptors(steps=args.steps)
     raise ValueError(f"unknown benchmark {name!r}")
