@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
@@ -49,7 +50,9 @@ def _image(diagram: Any, port: str, context: Any) -> np.ndarray:
 
 
 def _worker(scenario_json: str, camera: str, shm_name: str, conn: Connection) -> None:
-    # Runs in the child: a station with only this camera, rendering whatever positions arrive.
+    # Runs in the child: a station with only this camera, rendering whatever positions arrive. One
+    # rasterizer thread per process: the processes already run side by side, more threads only contend.
+    os.environ.setdefault("LP_NUM_THREADS", "1")
     from sim.simulation import _clean_depth
     from sim.station import build_station
 
