@@ -23,6 +23,7 @@ from sim.episode_store import (
     EpisodeFormatError,
     fsync_tree,
     open_group,
+    physical_specs,
     take_writer_lock,
 )
 
@@ -83,7 +84,7 @@ def _repair(partial: Path) -> tuple[int, str]:
     if frame_count <= 0 or not specs:
         raise _Unrecoverable("no committed frames")
     arrays: dict[str, zarr.Array] = {}
-    for key, spec in specs.items():
+    for key, spec in physical_specs(attrs, specs).items():
         try:
             array = group[key]
         except Exception as e:

@@ -40,14 +40,15 @@ from zarr.storage import LocalStore
 
 from sim.atomic_io import atomic_write_bytes, fsync_dir
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: small arrays packed by dtype (version 1 episodes are still read)
 PARTIAL_SUFFIX = ".partial"
 CORRUPT_SUFFIX = ".corrupt"
 CAPACITY_BLOCK_FRAMES = 64  # arrays grow by this many frames at a time
 SMALL_CHUNK_FRAMES = 64  # frames per chunk for small per-frame arrays (poses, actions, time)
 IMAGE_MIN_BYTES = 1024  # per-frame size from which an array is stored one frame per chunk
 LOCK_NAME = ".writer.lock"
-RESERVED_ATTRS = frozenset({"schema_version", "frame_count", "complete", "recovered", "arrays"})
+RESERVED_ATTRS = frozenset({"schema_version", "frame_count", "complete", "recovered", "arrays", "packed"})
+PACKED_PREFIX = "_packed"  # small per-frame arrays of one dtype share one physical array (one write per frame)
 
 FrameValue = npt.ArrayLike  # np.ndarray, scalar or nested sequence
 Frame = Mapping[str, FrameValue]
@@ -118,6 +119,8 @@ def _check_attrs(attrs: Mapping[str, Any] | None) -> dict[str, Any]:
 
 def _check_key(key: str) -> None:
     parts = key.split("/")
+    if parts[0] == PACKED_PREFIX:
+        raise ValueError(f"frame key {key!r}: {PACKED_PREFIX!r} is reserved for the store")
     if not key or any(not p or p.startswith(".") or p == "zarr.json" for p in parts):
         raise ValueError(
             f"frame key {key!r}: names between slashes must be non-empty, not start with '.', not be zarr.json"
@@ -145,6 +148,36 @@ def _as_frame_array(key: str, value: Any, spec: _ArraySpec | None) -> np.ndarray
 def _frames_per_chunk(spec: _ArraySpec) -> int:
     frame_bytes = int(np.prod(spec.shape, dtype=np.int64)) * spec.dtype.itemsize
     return 1 if frame_bytes >= IMAGE_MIN_BYTES else SMALL_CHUNK_FRAMES
+
+
+def _packed_key(dtype: np.dtype[Any]) -> str:
+    return f"{PACKED_PREFIX}/{dtype.name}"
+
+
+def pack_layout(specs: Mapping[str, _ArraySpec]) -> dict[str, tuple[str, int, int]]:
+    """Where each small array lives: key -> (packed array, offset, size), in a fixed order."""
+    layout: dict[str, tuple[str, int, int]] = {}
+    used: dict[str, int] = {}
+    for key in sorted(specs):
+        spec = specs[key]
+        if _frames_per_chunk(spec) == 1:
+            continue
+        physical = _packed_key(spec.dtype)
+        size = int(np.prod(spec.shape, dtype=np.int64))
+        layout[key] = (physical, used.get(physical, 0), size)
+        used[physical] = used.get(physical, 0) + size
+    return layout
+
+
+def physical_specs(attrs: Mapping[str, Any], specs: Mapping[str, _ArraySpec]) -> dict[str, _ArraySpec]:
+    """The zarr arrays an episode is stored in: images as themselves, small arrays packed by dtype."""
+    packed = {k: tuple(v) for k, v in dict(attrs.get("packed", {})).items()}
+    out = {key: spec for key, spec in specs.items() if key not in packed}
+    widths: dict[str, int] = {}
+    for key, (physical, offset, size) in packed.items():
+        widths[physical] = max(widths.get(physical, 0), int(offset) + int(size))
+        out[physical] = _ArraySpec((widths[physical],), specs[key].dtype)
+    return out
 
 
 def fsync_tree(root: Path) -> None:
@@ -183,6 +216,8 @@ class EpisodeWriter:
         self._group = group
         self._lock: IO[bytes] | None = lock
         self._specs: dict[str, _ArraySpec] = {}
+        self._layout: dict[str, tuple[str, int, int]] = {}
+        self._physical: dict[str, _ArraySpec] = {}
         self._arrays: dict[str, zarr.AsyncArray[Any]] = {}
         self._frame_count = 0
         self._capacity = 0
@@ -233,10 +268,11 @@ class EpisodeWriter:
         index = self._frame_count
         if index >= self._capacity:
             self._resize(self._capacity + CAPACITY_BLOCK_FRAMES)
-        sync(self._write_frame(index, values))
+        sync(self._write_frame(index, self._physical_values(values)))
         commit: dict[str, Any] = {"frame_count": index + 1}
         if index == 0:
             commit["arrays"] = {key: spec.to_json() for key, spec in self._specs.items()}
+            commit["packed"] = {key: list(place) for key, place in self._layout.items()}
         self._group.update_attributes(commit)  # the commit point: one atomic rewrite of zarr.json
         self._frame_count = index + 1
         return self._frame_count
@@ -314,19 +350,28 @@ class EpisodeWriter:
 
     def _define_arrays(self, values: Mapping[str, np.ndarray]) -> None:
         specs = {key: _ArraySpec(value.shape, value.dtype) for key, value in values.items()}
+        self._layout = pack_layout(specs)
+        physical = physical_specs({"packed": self._layout}, specs)
         arrays = {
             key: self._group.create_array(
                 key,
                 shape=(0, *spec.shape),
                 dtype=spec.dtype,
-                chunks=(_frames_per_chunk(spec), *spec.shape),
+                chunks=(1 if key in specs else SMALL_CHUNK_FRAMES, *spec.shape),
                 fill_value=0,
                 config={"write_empty_chunks": True},
                 overwrite=True,  # a retry after a failed first append
             ).async_array
-            for key, spec in specs.items()
+            for key, spec in physical.items()
         }
-        self._specs, self._arrays = specs, arrays
+        self._specs, self._arrays, self._physical = specs, arrays, physical
+
+    def _physical_values(self, values: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = {key: value for key, value in values.items() if key not in self._layout}
+        rows = {key: np.empty(spec.shape, spec.dtype) for key, spec in self._physical.items() if key not in self._specs}
+        for key, (physical, offset, size) in self._layout.items():
+            rows[physical][offset : offset + size] = values[key].reshape(-1)
+        return {**out, **rows}
 
     def _resize(self, frames: int) -> None:
         async def resize_all() -> None:
@@ -385,6 +430,7 @@ class EpisodeReader:
         """Re-read the metadata, e.g. to see frames committed since a partial episode was opened."""
         self._group, self._attrs, self._specs = open_group(self.path, writable=False)
         self._frame_count = int(self._attrs.get("frame_count", 0))
+        self._packed = {k: (str(v[0]), int(v[1]), int(v[2])) for k, v in dict(self._attrs.get("packed", {})).items()}
         self._arrays: dict[str, zarr.AsyncArray[Any]] = {}
 
     @property
@@ -406,6 +452,12 @@ class EpisodeReader:
 
     def array(self, key: str) -> np.ndarray:
         """All committed frames of one array, shape ``(frame_count, *frame_shape)``."""
+        if key in self._packed:
+            physical, offset, size = self._packed[key]
+            rows = np.asarray(
+                sync(self._zarr(physical).getitem((slice(0, self._frame_count), slice(offset, offset + size))))
+            )
+            return rows.reshape(self._frame_count, *self._specs[key].shape)
         return np.asarray(sync(self._zarr(key).getitem(slice(0, self._frame_count))))
 
     def frame(self, index: int, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
@@ -414,12 +466,24 @@ class EpisodeReader:
             raise IndexError(f"frame {index} out of range for episode {self.path} with {self._frame_count} frames")
         index %= self._frame_count
         keys = self.keys() if keys is None else list(keys)
-        arrays = [self._zarr(key) for key in keys]  # opened here: zarr's sync API cannot run inside the loop
+        for key in keys:
+            if key not in self._specs:
+                raise KeyError(f"episode {self.path} has no array {key!r}")
+        physical = sorted({self._packed[k][0] if k in self._packed else k for k in keys})
+        arrays = [self._zarr(key) for key in physical]  # opened here: zarr's sync API cannot run inside the loop
 
         async def read_all() -> list[Any]:
             return await asyncio.gather(*(array.getitem(index) for array in arrays))
 
-        return {key: np.asarray(value) for key, value in zip(keys, sync(read_all()), strict=True)}
+        rows = {key: np.asarray(value) for key, value in zip(physical, sync(read_all()), strict=True)}
+        out = {}
+        for key in keys:
+            if key in self._packed:
+                name, offset, size = self._packed[key]
+                out[key] = rows[name][offset : offset + size].reshape(self._specs[key].shape).copy()
+            else:
+                out[key] = rows[key]
+        return out
 
     def camera_names(self) -> list[str]:
         """Names of the cameras, i.e. of the groups under ``cameras/``."""
@@ -437,7 +501,7 @@ class EpisodeReader:
         return f"EpisodeReader({str(self.path)!r}, frames={self._frame_count})"
 
     def _zarr(self, key: str) -> zarr.AsyncArray[Any]:
-        if key not in self._specs:
+        if key not in self._specs and not key.startswith(PACKED_PREFIX + "/"):
             raise KeyError(f"episode {self.path} has no array {key!r}")
         if key not in self._arrays:
             array = self._group[key]

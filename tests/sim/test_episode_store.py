@@ -69,7 +69,7 @@ def test_round_trip_two_cameras(tmp_path: Path) -> None:
 
     reader = EpisodeReader(path)
     assert len(reader) == reader.frame_count == n
-    assert reader.attrs["schema_version"] == SCHEMA_VERSION == 1
+    assert reader.attrs["schema_version"] == SCHEMA_VERSION == 2
     assert reader.attrs["complete"] is True
     assert reader.attrs["frame_count"] == n
     assert (reader.attrs["task"], reader.attrs["seed"], reader.attrs["success"]) == ("push_box", 7, True)
@@ -89,10 +89,12 @@ def test_round_trip_two_cameras(tmp_path: Path) -> None:
     np.testing.assert_array_equal(geometry.X_WC, frames[5]["cameras/right/X_WC"])
 
     group = zarr.open_group(path, mode="r")
-    rgb, o_robot = group["cameras/left/rgb"], group["o_robot"]
-    assert isinstance(rgb, zarr.Array) and isinstance(o_robot, zarr.Array)
+    rgb, packed = group["cameras/left/rgb"], group["_packed/float64"]
+    assert isinstance(rgb, zarr.Array) and isinstance(packed, zarr.Array)
     assert rgb.shape == (n, 24, 32, 3) and rgb.chunks == (1, 24, 32, 3)  # one image per chunk
-    assert o_robot.shape == (n, 13) and o_robot.chunks == (64, 13)  # trimmed, chunked along time
+    # the small float arrays of a frame share one row (one write per frame), chunked along time and trimmed
+    assert packed.shape[0] == n and packed.chunks[0] == 64
+    assert "o_robot" not in group
     assert group.metadata.zarr_format == 3
 
 
@@ -297,7 +299,7 @@ def test_crashed_writer_with_frames_is_recovered(tmp_path: Path) -> None:
     assert (results.status, results.frame_count, results.path) == ("recovered", 66, final)
     reader = EpisodeReader(final)
     assert_frame_equal(reader.frame(65), make_frame(65))
-    assert zarr.open_array(final / "o_robot", mode="r").shape == (66, 13)
+    assert zarr.open_array(final / "_packed" / "float64", mode="r").shape[0] == 66  # trimmed to the frames
 
 
 def test_broken_metadata_is_kept_as_corrupt(tmp_path: Path) -> None:
