@@ -109,7 +109,7 @@ def heatmap_overlay_png(
         radius = max(3, min(picture.size) // 40)
         _draw_reticle(ImageDraw.Draw(picture), (int(best_uv[0]), int(best_uv[1])), radius)
     out = io.BytesIO()
-    picture.save(out, format="PNG")
+    picture.save(out, format="PNG", compress_level=1)  # fast: overlays are made per click
     return out.getvalue()
 
 
