@@ -11,8 +11,6 @@ from server.queue.context import JobContext
 from server.queue.registry import register
 from server.services.episode_sets import select_episodes
 
-METRICS_EVERY = 5  # steps between stored metric points (the loss curve)
-
 
 @register("train_descriptors", DescriptorTrainingConfig, "Train dense descriptors on demonstrations (no extra data).")
 def run(config: DescriptorTrainingConfig, ctx: JobContext) -> dict[str, Any]:
@@ -33,10 +31,9 @@ def run(config: DescriptorTrainingConfig, ctx: JobContext) -> dict[str, Any]:
 
     def on_metrics(step: int, metrics: dict[str, float]) -> None:
         ctx.progress(0.95 * metrics["progress"], f"step {step + 1}/{cfg.steps}, loss {metrics['loss']:.4f}")
-        if step % METRICS_EVERY == 0 or step + 1 == cfg.steps:
-            for name, value in metrics.items():
-                if name != "progress":
-                    ctx.metric(step, name, value)
+        for name, value in metrics.items():
+            if name != "progress":
+                ctx.metric(step, name, value)
 
     def save_state(step: int, state: dict[str, Any]) -> None:
         ctx.save_checkpoint(step, state)
