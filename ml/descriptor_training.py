@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ml.contrastive_loss import ContrastiveLossConfig, PixelPairs, pixelwise_contrastive_loss
-from ml.correspondence_pairs import CorrespondencePairs
+from ml.contrastive_loss import ContrastiveLossConfig, LossTerms, PixelPairs, pixelwise_contrastive_loss
+from ml.correspondence_pairs import CorrespondencePairs, TrainingPair
 from ml.descriptor_config import DescriptorTrainingConfig
 from ml.descriptor_model import DescriptorModel, save_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet
@@ -48,6 +48,20 @@ class TrainingHooks:
 def _make_net(config: DescriptorTrainingConfig) -> DenseDescriptorNet:
     torch.manual_seed(config.seed)
     return DenseDescriptorNet(config.network())
+
+
+def training_step(
+    net: DenseDescriptorNet, optimizer: torch.optim.Optimizer, pair: TrainingPair, loss_config: ContrastiveLossConfig
+) -> LossTerms:
+    """One optimization step on one image pair: forward both images, contrastive loss, backward, update."""
+    des = net(torch.stack([pair.image_a, pair.image_b]))
+    terms = pixelwise_contrastive_loss(
+        des[0], des[1], PixelPairs(pair.uv_a, pair.uv_b), pair.non_match_masked, pair.non_match_background, loss_config
+    )
+    optimizer.zero_grad(set_to_none=True)
+    terms.total.backward()
+    optimizer.step()
+    return terms
 
 
 def train_descriptors(
@@ -108,32 +122,10 @@ def train_descriptors(
         pair = None
         while pair is None:
             pair = pairs.sample(rng, generator)
-        des = net(torch.stack([pair.image_a, pair.image_b]))
-        terms = pixelwise_contrastive_loss(
-            des[0],
-            des[1],
-            PixelPairs(pair.uv_a, pair.uv_b),
-            pair.non_match_masked,
-            pair.non_match_background,
-            loss_config,
-        )
-        optimizer.zero_grad(set_to_none=True)
-        terms.total.backward()
-        optimizer.step()
+        terms = training_step(net, optimizer, pair, loss_config)
         schedule.step()
         hooks.on_metrics(
-            step,
-            {
-                "loss": float(terms.total.detach()),
-                "match_loss": float(terms.match_loss.detach()),
-                "masked_non_match_loss": float(terms.masked_non_match_loss.detach()),
-                "background_non_match_loss": float(terms.background_non_match_loss.detach()),
-                "matches": float(terms.num_matches),
-                "hard_masked_non_matches": float(terms.num_hard_masked),
-                "hard_background_non_matches": float(terms.num_hard_background),
-                "lr": float(schedule.get_last_lr()[0]),
-                "progress": (step + 1) / cfg.steps,
-            },
+            step, {**terms.logs(), "lr": float(schedule.get_last_lr()[0]), "progress": (step + 1) / cfg.steps}
         )
         if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
             hooks.save_state(step + 1, state(step + 1))

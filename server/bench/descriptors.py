@@ -37,10 +37,11 @@ def _episodes(settings: Settings, count: int, resolution: tuple[int, int]) -> li
 def _training(paths: list[Path], steps: int) -> dict[str, Any]:
     import numpy as np
 
-    from ml.contrastive_loss import ContrastiveLossConfig, PixelPairs, pixelwise_contrastive_loss
+    from ml.contrastive_loss import ContrastiveLossConfig
     from ml.correspondence_pairs import CorrespondencePairs
     from ml.descriptor_config import DescriptorTrainingConfig
     from ml.descriptor_net import DenseDescriptorNet
+    from ml.descriptor_training import training_step
 
     cfg = DescriptorTrainingConfig(preset="cpu").resolve()
     assert cfg.matches_per_pair is not None
@@ -65,18 +66,7 @@ def _training(paths: list[Path], steps: int) -> dict[str, Any]:
         return pair
 
     def train_step(pair: Any) -> None:
-        des = net(torch.stack([pair.image_a, pair.image_b]))
-        terms = pixelwise_contrastive_loss(
-            des[0],
-            des[1],
-            PixelPairs(pair.uv_a, pair.uv_b),
-            pair.non_match_masked,
-            pair.non_match_background,
-            loss_cfg,
-        )
-        optimizer.zero_grad(set_to_none=True)
-        terms.total.backward()
-        optimizer.step()
+        training_step(net, optimizer, pair, loss_cfg)
 
     fixed = sample()
     for _ in range(3):  # warm-up (the first backward allocates)
