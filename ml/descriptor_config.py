@@ -13,10 +13,11 @@ if TYPE_CHECKING:  # the network module imports torch; job registration must not
     from ml.descriptor_net import DescriptorNetConfig
 
 PRESETS: dict[str, dict[str, object]] = {
-    # Minutes on a 2-core CPU: small images, a few thousand cheap steps.
+    # A 2-core CPU, no GPU: small images, a few thousand steps (about 35 minutes on the CI machine). 1500 steps
+    # reach 6 % of the diagonal on other episodes (reach_tr), 3000 steps 2.5 %: the acceptance gate is 5 %.
     "cpu": {
         "image_size": (160, 120),
-        "steps": 1500,
+        "steps": 3000,
         "backbone": "resnet34",
         "output_stride": 8,
         "matches_per_pair": 1000,
