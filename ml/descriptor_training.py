@@ -50,6 +50,21 @@ def _make_net(config: DescriptorTrainingConfig) -> DenseDescriptorNet:
     return DenseDescriptorNet(config.network())
 
 
+def make_pairs(config: DescriptorTrainingConfig, paths: list[Path]) -> CorrespondencePairs:
+    """The training-pair sampler a resolved config asks for."""
+    assert config.matches_per_pair is not None
+    return CorrespondencePairs(
+        paths,
+        config.size,
+        matches_per_pair=config.matches_per_pair,
+        non_matches_per_match=config.non_matches_per_match,
+        fraction_on_mask=config.non_match_fraction_on_mask,
+        augment=config.augment,
+        photometric_max_diff=config.photometric_max_diff,
+        static_scene_pairs=config.static_scene_pairs,
+    )
+
+
 def training_step(
     net: DenseDescriptorNet, optimizer: torch.optim.Optimizer, pair: TrainingPair, loss_config: ContrastiveLossConfig
 ) -> LossTerms:
@@ -93,16 +108,7 @@ def train_descriptors(
         hooks.log(f"resumed descriptor training at step {start}")
     loss_config = ContrastiveLossConfig(margin_masked=cfg.margin, margin_background=cfg.margin)
     t_load = time.perf_counter()
-    pairs = CorrespondencePairs(
-        train_paths,
-        cfg.size,
-        matches_per_pair=cfg.matches_per_pair,
-        non_matches_per_match=cfg.non_matches_per_match,
-        fraction_on_mask=cfg.non_match_fraction_on_mask,
-        augment=cfg.augment,
-        photometric_max_diff=cfg.photometric_max_diff,
-        static_scene_pairs=cfg.static_scene_pairs,
-    )
+    pairs = make_pairs(cfg, train_paths)
     hooks.log(
         f"loaded {pairs.frame_count} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s"
     )

@@ -38,24 +38,15 @@ def _training(paths: list[Path], steps: int) -> dict[str, Any]:
     import numpy as np
 
     from ml.contrastive_loss import ContrastiveLossConfig
-    from ml.correspondence_pairs import CorrespondencePairs
     from ml.descriptor_config import DescriptorTrainingConfig
     from ml.descriptor_net import DenseDescriptorNet
-    from ml.descriptor_training import training_step
+    from ml.descriptor_training import make_pairs, training_step
 
     cfg = DescriptorTrainingConfig(preset="cpu").resolve()
     assert cfg.matches_per_pair is not None
     net = DenseDescriptorNet(cfg.network())
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    pairs = CorrespondencePairs(
-        paths,
-        cfg.size,
-        matches_per_pair=cfg.matches_per_pair,
-        non_matches_per_match=cfg.non_matches_per_match,
-        fraction_on_mask=cfg.non_match_fraction_on_mask,
-        augment=cfg.augment,
-        photometric_max_diff=cfg.photometric_max_diff,
-    )
+    pairs = make_pairs(cfg, paths)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
     loss_cfg = ContrastiveLossConfig()
 

@@ -11,7 +11,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete
 
 from server.db.engine import Database
 from server.db.models import Artifact, Metric
@@ -207,11 +207,3 @@ class JobContext:
                 self.flush()
             except Exception as exc:  # a database hiccup must not kill the job; the lease decides
                 self.log(f"heartbeat failed: {exc!r}")
-
-
-def checkpoint_artifacts(db: Database, job_id: int) -> list[str]:
-    """Paths of a job's registered checkpoints (for tests and the API)."""
-    with db.read() as session:
-        return list(
-            session.scalars(select(Artifact.path).where(Artifact.job_id == job_id, Artifact.kind == "checkpoint")).all()
-        )
