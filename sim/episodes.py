@@ -4,18 +4,20 @@ disturbances, optionally record every step into the episode store, and judge the
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydrake.math import RigidTransform
 
 from sim.disturbances import Disturber, Push
 from sim.episode_store import EpisodeWriter
 from sim.experts import Controller
 from sim.objects import object_dimensions
 from sim.recorder import camera_attrs, step_frame
-from sim.simulation import StationSim
+from sim.simulation import Observation, StationSim
 from sim.task_runtime import ObjectConfig, Outcome, judge
 
 
@@ -49,7 +51,7 @@ def run_episode(
     started = time.perf_counter()
     disturber = Disturber(task.disturbances, seed)
     controller.reset()
-    render = record_to is not None and bool(sim.cameras)
+    render = bool(sim.cameras) and (record_to is not None or controller.uses_images)
     obs = sim.reset(config)
     dt = sim.control_dt
     steps_max = round(task.time_limit_s / dt)
@@ -67,16 +69,30 @@ def run_episode(
         writer = EpisodeWriter.create(record_to, meta)
     termination = "time_limit"
     steps = 0
+    # Frames wait here for their images: a controller that acts on images gets them before it acts, one that
+    # does not lets rendering run up to `render_slots - 1` steps behind physics, so the render processes, the
+    # physics and the writing of earlier frames all run at once.
+    waiting: deque[tuple[Observation, RigidTransform, float]] = deque()
+    lag = 0 if controller.uses_images else sim.render_slots - 1
+
+    def write_ready(keep: int) -> None:
+        while len(waiting) > keep:
+            done_obs, X_cmd, width = waiting.popleft()
+            if render and not controller.uses_images:
+                done_obs.cameras = sim.end_render()
+            if writer is not None:
+                writer.append(step_frame(done_obs, X_cmd, width, sim.cameras, task.object))
+
     try:
-        # Pipelined: the images of step k render (in the render processes, if any) while step k-1 is written
-        # and step k's physics runs; the main process only waits when rendering is the slower of the two.
-        if render:
-            sim.begin_render()
         for step in range(1, steps_max + 1):
             steps = step
+            if render:
+                sim.begin_render()
+                if controller.uses_images:
+                    obs.cameras = sim.end_render()
             action = controller.select_action(obs)
             sim.apply_action(action)
-            X_WE_cmd, width_cmd = sim.X_WE_cmd, sim.width_cmd
+            waiting.append((obs, sim.X_WE_cmd, sim.width_cmd))
             quiet = obs.time_s >= quiet_after or controller.done  # no pushes after the task is done
             push = None if quiet else disturber.maybe_push(obs.time_s, dt)
             if push is not None:
@@ -87,18 +103,12 @@ def run_episode(
                     sim.advance(dt - push.duration_s)
             else:
                 sim.advance()
-            finished = (stop_when_done and controller.done) or step == steps_max
-            if render:
-                obs.cameras = sim.end_render()
-            next_obs = sim.observe(render=False)
-            if render and not finished:
-                sim.begin_render()
-            if writer is not None:
-                writer.append(step_frame(obs, X_WE_cmd, width_cmd, sim.cameras, task.object))
-            obs = next_obs
+            write_ready(keep=lag)
+            obs = sim.observe(render=False)
             if stop_when_done and controller.done:
                 termination = "expert_done"
                 break
+        write_ready(keep=0)
         outcome = judge(task, sim.scenario.object_nominal_W, obs.X_WE, obs.X_WO, object_dimensions(task.object)[2])
         path = None
         if writer is not None:
@@ -113,6 +123,7 @@ def run_episode(
             )
             writer = None
     finally:
+        sim.discard_renders()  # none in flight after an error either
         if writer is not None:
             writer.abort()
     return EpisodeResult(

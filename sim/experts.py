@@ -60,9 +60,14 @@ PUSH_STEP_DIVISOR, PUSH_STEP_MIN_M, PUSH_STEP_MAX_M = 6.0, 0.0015, 0.02
 
 
 class Controller(Protocol):
-    """Anything that picks actions: an expert, a learned policy, the teleop bridge."""
+    """Anything that picks actions: an expert, a learned policy, the teleop bridge.
+
+    `uses_images`: whether `select_action` reads the camera images. Controllers that do not (the experts act on
+    the true state) let a recorder render behind physics instead of waiting for each step's images.
+    """
 
     done: bool
+    uses_images: bool
 
     def reset(self) -> None: ...
 
@@ -76,6 +81,8 @@ def down_pose(p_W: np.ndarray, yaw_rad: float) -> RigidTransform:
 
 class ReachExpert:
     """Move the hand to the reach target and hold it there."""
+
+    uses_images = False
 
     def __init__(self, task: TaskConfig) -> None:
         self.task = task
@@ -111,6 +118,8 @@ class PushBoxExpert:
     - retreat, once the box has been `BOX_FINISH_MARGIN_M` past the line and square for `SETTLE_STEPS` steps:
       back off and up (approach again if disturbed meanwhile); `done` after `BOX_RETREAT_STEPS` steps.
     """
+
+    uses_images = False
 
     def __init__(self, task: TaskConfig, nominal_W: tuple[float, float, float]) -> None:
         self.task = task
@@ -202,6 +211,8 @@ class PushPlateExpert:
     - hand low in front of the plate (between it and the goal): lift to `SAFE_HEIGHT_M`;
     - hand high: fly to above the push line's orbit point, then descend.
     """
+
+    uses_images = False
 
     def __init__(self, task: TaskConfig, nominal_W: tuple[float, float, float]) -> None:
         self.task = task

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 from pydrake.math import RigidTransform
 
 from sim.commands import action_from_setpoint
@@ -51,7 +50,7 @@ def step_frame(
         frame[f"cameras/{cam.name}/K"] = cam.K
         frame[f"cameras/{cam.name}/X_WC"] = cam.X_WC
         frame[f"{GROUND_TRUTH}/cameras/{cam.name}/object_points_uv"] = project(points_W, cam.K, cam.X_WC)
-        frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label.astype(np.int16)  # labels < 32768
+        frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label
     return frame
 
 

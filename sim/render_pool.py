@@ -1,8 +1,10 @@
 """Camera rendering in worker processes, so two cameras render in parallel with each other and with physics.
 
 Each worker builds the same station (same models, same body labels) with one camera, and renders it from the
-plant positions the simulation sends. Images come back through shared memory. VTK's EGL contexts are bound to
-the thread that made them, so rendering cannot simply move to a thread; separate processes avoid that.
+plant positions the simulation sends. Images come back through shared memory, in a ring of `slots` buffers per
+camera: up to `slots` renders may be in flight, so physics can run ahead of rendering (a recorder that does not
+need the images to act writes each frame once its images are in). VTK's EGL contexts are bound to the thread that
+made them, so rendering cannot simply move to a thread; separate processes avoid that.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+from collections import deque
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
@@ -49,7 +52,7 @@ def _image(diagram: Any, port: str, context: Any) -> np.ndarray:
     return np.asarray(cast(Any, diagram.GetOutputPort(port).Eval(context)).data)
 
 
-def _worker(scenario_json: str, camera: str, shm_name: str, conn: Connection) -> None:
+def _worker(scenario_json: str, camera: str, shm_name: str, slots: int, conn: Connection) -> None:
     # Runs in the child: a station with only this camera, rendering whatever positions arrive. One
     # rasterizer thread per process: the processes already run side by side, more threads only contend.
     os.environ.setdefault("LP_NUM_THREADS", "1")
@@ -62,28 +65,34 @@ def _worker(scenario_json: str, camera: str, shm_name: str, conn: Connection) ->
     context = station.diagram.CreateDefaultContext()
     plant_context = station.plant.GetMyMutableContextFromRoot(context)
     shm = SharedMemory(name=shm_name)
-    rgb_out, depth_out, label_out = _Layout(cam.height, cam.width).views(shm.buf)
+    layout = _Layout(cam.height, cam.width)
+    ring = [layout.views(shm.buf[i * layout.total : (i + 1) * layout.total]) for i in range(slots)]
     d = station.diagram
     conn.send("ready")
     try:
         while True:
-            positions = conn.recv()
-            if positions is None:
+            message = conn.recv()
+            if message is None:
                 break
+            slot, positions = message
+            rgb_out, depth_out, label_out = ring[slot]
             station.plant.SetPositions(plant_context, positions)
             rgb_out[...] = _image(d, f"{camera}_rgb", context)[:, :, :3]
             depth_out[...] = _clean_depth(np.array(_image(d, f"{camera}_depth_mm", context)[:, :, 0]))
             label_out[...] = _image(d, f"{camera}_label", context)[:, :, 0]
             conn.send("done")
     finally:
-        del rgb_out, depth_out, label_out
+        del ring
         shm.close()
 
 
 class RenderPool:
-    """One rendering process per camera of `scenario`."""
+    """One rendering process per camera of `scenario`, with up to `slots` renders in flight."""
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, slots: int = 3) -> None:
+        if slots < 1:
+            raise ValueError(f"slots must be at least 1, got {slots}")
+        self.slots = slots
         ctx = mp.get_context("spawn")
         self._procs: list[Any] = []
         self._conns: list[Connection] = []
@@ -94,9 +103,9 @@ class RenderPool:
         try:
             for cam in scenario.cameras:
                 layout = _Layout(cam.height, cam.width)
-                shm = SharedMemory(create=True, size=layout.total)
+                shm = SharedMemory(create=True, size=slots * layout.total)
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker, args=(payload, cam.name, shm.name, child), daemon=True)
+                proc = ctx.Process(target=_worker, args=(payload, cam.name, shm.name, slots, child), daemon=True)
                 proc.start()
                 self._procs.append(proc)
                 self._conns.append(parent)
@@ -108,27 +117,35 @@ class RenderPool:
         except BaseException:
             self.close()
             raise
-        self._pending = False
+        self._in_flight: deque[int] = deque()  # slots submitted and not yet collected, oldest first
+        self._next_slot = 0
+
+    @property
+    def in_flight(self) -> int:
+        """Renders submitted and not yet collected."""
+        return len(self._in_flight)
 
     def submit(self, positions: np.ndarray) -> None:
         """Start rendering every camera at these plant positions (returns at once)."""
-        if self._pending:
-            raise RuntimeError("collect() the previous images first")
+        if len(self._in_flight) >= self.slots:
+            raise RuntimeError(f"{self.slots} renders already in flight: collect() one first")
+        slot = self._next_slot
         for conn in self._conns:
-            conn.send(np.asarray(positions, float))
-        self._pending = True
+            conn.send((slot, np.asarray(positions, float)))
+        self._in_flight.append(slot)
+        self._next_slot = (slot + 1) % self.slots
 
     def collect(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Wait for the submitted images: camera -> (rgb, depth_mm, label), copies the caller owns."""
-        if not self._pending:
+        """Wait for the oldest submitted images: camera -> (rgb, depth_mm, label), copies the caller owns."""
+        if not self._in_flight:
             raise RuntimeError("nothing submitted")
+        slot = self._in_flight.popleft()
         out = {}
         for name, conn, shm, layout in zip(self.cameras, self._conns, self._shms, self._layouts, strict=True):
             if conn.recv() != "done":
                 raise RuntimeError(f"render process of camera {name} failed")
-            rgb, depth, label = layout.views(shm.buf)
+            rgb, depth, label = layout.views(shm.buf[slot * layout.total : (slot + 1) * layout.total])
             out[name] = (rgb.copy(), depth.copy(), label.copy())
-        self._pending = False
         return out
 
     def close(self) -> None:

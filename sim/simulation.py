@@ -5,6 +5,7 @@ This is the loop that teleoperation, the scripted experts, recording and policy 
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -26,7 +27,7 @@ class CameraFrame:
 
     rgb: np.ndarray  # (H, W, 3) uint8
     depth_mm: np.ndarray  # (H, W) uint16, 0 = no reading
-    label: np.ndarray  # (H, W) int32 body-index labels
+    label: np.ndarray  # (H, W) int16 body-index labels
 
 
 @dataclass
@@ -56,7 +57,7 @@ class StationSim:
         else:
             self.station = build_station(scenario)
         self.cameras: list[CameraSpec] = [camera_spec(c) for c in scenario.cameras] if rendering else []
-        self._rendered: dict[str, CameraFrame] | None = None
+        self._rendered: deque[dict[str, CameraFrame]] = deque()  # in-process renders not yet collected
         self.simulator = Simulator(self.station.diagram)
         self.context = self.simulator.get_mutable_context()
         self._default_context = self.station.diagram.CreateDefaultContext()
@@ -174,24 +175,34 @@ class StationSim:
             obs.cameras = self.end_render()
         return obs
 
+    @property
+    def render_slots(self) -> int:
+        """How many renders `begin_render` may have in flight before `end_render` must collect one."""
+        return self._pool.slots if self._pool is not None else 1
+
     def begin_render(self) -> None:
         """Start rendering every camera at the current state (in the render processes, if any)."""
         if self._pool is not None:
             self._pool.submit(self.station.plant.GetPositions(self._plant_context))
         else:
-            self._rendered = {cam.name: self._render(cam.name) for cam in self.cameras}
+            if self._rendered:
+                raise RuntimeError("end_render() the previous images first")
+            self._rendered.append({cam.name: self._render(cam.name) for cam in self.cameras})
 
     def end_render(self) -> dict[str, CameraFrame]:
-        """The images started by `begin_render` (waits for the render processes)."""
+        """The oldest images started by `begin_render` (waits for the render processes)."""
         if self._pool is not None:
-            return {
-                name: CameraFrame(rgb, depth, label.astype(np.int32))
-                for name, (rgb, depth, label) in self._pool.collect().items()
-            }
-        if self._rendered is None:
+            return {name: CameraFrame(*images) for name, images in self._pool.collect().items()}
+        if not self._rendered:
             raise RuntimeError("begin_render() first")
-        images, self._rendered = self._rendered, None
-        return images
+        return self._rendered.popleft()
+
+    def discard_renders(self) -> None:
+        """Collect and drop every render still in flight."""
+        if self._pool is not None:
+            while self._pool.in_flight:
+                self._pool.collect()
+        self._rendered.clear()
 
     def close(self) -> None:
         """Stop the render processes, if any."""
@@ -207,7 +218,7 @@ class StationSim:
         return CameraFrame(
             rgb=np.array(rgba[:, :, :3], dtype=np.uint8),
             depth_mm=_clean_depth(np.array(depth[:, :, 0], dtype=np.uint16)),
-            label=np.array(label[:, :, 0], dtype=np.int32),
+            label=np.array(label[:, :, 0], dtype=np.int16),
         )
 
 

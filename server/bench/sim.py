@@ -39,11 +39,13 @@ def _mode(
             wall_s += result.wall_time_s
             steps += result.steps
             successes += result.outcome.success
+    slots = sim.render_slots
     sim.close()
     return {
         "cameras": "none" if resolution is None else f"2 x {resolution[0]}x{resolution[1]}",
         "recording": record,
         "render_processes": len(scenario.cameras) if parallel and resolution is not None else 0,
+        "renders_in_flight_max": slots if parallel and resolution is not None else 0,
         "episodes": episodes,
         "expert_successes": successes,
         "sim_seconds": round(sim_s, 2),

@@ -19,6 +19,8 @@ EPISODES = {"reach_t": 3, "reach_tr": 3, "push_box": 5, "push_plate": 5}
 class Recorder:
     """Wraps a controller and keeps every observation it saw and action it chose."""
 
+    uses_images = False
+
     def __init__(self, inner: PushPlateExpert) -> None:
         self.inner = inner
         self.seen: list[tuple[Observation, np.ndarray]] = []

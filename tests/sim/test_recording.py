@@ -63,3 +63,25 @@ def test_the_same_seed_gives_the_same_episode(tmp_path: Path) -> None:
         np.testing.assert_array_equal(first.array(key), second.array(key), err_msg=key)
     other = _record(sim, tmp_path / "c.zarr", seed=3)
     assert not np.array_equal(first.array("ground_truth/X_WO"), other.array("ground_truth/X_WO"))
+
+
+def test_recording_with_render_processes_gives_the_same_episode(tmp_path: Path) -> None:
+    # The render processes run up to two steps behind physics; every frame must still hold its own images.
+    here = _record(StationSim(_scenario()), tmp_path / "here.zarr", seed=4)
+    pooled_sim = StationSim(_scenario(), parallel_render=True)
+    try:
+        assert pooled_sim.render_slots > 1
+        pooled = _record(pooled_sim, tmp_path / "pooled.zarr", seed=4)
+    finally:
+        pooled_sim.close()
+    keys = here.keys()
+    assert keys == pooled.keys()
+    robot = list(pooled_sim.station.label_robot)
+    for key in keys:
+        a, b = here.array(key), pooled.array(key)
+        if key.endswith("/label"):
+            # Two touching robot links may swap a boundary pixel (coplanar faces); which body is seen must agree.
+            swapped = (a != b) & np.isin(a, robot) & np.isin(b, robot)
+            assert swapped.sum() <= 1e-4 * a.size, key
+            a, b = np.where(swapped, -1, a), np.where(swapped, -1, b)
+        np.testing.assert_array_equal(a, b, err_msg=key)
