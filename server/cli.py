@@ -168,6 +168,7 @@ def cmd_demos_generate(args: argparse.Namespace) -> int:
         resolution=tuple(args.resolution) if args.resolution else None,
         disturbances=args.disturbances,
         render=not args.no_render,
+        hold_after_done_s=args.hold_after_done,
     )
     prefix = args.prefix or f"cli_{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
     with tqdm(total=config.episodes, desc=f"{config.task} demos", unit="episode") as bar:
@@ -277,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"), help="camera resolution")
     p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
     p.add_argument("--no-render", action="store_true", help="record without camera images")
+    p.add_argument(
+        "--hold-after-done", type=float, default=2.0, metavar="SECONDS", help="keep recording once the expert is done"
+    )
     p.add_argument("--prefix", help="folder under episodes/<task>/ (re-using one resumes it)")
 
     train = sub.add_parser("train", help="train models here, as jobs", description="train models here, as jobs")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,8 +46,15 @@ def run_episode(
     record_to: Path | None = None,
     attrs: dict[str, Any] | None = None,
     stop_when_done: bool = True,
+    frame_extras: Callable[[], dict[str, Any]] | None = None,
+    hold_after_done_s: float = 0.0,
 ) -> EpisodeResult:
-    """Roll out `controller` from `config`; with `record_to`, write every step as an episode."""
+    """Roll out `controller` from `config`; with `record_to`, write every step as an episode.
+
+    `frame_extras`, called right after each action is chosen, adds keys to that step's frame (a policy's
+    keypoints, say). With `stop_when_done`, the episode goes on for `hold_after_done_s` after the controller is
+    done, so that a demonstration also shows holding still at the goal (within the time limit).
+    """
     task = sim.scenario.task
     started = time.perf_counter()
     disturber = Disturber(task.disturbances, seed)
@@ -69,19 +77,21 @@ def run_episode(
         writer = EpisodeWriter.create(record_to, meta)
     termination = "time_limit"
     steps = 0
+    hold_steps = round(hold_after_done_s / dt)
+    done_steps = 0
     # Frames wait here for their images: a controller that acts on images gets them before it acts, one that
     # does not lets rendering run up to `render_slots - 1` steps behind physics, so the render processes, the
     # physics and the writing of earlier frames all run at once.
-    waiting: deque[tuple[Observation, RigidTransform, float]] = deque()
+    waiting: deque[tuple[Observation, RigidTransform, float, dict[str, Any]]] = deque()
     lag = 0 if controller.uses_images else sim.render_slots - 1
 
     def write_ready(keep: int) -> None:
         while len(waiting) > keep:
-            done_obs, X_cmd, width = waiting.popleft()
+            done_obs, X_cmd, width, extras = waiting.popleft()
             if render and not controller.uses_images:
                 done_obs.cameras = sim.end_render()
             if writer is not None:
-                writer.append(step_frame(done_obs, X_cmd, width, sim.cameras, task.object))
+                writer.append({**step_frame(done_obs, X_cmd, width, sim.cameras, task.object), **extras})
 
     try:
         for step in range(1, steps_max + 1):
@@ -92,7 +102,7 @@ def run_episode(
                     obs.cameras = sim.end_render()
             action = controller.select_action(obs)
             sim.apply_action(action)
-            waiting.append((obs, sim.X_WE_cmd, sim.width_cmd))
+            waiting.append((obs, sim.X_WE_cmd, sim.width_cmd, frame_extras() if frame_extras is not None else {}))
             quiet = obs.time_s >= quiet_after or controller.done  # no pushes after the task is done
             push = None if quiet else disturber.maybe_push(obs.time_s, dt)
             if push is not None:
@@ -105,7 +115,8 @@ def run_episode(
                 sim.advance()
             write_ready(keep=lag)
             obs = sim.observe(render=False)
-            if stop_when_done and controller.done:
+            done_steps = done_steps + 1 if controller.done else 0
+            if stop_when_done and controller.done and done_steps > hold_steps:
                 termination = "expert_done"
                 break
         write_ready(keep=0)

@@ -11,6 +11,7 @@ from urllib.parse import quote
 import pytest
 from sqlalchemy import create_engine, text
 
+import ml  # noqa: F401  (keeps Triton out of the test process; see ml/__init__.py)
 from server.db.engine import Database
 from server.settings import Settings
 from server.startup import prepare

@@ -34,6 +34,9 @@ class GenerateDemosConfig(BaseModel):
     disturbances: bool | None = Field(default=None, description="Override the task's disturbances on/off.")
     render: bool = Field(default=True, description="Record camera images (False: robot and object state only).")
     parallel_render: bool = Field(default=True, description="Render each camera in its own process.")
+    hold_after_done_s: float = Field(
+        default=2.0, ge=0, le=600, description="Keep recording this long once the expert is done (holding still)."
+    )
 
 
 @dataclass(frozen=True)
@@ -123,6 +126,7 @@ def _record_all(
             seed=config.seed + i,
             record_to=final,
             attrs={"episode_id": episode_id, "split": config.split, "source": "expert"},
+            hold_after_done_s=config.hold_after_done_s,
         )
         with db.write() as s:
             episode = s.get(Episode, episode_id)

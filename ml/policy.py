@@ -1,0 +1,265 @@
+"""A trained policy as a file, and the runtime policy that rollouts, the UI and the real arm use.
+
+The file holds the resolved training config, the representation's and the network's weights, the normalization
+statistics of o_robot, z and the action (loading fails loudly without them), the policy camera, and, for a
+frozen descriptor network, the path and SHA-256 of its model file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydrake.math import RigidTransform
+from torch import Tensor, nn
+
+from ml.descriptor_model import load_descriptor_model
+from ml.descriptor_net import DenseDescriptorNet
+from ml.policy_config import PolicyTrainingConfig
+from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, CameraInfo, normalize_uv
+from ml.policy_nets import LSTMPolicy, LSTMState, MLPPolicy
+from sim.atomic_io import atomic_open
+from sim.commands import action_from_setpoint, setpoint_from_action
+from sim.object_points import object_points_O, project
+from sim.simulation import Observation
+
+FORMAT = "vmc-policy"
+FORMAT_VERSION = 1
+NORMALIZED = ("o_robot", "z", "action")
+
+
+class PolicyFileError(ValueError):
+    """A policy file that cannot be used."""
+
+
+@dataclass
+class Normalization:
+    """Mean and standard deviation of each network input and of the action, from the training set."""
+
+    stats: dict[str, tuple[np.ndarray, np.ndarray]]
+
+    @classmethod
+    def fit(cls, **arrays: np.ndarray) -> Normalization:
+        """Statistics of (N, k) arrays. A constant input column gets std 1 (it becomes 0); a constant action
+        column gets a tiny std, so the network's output barely moves it off the demonstrated value."""
+        stats = {}
+        for name, a in arrays.items():
+            a = np.asarray(a, np.float64).reshape(len(a), -1)
+            std = a.std(axis=0)
+            constant = 1e-4 if name == "action" else 1.0
+            stats[name] = (a.mean(axis=0), np.where(std < 1e-8, constant, std))
+        return cls(stats)
+
+    def tensors(self, name: str, like: Tensor) -> tuple[Tensor, Tensor]:
+        mean, std = self.stats[name]
+        return torch.as_tensor(mean).to(like), torch.as_tensor(std).to(like)
+
+    def apply(self, name: str, x: Tensor) -> Tensor:
+        mean, std = self.tensors(name, x)
+        return (x - mean) / std
+
+    def invert(self, name: str, x: Tensor) -> Tensor:
+        mean, std = self.tensors(name, x)
+        return x * std + mean
+
+    def to_json(self) -> dict[str, dict[str, list[float]]]:
+        return {k: {"mean": m.tolist(), "std": s.tolist()} for k, (m, s) in self.stats.items()}
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any], source: Path) -> Normalization:
+        missing = [k for k in NORMALIZED if k not in obj]
+        if missing:
+            raise PolicyFileError(f"{source} lacks normalization statistics for {missing}; it cannot be used")
+        return cls({k: (np.asarray(v["mean"], float), np.asarray(v["std"], float)) for k, v in obj.items()})
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@dataclass
+class PolicyModel:
+    """The trained parts of a policy."""
+
+    config: PolicyTrainingConfig
+    representation: nn.Module  # one of ml.representations
+    net: MLPPolicy | LSTMPolicy
+    normalization: Normalization
+    camera: CameraInfo
+    object_name: str
+    control_rate_hz: float
+    descriptor_net: DenseDescriptorNet | None = None  # frozen network computing `des` (fixed / optimize)
+    descriptor_model_path: Path | None = None
+
+    def action(self, batch: dict[str, Tensor], o_robot: Tensor, state: LSTMState | None = None) -> Any:
+        """Normalized inputs -> de-normalized action; (B, T, ...) and a state for the LSTM."""
+        z = self.normalization.apply("z", self.representation(batch))
+        x = torch.cat([z, self.normalization.apply("o_robot", o_robot)], dim=-1)
+        if isinstance(self.net, LSTMPolicy):
+            out, state = self.net(x[:, None], state)
+            return self.normalization.invert("action", out[:, 0]), state
+        return self.normalization.invert("action", self.net(x)), None
+
+
+def save_policy(model: PolicyModel, path: Path) -> Path:
+    """Write the policy atomically; returns `path`."""
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": model.config.model_dump(mode="json"),
+        "normalization": model.normalization.to_json(),
+        "camera": model.camera.to_json(),
+        "object_name": model.object_name,
+        "control_rate_hz": model.control_rate_hz,
+        "representation": model.representation.state_dict(),
+        "net": model.net.state_dict(),
+        "representation_init": getattr(model.representation, "init_args", {}),
+        "descriptor_model": None
+        if model.descriptor_model_path is None
+        else {"path": str(model.descriptor_model_path), "sha256": file_sha256(model.descriptor_model_path)},
+    }
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, f)
+    return path
+
+
+def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
+    """Load a file written by `save_policy`; clear errors for anything else."""
+    from ml.policy_builders import build_policy_parts  # the builders import every representation
+
+    if not path.is_file():
+        raise PolicyFileError(f"no policy at {path}")
+    try:
+        payload: dict[str, Any] = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:
+        raise PolicyFileError(f"{path} is not a readable policy: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise PolicyFileError(f"{path} is not a policy file")
+    for key in ("config", "camera", "representation", "net", "object_name"):
+        if key not in payload:
+            raise PolicyFileError(f"{path} lacks {key!r}; retrain it")
+    if not payload.get("normalization"):
+        raise PolicyFileError(f"{path} has no normalization statistics; it cannot be used")
+    normalization = Normalization.from_json(payload["normalization"], path)
+    config = PolicyTrainingConfig.model_validate(payload["config"])
+    camera = CameraInfo.from_json(payload["camera"])
+    descriptor_path = None
+    frozen_net = None
+    if payload.get("descriptor_model"):
+        descriptor_path = Path(payload["descriptor_model"]["path"])
+        if not descriptor_path.is_file():
+            raise PolicyFileError(f"{path} uses the descriptor model {descriptor_path}, which is missing")
+        if file_sha256(descriptor_path) != payload["descriptor_model"]["sha256"]:
+            raise PolicyFileError(f"the descriptor model {descriptor_path} changed since {path} was trained")
+        frozen_net = load_descriptor_model(descriptor_path, device).net
+    init = payload.get("representation_init", {})
+    representation, net = build_policy_parts(config, camera, init, frozen_net, len(normalization.stats["z"][0]))
+    representation.load_state_dict(payload["representation"])
+    net.load_state_dict(payload["net"])
+    representation.eval()
+    net.eval()
+    return PolicyModel(
+        config=config,
+        representation=representation.to(device),
+        net=net.to(device),
+        normalization=normalization,
+        camera=camera,
+        object_name=str(payload["object_name"]),
+        control_rate_hz=float(payload.get("control_rate_hz", 10.0)),
+        descriptor_net=frozen_net if config.frozen_descriptors else None,
+        descriptor_model_path=descriptor_path,
+    )
+
+
+class Policy:
+    """A trained policy in the loop: `reset()` at the start of an episode, `select_action(obs)` every step.
+
+    The LSTM runs at its own rate (5 Hz on a 10 Hz loop): on its steps it picks a global setpoint, and the
+    steps in between move towards it by linear interpolation. `last_keypoints` holds the keypoints of the last
+    decision (for display and replay).
+    """
+
+    done = False  # a policy never declares itself done; the rollout runs to the task's time limit
+
+    def __init__(self, model: PolicyModel) -> None:
+        self.model = model
+        self.uses_images = bool(getattr(model.representation, "uses_images", True))
+        needs = set(getattr(model.representation, "needs", ()))
+        if model.descriptor_net is not None:
+            needs = (needs - {DES}) | {RGB, DES}
+        self._needs = needs
+        lstm = isinstance(model.net, LSTMPolicy)
+        self.stride = max(1, round(model.control_rate_hz / model.config.lstm_rate_hz)) if lstm else 1
+        self._points_O = object_points_O(model.object_name, model.config.keypoints)
+        self.last_keypoints: np.ndarray | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        self._state: LSTMState | None = None
+        self._step = 0
+        self._start: RigidTransform | None = None
+        self._goal: tuple[RigidTransform, float] | None = None
+
+    def _batch(self, obs: Observation) -> dict[str, Tensor]:
+        cam = self.model.camera
+        batch: dict[str, Tensor] = {}
+        if GT_3D in self._needs or GT_2D in self._needs:
+            points_W = (obs.X_WO.GetAsMatrix4() @ np.c_[self._points_O, np.ones(len(self._points_O))].T).T[:, :3]
+            batch[GT_3D] = torch.tensor(points_W[None], dtype=torch.float32)
+            uv = normalize_uv(project(points_W, cam.K, cam.X_WC), cam.width, cam.height)
+            batch[GT_2D] = torch.tensor(uv[None], dtype=torch.float32)
+        if RGB in self._needs or DEPTH in self._needs:
+            if cam.name not in obs.cameras:
+                raise RuntimeError(f"the policy needs the images of camera {cam.name!r}; the observation has none")
+            frame = obs.cameras[cam.name]
+            if frame.rgb.shape[:2] != (cam.height, cam.width):
+                raise RuntimeError(
+                    f"camera {cam.name!r} gives {frame.rgb.shape[1]}x{frame.rgb.shape[0]} images; the policy was "
+                    f"trained on {cam.width}x{cam.height}"
+                )
+            batch[RGB] = torch.from_numpy(frame.rgb).permute(2, 0, 1)[None].float() / 255.0
+            batch[DEPTH] = torch.from_numpy(frame.depth_mm.astype(np.float32) / 1000.0)[None]
+        if self.model.descriptor_net is not None:
+            batch[DES] = self.model.descriptor_net.forward_coarse(batch[RGB])
+        return batch
+
+    @torch.no_grad()
+    def select_action(self, obs: Observation) -> np.ndarray:
+        if self._step % self.stride == 0:
+            batch = self._batch(obs)
+            o_robot = torch.tensor(obs.o_robot[None], dtype=torch.float32)
+            action, self._state = self.model.action(batch, o_robot, self._state)
+            keypoints = getattr(self.model.representation, "keypoints", None)
+            if keypoints is not None:
+                self.last_keypoints = keypoints(batch)[0].cpu().numpy()
+            self._start = obs.X_WE
+            self._goal = setpoint_from_action(obs.X_WE, action[0].cpu().numpy().astype(np.float64))
+        self._step += 1
+        assert self._start is not None and self._goal is not None
+        goal, width = self._goal
+        phase = ((self._step - 1) % self.stride + 1) / self.stride
+        return action_from_setpoint(obs.X_WE, _interpolate(self._start, goal, phase), width)
+
+
+def _interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransform:
+    """The pose a fraction `s` of the way from `a` to `b` (translation linear, rotation along the geodesic)."""
+    if s >= 1.0:
+        return b
+    from sim.commands import rotation_from_vector, rotation_vector
+
+    dR = b.rotation() @ a.rotation().inverse()
+    R = rotation_from_vector(s * rotation_vector(dR)) @ a.rotation()
+    return RigidTransform(R, (1 - s) * a.translation() + s * b.translation())
+
+
+def load_policy(path: Path, device: str = "cpu") -> Policy:
+    """The runtime policy of a policy file."""
+    return Policy(load_policy_model(path, device))

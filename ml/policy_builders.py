@@ -1,0 +1,103 @@
+"""Which representation module and policy network a config asks for, for training and for loading a file."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
+from ml.policy_config import PolicyTrainingConfig
+from ml.policy_data import GT_2D, GT_3D, CameraInfo
+from ml.policy_nets import LSTMPolicy, MLPPolicy, make_policy_net
+from ml.representations import ChannelKeypoints, DescriptorKeypoints, FeaturePoints, GroundTruthPoints
+from ml.spatial_softmax_net import SpatialSoftmaxEncoder
+from sim.commands import O_ROBOT_DIM
+
+E2E_RESNET_CHANNELS = 16  # E2E on the DD architecture: ResNet-34, D = 16 (PAPER)
+
+
+def _e2e_resnet_config(pretrained: str) -> DescriptorNetConfig:
+    return DescriptorNetConfig(
+        backbone="resnet34", descriptor_dim=E2E_RESNET_CHANNELS, output_stride=8, pretrained=pretrained
+    )
+
+
+def make_representation(
+    config: PolicyTrainingConfig,
+    camera: CameraInfo,
+    descriptor_net: DenseDescriptorNet | None = None,
+    descriptor_set: torch.Tensor | None = None,
+    encoder: SpatialSoftmaxEncoder | None = None,
+) -> nn.Module:
+    """The representation module a (resolved) config trains, with `init_args` recording how to rebuild it.
+
+    dd_* need the descriptor network (and, except for pretrained_channels, the descriptor set); ae needs the
+    pre-trained encoder.
+    """
+    rep = config.representation
+    init: dict[str, Any] = {}
+    module: nn.Module
+    if rep in ("gt_3d", "gt_2d"):
+        module = GroundTruthPoints(GT_3D if rep == "gt_3d" else GT_2D, config.keypoints)
+    elif rep in ("dd_2d", "dd_3d"):
+        if descriptor_net is None:
+            raise ValueError(f"{rep} needs a trained descriptor network")
+        init["network"] = descriptor_net.config.model_dump(mode="json")
+        if config.descriptor_mode == "pretrained_channels":
+            module = ChannelKeypoints(descriptor_net)
+        else:
+            if descriptor_set is None:
+                raise ValueError(f"{rep} needs a descriptor set")
+            init["descriptor_set_shape"] = list(descriptor_set.shape)
+            module = DescriptorKeypoints(
+                descriptor_set,
+                config.eta,
+                config.descriptor_mode,
+                three_d=rep == "dd_3d",
+                camera_K=torch.as_tensor(camera.K),
+                camera_X_WC=torch.as_tensor(camera.X_WC),
+                image_hw=(camera.height, camera.width),
+                net=descriptor_net if config.descriptor_mode == "dense" else None,
+            )
+    elif rep == "e2e_resnet34":
+        module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("auto")))
+    elif rep == "e2e":
+        module = FeaturePoints(SpatialSoftmaxEncoder(feature_points=config.keypoints), trainable=True)
+    elif rep == "ae":
+        if encoder is None:
+            raise ValueError("ae needs the pre-trained autoencoder's encoder")
+        module = FeaturePoints(encoder, trainable=config.ae_finetune)
+    else:
+        raise ValueError(f"unknown representation {rep!r}")
+    module.init_args = init
+    return module
+
+
+def make_net(config: PolicyTrainingConfig, z_dim: int) -> MLPPolicy | LSTMPolicy:
+    """The policy network for inputs [z, o_robot]."""
+    return make_policy_net(config.policy, z_dim + O_ROBOT_DIM)
+
+
+def build_policy_parts(
+    config: PolicyTrainingConfig,
+    camera: CameraInfo,
+    init: dict[str, Any],
+    frozen_net: DenseDescriptorNet | None,
+    z_dim: int,
+) -> tuple[nn.Module, MLPPolicy | LSTMPolicy]:
+    """Empty modules of the right shapes for a saved policy (its weights are loaded next)."""
+    net: DenseDescriptorNet | None = frozen_net
+    descriptor_set = None
+    if config.uses_descriptors:
+        if "network" in init and (net is None or config.descriptor_mode in ("dense", "pretrained_channels")):
+            net = DenseDescriptorNet(DescriptorNetConfig.model_validate({**init["network"], "pretrained": "none"}))
+        if "descriptor_set_shape" in init:
+            descriptor_set = torch.zeros(*init["descriptor_set_shape"])
+    encoder = SpatialSoftmaxEncoder(feature_points=config.keypoints) if config.representation == "ae" else None
+    if config.representation == "e2e_resnet34":
+        rep: nn.Module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("none")))
+    else:
+        rep = make_representation(config, camera, net, descriptor_set, encoder)
+    return rep, make_net(config, z_dim)

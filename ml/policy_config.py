@@ -1,0 +1,127 @@
+"""The `train_policy` config: which episodes, which representation z and policy, a preset (cpu / paper), the seed.
+
+`resolve()` fills every preset-dependent field, so the stored config says exactly what ran.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Representation = Literal["gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e", "e2e_resnet34"]
+DescriptorMode = Literal["fixed", "optimize", "dense", "pretrained_channels"]
+PolicyKind = Literal["mlp", "lstm"]
+
+# Representations that need a trained descriptor network.
+DESCRIPTOR_REPRESENTATIONS = frozenset({"dd_2d", "dd_3d"})
+# Representations whose encoder sees camera images while the policy trains (slow on a CPU).
+IMAGE_TRAINED = frozenset({"ae", "e2e", "e2e_resnet34"})
+
+PRESETS: dict[str, dict[str, dict[str, object]]] = {
+    # A 2-core CPU: fewer steps with a larger learning rate than the paper's, about a minute per gt/dd MLP
+    # (reach_tr, 50 demonstrations: gt_2d 20/20 test rollouts at 20k steps, 1/10 at 6k).
+    # The loss weighs 1 cm = 0.1 rad = 1 cm of gripper (see ml/behavior_cloning.py for why not the paper's 1 m).
+    "cpu": {
+        "mlp": {"steps": 20_000, "lr": 1e-3, "lr_decay_every": 5000, "lr_decay": 0.5, "batch_size": 16},
+        "lstm": {"steps": 3000, "lr": 2e-3, "lr_decay_every": 1000, "lr_decay": 0.75, "batch_size": 8},
+        "common": {"action_scale": (100.0, 10.0, 100.0)},
+    },
+    # PAPER.md: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
+    # 200k steps.
+    "paper": {
+        "mlp": {"steps": 75_000, "lr": 1e-4, "lr_decay_every": 10_000, "lr_decay": 0.5, "batch_size": 16},
+        "lstm": {"steps": 200_000, "lr": 2e-3, "lr_decay_every": 40_000, "lr_decay": 0.75, "batch_size": 8},
+        "common": {"action_scale": (1.0, 10.0, 1.0)},
+    },
+}
+
+
+class NoiseConfig(BaseModel):
+    """Noise augmentation of the hand pose and gripper width, keeping the global setpoint (PAPER: Table II)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True
+    translation_m: float = Field(default=0.001, ge=0, description="Standard deviation per axis.")
+    rotation_deg: float = Field(default=1.0, ge=0, description="Standard deviation per axis (axis-angle).")
+    gripper_m: float = Field(default=0.01, ge=0)
+
+
+class PolicyTrainingConfig(BaseModel):
+    """Everything a policy-training run needs; `None` fields come from the preset."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    task: str = Field(default="reach_tr", min_length=1, max_length=100, description="Task whose episodes to use.")
+    split: Literal["train", "test"] = "train"
+    episode_ids: list[int] | None = Field(default=None, max_length=100_000, description="Default: all complete.")
+    max_episodes: int | None = Field(default=None, ge=1)
+    held_out_episodes: int = Field(default=2, ge=0, description="Kept out of training for the held-out loss.")
+    representation: Representation = "dd_2d"
+    descriptor_mode: DescriptorMode = Field(default="optimize", description="How dd_2d / dd_3d train.")
+    descriptor_job_id: int | None = Field(
+        default=None, ge=1, description="train_descriptors job whose model to use (default: the task's newest)."
+    )
+    descriptor_set_artifact_id: int | None = Field(
+        default=None, ge=1, description="A picked descriptor set (default: sampled from a reference frame)."
+    )
+    keypoints: int = Field(default=16, ge=1, le=256, description="P, the number of descriptors / feature points.")
+    eta: float = Field(default=0.02, gt=0, description="Kernel width of the correspondence softmax.")
+    camera: str | None = Field(default=None, description="The policy's camera (default: the first).")
+    policy: PolicyKind = "mlp"
+    preset: Literal["cpu", "paper"] = "cpu"
+    steps: int | None = Field(default=None, ge=1, le=10_000_000)
+    lr: float | None = Field(default=None, gt=0)
+    lr_decay: float | None = Field(default=None, gt=0, le=1)
+    lr_decay_every: int | None = Field(default=None, ge=1)
+    batch_size: int | None = Field(default=None, ge=1, le=4096)
+    action_scale: tuple[float, float, float] | None = Field(
+        default=None, description="Loss weights of translation (1/m), rotation (1/rad), gripper (1/m)."
+    )
+    noise: NoiseConfig = Field(default_factory=NoiseConfig)
+    lstm_rate_hz: float = Field(default=5.0, gt=0, description="The LSTM's rate (trajectories are downsampled).")
+    sequence_length: int = Field(default=50, ge=2, description="Truncated backprop length of the LSTM.")
+    grad_clip: float | None = Field(default=None, gt=0, description="Default: 1.0 for the LSTM, none for the MLP.")
+    ae_pretrain_steps: int = Field(default=1500, ge=1, description="Autoencoder pre-training steps (ae).")
+    ae_masked: bool = Field(default=False, description="Masked reconstruction (the paper's AE w/ mask).")
+    ae_finetune: bool = Field(default=False, description="Train the autoencoder's encoder with the policy.")
+    eval_every: int = Field(default=250, ge=1, description="Held-out loss every this many steps.")
+    checkpoint_every: int = Field(default=500, ge=1)
+    seed: int = Field(default=0, ge=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> PolicyTrainingConfig:
+        if self.descriptor_mode == "pretrained_channels" and self.representation != "dd_2d":
+            raise ValueError("descriptor_mode 'pretrained_channels' goes with representation 'dd_2d'")
+        return self
+
+    def resolve(self) -> PolicyTrainingConfig:
+        """A copy with every preset-dependent field filled in."""
+        preset = {**PRESETS[self.preset][self.policy], **PRESETS[self.preset]["common"]}
+        filled: dict[str, object] = {k: v for k, v in preset.items() if getattr(self, k) is None}
+        if self.grad_clip is None and self.policy == "lstm":
+            filled["grad_clip"] = 1.0
+        return self.model_copy(update=filled)
+
+    @property
+    def uses_descriptors(self) -> bool:
+        return self.representation in DESCRIPTOR_REPRESENTATIONS
+
+    @property
+    def frozen_descriptors(self) -> bool:
+        """Descriptor images can be computed once per dataset (fixed set or descriptor-set optimization)."""
+        return self.uses_descriptors and self.descriptor_mode in ("fixed", "optimize")
+
+    @property
+    def method(self) -> str:
+        """A short name for tables: the representation, its training mode, the policy."""
+        name = self.representation
+        if self.uses_descriptors and self.descriptor_mode != "optimize":
+            name += f"[{self.descriptor_mode}]"
+        if self.representation == "ae":
+            name += "[mask]" if self.ae_masked else ""
+            name += "[e2e]" if self.ae_finetune else ""
+        if not self.noise.enabled:
+            name += "[no-noise]"
+        return f"{name}/{self.policy}"

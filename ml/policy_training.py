@@ -1,0 +1,343 @@
+"""Train a behaviour-cloning policy on demonstrations: load, (pre)compute the representation, fit, checkpoint, save.
+
+Independent of the job queue: callers pass hooks for metrics, checkpoints and stopping (`TrainingHooks`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ml.behavior_cloning import bc_loss
+from ml.descriptor_cache import cached_coarse_descriptors
+from ml.descriptor_model import load_descriptor_model
+from ml.descriptor_net import DenseDescriptorNet
+from ml.descriptor_set import sample_descriptor_set
+from ml.descriptor_training import TrainingHooks
+from ml.policy import Normalization, PolicyModel, file_sha256, save_policy
+from ml.policy_builders import make_net, make_representation
+from ml.policy_config import PolicyTrainingConfig
+from ml.policy_data import DEPTH, GT_2D, GT_3D, MASK, RGB, PolicyDataset, PolicyEpisode, load_policy_episode
+from ml.policy_nets import LSTMPolicy
+from sim.episode_store import EpisodeReader
+
+STATS_FRAMES = 512  # frames used to fit the normalization of z
+LOG_EVERY = 25
+
+
+def needs_for(config: PolicyTrainingConfig) -> set[str]:
+    """The batch fields a config's representation trains on (before descriptor images replace the images)."""
+    rep = config.representation
+    if rep == "gt_3d":
+        return {GT_3D}
+    if rep == "gt_2d":
+        return {GT_2D}
+    needs = {RGB}
+    if rep == "dd_3d":
+        needs.add(DEPTH)
+    if rep == "ae" and config.ae_masked:
+        needs.add(MASK)
+    return needs
+
+
+@dataclass
+class _Parts:
+    representation: nn.Module
+    net: nn.Module
+    descriptor_net: DenseDescriptorNet | None
+
+
+def _reference_descriptor_set(
+    net: DenseDescriptorNet, episode: PolicyEpisode, config: PolicyTrainingConfig
+) -> torch.Tensor:
+    """P descriptors spread over the object in the first frame of the first training episode (masked by its label)."""
+    reader = EpisodeReader(episode.path)
+    cam = episode.camera.name
+    label = reader.frame(0, [f"ground_truth/cameras/{cam}/label"])[f"ground_truth/cameras/{cam}/label"]
+    mask = torch.from_numpy(label == int(reader.attrs["labels"]["object"]))
+    assert episode.des is not None
+    des = torch.from_numpy(episode.des[0])
+    h, w = des.shape[-2:]
+    rows = ((torch.arange(h) + 0.5) * (mask.shape[0] / h)).long()
+    cols = ((torch.arange(w) + 0.5) * (mask.shape[1] / w)).long()
+    coarse_mask = mask[rows[:, None], cols[None, :]]
+    if not coarse_mask.any():
+        raise ValueError(f"the object is not visible in the reference frame of {episode.path} (camera {cam})")
+    generator = torch.Generator().manual_seed(config.seed)
+    return sample_descriptor_set(des, coarse_mask, config.keypoints, generator)
+
+
+def _fit_normalization(data: PolicyDataset, representation: nn.Module, rng: np.random.Generator) -> Normalization:
+    idx = np.arange(len(data))
+    o_robot, action = data.robot_and_action(idx)
+    sample = rng.choice(len(data), size=min(STATS_FRAMES, len(data)), replace=False)
+    representation.eval()
+    with torch.no_grad():
+        z = torch.cat([representation(data.features(sample[i : i + 64])) for i in range(0, len(sample), 64)])
+    return Normalization.fit(o_robot=o_robot, z=z.numpy(), action=action)
+
+
+class _Fitter:
+    """The loss of one batch, for the MLP (frames) and the LSTM (windows)."""
+
+    def __init__(self, config: PolicyTrainingConfig, parts: _Parts, normalization: Normalization) -> None:
+        self.config, self.parts, self.norm = config, parts, normalization
+        self.lstm = isinstance(parts.net, LSTMPolicy)
+        assert config.action_scale is not None
+        self.scale = config.action_scale
+
+    def _inputs(self, data: PolicyDataset, idx: np.ndarray, rng: np.random.Generator | None) -> tuple[Tensor, Tensor]:
+        noise = self.config.noise if rng is not None else None
+        o_robot, action = data.robot_and_action(idx, rng, noise)
+        z = self.parts.representation(data.features(idx))
+        x = torch.cat([self.norm.apply("z", z), self.norm.apply("o_robot", torch.from_numpy(o_robot).float())], -1)
+        return x, torch.from_numpy(action).float()
+
+    def loss(
+        self, data: PolicyDataset, idx: np.ndarray, valid: np.ndarray | None, rng: np.random.Generator | None
+    ) -> Tensor:
+        """Loss of frames idx (B,) or windows idx (B, L) with validity (B, L); noise only when `rng` is given."""
+        if not self.lstm:
+            x, target = self._inputs(data, idx, rng)
+            return bc_loss(self.norm.invert("action", self.parts.net(x)), target, scale=self.scale)
+        b, length = idx.shape
+        x, target = self._inputs(data, idx.reshape(-1), rng)
+        out, _ = self.parts.net(x.reshape(b, length, -1))
+        predicted = self.norm.invert("action", out.reshape(b * length, -1))
+        weights = torch.from_numpy(np.asarray(valid, np.float32).reshape(-1))
+        return bc_loss(predicted, target, weights, scale=self.scale)
+
+    @torch.no_grad()
+    def held_out_loss(self, data: PolicyDataset) -> float:
+        """Loss without noise over every frame (MLP) or every window (LSTM) of `data`, in eval mode."""
+        self.parts.representation.eval()
+        self.parts.net.eval()
+        total = count = 0.0
+        if self.lstm:
+            for idx, valid in data.sequential_windows(self.config.sequence_length):
+                n = float(valid.sum())
+                total += float(self.loss(data, idx, valid, None)) * n
+                count += n
+        else:
+            for start in range(0, len(data), 256):
+                idx = np.arange(start, min(start + 256, len(data)))
+                total += float(self.loss(data, idx, None, None)) * len(idx)
+                count += len(idx)
+        self.parts.representation.train()
+        self.parts.net.train()
+        return total / max(count, 1.0)
+
+
+def _load(
+    paths: list[Path],
+    config: PolicyTrainingConfig,
+    stride: int,
+    descriptor_net: DenseDescriptorNet | None,
+    descriptor_sha: str | None,
+    cache_dir: Path | None,
+) -> PolicyDataset:
+    needs = needs_for(config)
+    episodes = [load_policy_episode(p, config.camera, needs) for p in paths]
+    if descriptor_net is not None:
+        assert descriptor_sha is not None
+        for e in episodes:
+            assert e.rgb is not None
+            e.des = cached_coarse_descriptors(descriptor_net, descriptor_sha, e.path, e.camera.name, e.rgb, cache_dir)
+            e.rgb = None  # the frozen network never runs during training
+    sizes = {(e.camera.name, e.camera.width, e.camera.height) for e in episodes}
+    if len(sizes) > 1:
+        raise ValueError(f"the episodes' policy cameras differ: {sorted(sizes)}")
+    return PolicyDataset(episodes, stride=stride)
+
+
+def train_policy(
+    config: PolicyTrainingConfig,
+    train_paths: list[Path],
+    eval_paths: list[Path],
+    out_dir: Path,
+    resume: dict[str, Any] | None = None,
+    hooks: TrainingHooks | None = None,
+    descriptor_model_path: Path | None = None,
+    descriptor_set: np.ndarray | None = None,
+    cache_dir: Path | None = None,
+) -> dict[str, Any]:
+    """Train the policy `config` describes; writes `out_dir/policy.pt` and returns a summary.
+
+    Args:
+        descriptor_model_path: the descriptor model (dd_2d, dd_3d).
+        descriptor_set: (P, D) descriptors picked by the user (default: sampled from a reference frame).
+        cache_dir: where coarse descriptor images are kept between runs.
+    """
+    hooks = hooks or TrainingHooks()
+    cfg = config.resolve()
+    assert cfg.steps and cfg.lr and cfg.lr_decay and cfg.lr_decay_every and cfg.batch_size
+    if not train_paths:
+        raise ValueError("no training episodes")
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    control_rate = float(EpisodeReader(train_paths[0]).attrs.get("control_rate_hz", 10.0))
+    stride = max(1, round(control_rate / cfg.lstm_rate_hz)) if cfg.policy == "lstm" else 1
+
+    descriptor_net = frozen_net = None
+    sha = None
+    if cfg.uses_descriptors:
+        if descriptor_model_path is None:
+            raise ValueError(f"{cfg.representation} needs a descriptor model")
+        descriptor_net = load_descriptor_model(descriptor_model_path).net
+        sha = file_sha256(descriptor_model_path)
+        if cfg.frozen_descriptors:
+            frozen_net = descriptor_net.requires_grad_(False)
+    t_load = time.perf_counter()
+    train = _load(train_paths, cfg, stride, frozen_net, sha, cache_dir)
+    held_out = _load(eval_paths, cfg, stride, frozen_net, sha, cache_dir) if eval_paths else None
+    hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
+
+    d_set = None
+    if cfg.uses_descriptors and cfg.descriptor_mode != "pretrained_channels":
+        if descriptor_set is not None:
+            d_set = torch.as_tensor(descriptor_set, dtype=torch.float32)
+        elif resume is not None:
+            d_set = torch.as_tensor(resume["descriptor_set"], dtype=torch.float32)
+        elif frozen_net is not None:
+            d_set = _reference_descriptor_set(frozen_net, train.episodes[0], cfg)
+        else:  # dense: sample from the network's own reference descriptor image
+            first = train.episodes[0]
+            assert first.rgb is not None
+            from ml.descriptor_cache import coarse_descriptors
+
+            first.des = coarse_descriptors(descriptor_net, first.rgb[:1])
+            d_set = _reference_descriptor_set(descriptor_net, first, cfg)
+            first.des = None
+    encoder = None
+    if cfg.representation == "ae":
+        encoder = _pretrain_autoencoder(cfg, train, resume, hooks)
+    representation = make_representation(cfg, train.camera, descriptor_net, d_set, encoder)
+    if resume is not None:
+        representation.load_state_dict(resume["representation"])
+        normalization = Normalization.from_json(resume["normalization"], Path("checkpoint"))
+    else:
+        normalization = _fit_normalization(train, representation, rng)
+    net = make_net(cfg, int(normalization.stats["z"][0].shape[0]))
+    parts = _Parts(representation, net, frozen_net)
+    params = list(net.parameters()) + [p for p in representation.parameters() if p.requires_grad]
+    optimizer = torch.optim.RMSprop(params, lr=cfg.lr, alpha=0.9)
+    schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
+    start = 0
+    if resume is not None:
+        net.load_state_dict(resume["net"])
+        optimizer.load_state_dict(resume["optimizer"])
+        schedule.load_state_dict(resume["schedule"])
+        rng.bit_generator.state = resume["rng"]
+        torch.set_rng_state(resume["torch_rng"])
+        start = int(resume["step"])
+        hooks.log(f"resumed policy training at step {start}")
+    fitter = _Fitter(cfg, parts, normalization)
+
+    def state(step: int) -> dict[str, Any]:
+        return {
+            "step": step,
+            "net": net.state_dict(),
+            "representation": representation.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "schedule": schedule.state_dict(),
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "normalization": normalization.to_json(),
+            "descriptor_set": None if d_set is None else d_set.tolist(),
+            "encoder": None if encoder is None else encoder.state_dict(),
+        }
+
+    representation.train()
+    net.train()
+    losses: list[float] = []
+    held_out_loss = None
+    started = time.perf_counter()
+    for step in range(start, cfg.steps):
+        hooks.check(lambda step=step: state(step))
+        if fitter.lstm:
+            idx, valid = train.sample_windows(rng, cfg.batch_size, cfg.sequence_length)
+            loss = fitter.loss(train, idx, valid, rng)
+        else:
+            loss = fitter.loss(train, train.sample_frames(rng, cfg.batch_size), None, rng)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        optimizer.step()
+        schedule.step()
+        losses.append(float(loss.detach()))
+        last = step + 1 == cfg.steps
+        metrics: dict[str, float] = {"progress": (step + 1) / cfg.steps}
+        if (step + 1) % LOG_EVERY == 0 or last:
+            metrics["loss"] = float(np.mean(losses[-LOG_EVERY:]))
+            metrics["lr"] = float(schedule.get_last_lr()[0])
+        if held_out is not None and ((step + 1) % cfg.eval_every == 0 or last):
+            held_out_loss = fitter.held_out_loss(held_out)
+            metrics["held_out_loss"] = held_out_loss
+        hooks.on_metrics(step, metrics)
+        if (step + 1) % cfg.checkpoint_every == 0 and not last:
+            hooks.save_state(step + 1, state(step + 1))
+    elapsed = time.perf_counter() - started
+    representation.eval()
+    net.eval()
+    model = PolicyModel(
+        config=cfg,
+        representation=representation,
+        net=net,
+        normalization=normalization,
+        camera=train.camera,
+        object_name=_object_of(train_paths[0]),
+        control_rate_hz=control_rate,
+        descriptor_net=frozen_net,
+        descriptor_model_path=descriptor_model_path if cfg.uses_descriptors else None,
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = save_policy(model, out_dir / "policy.pt")
+    return {
+        "model_path": str(path),
+        "method": cfg.method,
+        "steps": cfg.steps,
+        "train_frames": len(train),
+        "held_out_frames": 0 if held_out is None else len(held_out),
+        "final_loss": float(np.mean(losses[-LOG_EVERY:])) if losses else None,
+        "held_out_loss": held_out_loss,
+        "steps_per_second": (cfg.steps - start) / elapsed if elapsed > 0 else None,
+        "descriptor_set": None if d_set is None else d_set.tolist(),
+    }
+
+
+def _object_of(path: Path) -> str:
+    from sim.tasks import paper_tasks
+
+    task = str(EpisodeReader(path).attrs["task"])
+    return paper_tasks()[task][0].object
+
+
+def _pretrain_autoencoder(
+    cfg: PolicyTrainingConfig, train: PolicyDataset, resume: dict[str, Any] | None, hooks: TrainingHooks
+) -> Any:
+    """The AE baseline's encoder: pre-trained on the training images (masked reconstruction when asked)."""
+    from ml.spatial_softmax_net import SpatialSoftmaxEncoder, pretrain_autoencoder
+
+    if resume is not None and resume.get("encoder") is not None:
+        encoder = SpatialSoftmaxEncoder(feature_points=cfg.keypoints)
+        encoder.load_state_dict(resume["encoder"])
+        return encoder
+    images = np.concatenate([e.rgb for e in train.episodes if e.rgb is not None])
+    masks = np.concatenate([e.mask for e in train.episodes if e.mask is not None]) if cfg.ae_masked else None
+    hooks.log(f"pre-training the autoencoder on {len(images)} images for {cfg.ae_pretrain_steps} steps")
+
+    def on_step(step: int, loss: float) -> None:
+        if (step + 1) % LOG_EVERY == 0:
+            hooks.on_metrics(step, {"ae_loss": loss, "progress": 0.0})
+
+    auto = pretrain_autoencoder(
+        images, masks, cfg.ae_pretrain_steps, seed=cfg.seed, feature_points=cfg.keypoints, on_step=on_step
+    )
+    return auto.encoder

@@ -1,0 +1,125 @@
+"""Closed-loop rollouts of a trained policy in Drake: one per test configuration, judged by the task's criterion.
+
+The station renders only the policy's camera, at the resolution the policy was trained on. A rollout can be
+recorded as an episode (the policy's keypoints included, under `policy/keypoints`) for replay.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ml.policy import Policy, load_policy
+from sim.episodes import run_episode
+from sim.scenario import Scenario, scenario_for_task
+from sim.simulation import StationSim
+from sim.task_runtime import ObjectConfig
+
+KEYPOINTS_KEY = "policy/keypoints"
+
+
+@dataclass
+class RolloutRecord:
+    """The outcome of one rollout."""
+
+    index: int
+    config: ObjectConfig
+    seed: int
+    success: bool
+    score: float
+    translation_error_m: float
+    rotation_error_deg: float
+    termination: str
+    steps: int
+    wall_time_s: float
+    path: Path | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "index": self.index,
+            "x": self.config.x,
+            "y": self.config.y,
+            "yaw_deg": self.config.yaw_deg,
+            "seed": self.seed,
+            "success": self.success,
+            "score": self.score,
+            "translation_error_m": self.translation_error_m,
+            "rotation_error_deg": self.rotation_error_deg,
+            "termination": self.termination,
+            "steps": self.steps,
+            "wall_time_s": self.wall_time_s,
+            "path": None if self.path is None else str(self.path),
+        }
+
+
+def rollout_scenario(policy: Policy, task: str, disturbances: bool | None = None) -> Scenario:
+    """The task's scenario with only the policy's camera, at the policy's resolution."""
+    cam = policy.model.camera
+    scenario = scenario_for_task(task, render=policy.uses_images)
+    scenario = scenario.with_resolution(cam.width, cam.height)
+    cameras = [c for c in scenario.cameras if c.name == cam.name]
+    if policy.uses_images and not cameras:
+        raise ValueError(f"the task's scenario has no camera {cam.name!r} for this policy")
+    scenario = scenario.model_copy(update={"cameras": cameras})
+    if disturbances is not None:
+        pushes = scenario.task.disturbances.model_copy(update={"enabled": disturbances})
+        scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"disturbances": pushes})})
+    return scenario
+
+
+def run_rollouts(
+    policy_path: Path,
+    task: str,
+    configs: Sequence[tuple[int, ObjectConfig, int]],
+    record_dir: Path | None = None,
+    disturbances: bool | None = None,
+    on_rollout: Callable[[RolloutRecord], None] | None = None,
+) -> list[RolloutRecord]:
+    """Roll the policy out from each (index, configuration, seed); record each as an episode under `record_dir`."""
+    policy = load_policy(policy_path)
+    scenario = rollout_scenario(policy, task, disturbances)
+    sim = StationSim(scenario)
+    records = []
+    try:
+        for index, config, seed in configs:
+            path = None if record_dir is None else record_dir / f"rollout_{index:05d}.zarr"
+
+            def extras() -> dict[str, Any]:
+                points = policy.last_keypoints
+                return {} if points is None else {KEYPOINTS_KEY: np.asarray(points, np.float32)}
+
+            started = time.perf_counter()
+            result = run_episode(
+                sim,
+                config,
+                policy,
+                seed=seed,
+                record_to=path,
+                attrs={"source": "rollout", "policy": str(policy_path)},
+                stop_when_done=False,
+                frame_extras=extras if path is not None else None,
+            )
+            record = RolloutRecord(
+                index=index,
+                config=config,
+                seed=seed,
+                success=bool(result.outcome.success),
+                score=float(result.outcome.score),
+                translation_error_m=float(result.outcome.translation_error_m),
+                rotation_error_deg=float(result.outcome.rotation_error_deg),
+                termination=result.termination,
+                steps=result.steps,
+                wall_time_s=time.perf_counter() - started,
+                path=result.path,
+            )
+            records.append(record)
+            if on_rollout is not None:
+                on_rollout(record)
+    finally:
+        sim.close()
+    return records
