@@ -44,6 +44,7 @@ class DescriptorTrainingConfig(BaseModel):
     split: Literal["train", "test"] = "train"
     episode_ids: list[int] | None = Field(default=None, max_length=100_000, description="Default: all complete.")
     max_episodes: int | None = Field(default=None, ge=2)
+    demos_job_id: int | None = Field(default=None, ge=1, description="Use the episodes this generate_demos job made.")
     held_out_episodes: int = Field(default=2, ge=1, description="Kept out of training for the quality metrics.")
     preset: Literal["cpu", "paper"] = "cpu"
     image_size: tuple[int, int] | None = Field(default=None, description="(width, height) the network sees.")

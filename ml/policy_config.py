@@ -57,6 +57,7 @@ class PolicyTrainingConfig(BaseModel):
     split: Literal["train", "test"] = "train"
     episode_ids: list[int] | None = Field(default=None, max_length=100_000, description="Default: all complete.")
     max_episodes: int | None = Field(default=None, ge=1)
+    demos_job_id: int | None = Field(default=None, ge=1, description="Use the episodes this generate_demos job made.")
     held_out_episodes: int = Field(default=2, ge=0, description="Kept out of training for the held-out loss.")
     representation: Representation = "dd_2d"
     descriptor_mode: DescriptorMode = Field(default="optimize", description="How dd_2d / dd_3d train.")

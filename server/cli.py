@@ -217,6 +217,32 @@ def cmd_train_descriptors(args: argparse.Namespace) -> int:
     return _run_here(_settings(args), "train_descriptors", config)
 
 
+def cmd_train_policy(args: argparse.Namespace) -> int:
+    from server.cli_policy import cmd_train_policy as run
+    from server.cli_policy import policy_config_from_args
+
+    settings = _settings(args)
+    return run(settings, _db(settings), policy_config_from_args(args, _parse_set))
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from server.cli_policy import cmd_eval as run
+
+    settings = _settings(args)
+    config: dict[str, Any] = {"rollouts": args.rollouts, "seed": args.seed, "record": not args.no_record}
+    for key in ("policy_job_id", "policy_artifact_id", "task", "shards", "disturbances"):
+        if getattr(args, key) is not None:
+            config[key] = getattr(args, key)
+    return run(settings, _db(settings), config)
+
+
+def cmd_experiment_compare(args: argparse.Namespace) -> int:
+    from server.cli_policy import cmd_experiment_compare as run
+
+    settings = _settings(args)
+    return run(settings, _db(settings), args)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from server.bench import run_bench
 
@@ -293,6 +319,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int)
     p.add_argument("--config", help="the whole config as JSON")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config field")
+
+    p = add("policy", cmd_train_policy, "train a visuomotor policy on recorded demonstrations", train_sub)
+    p.add_argument("--task", help="task whose demonstrations to use (default reach_tr)")
+    p.add_argument("--representation", choices=["gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e", "e2e_resnet34"])
+    p.add_argument("--policy", choices=["mlp", "lstm"])
+    p.add_argument("--preset", choices=["cpu", "paper"])
+    p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--descriptor-job", dest="descriptor_job_id", type=int, help="train_descriptors job (dd_*)")
+    p.add_argument("--demos-job", dest="demos_job_id", type=int, help="use the episodes of this generate_demos job")
+    p.add_argument("--no-noise", action="store_true", help="switch noise augmentation off")
+    p.add_argument("--config", help="the whole config as JSON")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config field")
+
+    p = add("eval", cmd_eval, "roll a trained policy out on the task's test configurations")
+    p.add_argument("--policy-job", dest="policy_job_id", type=int, help="train_policy job whose policy to evaluate")
+    p.add_argument("--policy-artifact", dest="policy_artifact_id", type=int, help="or the policy artifact id")
+    p.add_argument("--task", help="default: the policy's task")
+    p.add_argument("--rollouts", type=int, default=50)
+    p.add_argument("--seed", type=int, default=1000, help="test configuration i uses seed + i")
+    p.add_argument("--shards", type=int, help="parallel rollout jobs (default: VMC_WORKERS)")
+    p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
+    p.add_argument("--no-record", action="store_true", help="do not record the rollouts as episodes")
+
+    experiment = sub.add_parser("experiment", help="method comparisons", description="method comparisons")
+    experiment_sub = experiment.add_subparsers(dest="experiment_command", required=True, metavar="ACTION")
+    compare_help = "demos -> descriptors -> policies -> evaluations as jobs, then a table like Table I"
+    p = add("compare", cmd_experiment_compare, compare_help, experiment_sub)
+    p.add_argument("--task", default="reach_tr")
+    p.add_argument("--demos", type=int, default=30, help="demonstrations to record")
+    p.add_argument("--demos-job", type=int, help="use this generate_demos job's episodes instead of recording")
+    p.add_argument("--descriptor-job", type=int, help="use this train_descriptors job instead of training one")
+    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument("--methods", help="comma-separated representations (default gt_2d,dd_2d,e2e,ae)")
+    p.add_argument("--policy", choices=["mlp", "lstm"], default="mlp")
+    p.add_argument("--steps", type=int, help="policy training steps (default: the preset's)")
+    p.add_argument("--ablation", choices=["noise"], help="noise: each method with and without noise augmentation")
+    p.add_argument("--rollouts", type=int, default=50)
+    p.add_argument("--shards", type=int, help="parallel rollout jobs per evaluation (default: VMC_WORKERS)")
+    p.add_argument("--seed", type=int, default=0)
 
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
     p.add_argument("name", choices=["queue", "sim", "descriptors"], help="benchmark name")

@@ -74,8 +74,8 @@ def yaw_deg(X: RigidTransform) -> float:
     return float(np.rad2deg(RollPitchYaw(X.rotation()).yaw_angle()))
 
 
-def _score(task: TaskConfig, d_translation_m: float, d_rotation_deg: float) -> float:
-    # Errors in centimetres and degrees, as the paper's Fig. 3 colours them.
+def outcome_score(task: TaskConfig, d_translation_m: float, d_rotation_deg: float) -> float:
+    """The success map colour of a configuration: min(0, eps - (cm + degrees of error)), cut at -2 (Fig. 3)."""
     error = d_translation_m * 100.0 + d_rotation_deg
     return float(max(-2.0, min(0.0, task.score_epsilon - error)))
 
@@ -94,18 +94,22 @@ def judge(
         d_t = float(np.linalg.norm(X_WE.translation() - target.translation()))
         d_r = float(np.rad2deg((target.rotation().inverse() @ X_WE.rotation()).ToAngleAxis().angle()))
         ok = d_t <= (s.max_translation_m or np.inf) and d_r <= (s.max_rotation_deg or np.inf)
-        return Outcome(ok, d_t, d_r, _score(task, d_t, d_r), f"hand {d_t * 100:.2f} cm, {d_r:.2f} deg from target")
+        return Outcome(
+            ok, d_t, d_r, outcome_score(task, d_t, d_r), f"hand {d_t * 100:.2f} cm, {d_r:.2f} deg from target"
+        )
     if task.kind == "push_box":
         line_x = nominal_W[0] + (s.finish_line_x or 0.0)
         beyond = float(X_WO.translation()[0] - line_x)
         d_t = max(0.0, -beyond)
         d_r = abs(yaw_deg(X_WO))
         ok = beyond >= 0.0 and d_r <= (s.max_rotation_deg or np.inf)
-        return Outcome(ok, d_t, d_r, _score(task, d_t, d_r), f"{beyond * 100:+.1f} cm past the line, yaw {d_r:.2f} deg")
+        return Outcome(
+            ok, d_t, d_r, outcome_score(task, d_t, d_r), f"{beyond * 100:+.1f} cm past the line, yaw {d_r:.2f} deg"
+        )
     goal = np.asarray(push_goal_W(task, nominal_W))
     d_t = float(np.linalg.norm(X_WO.translation()[:2] - goal[:2]))
     ok = d_t <= (s.max_translation_m or np.inf)
-    return Outcome(ok, d_t, 0.0, _score(task, d_t, 0.0), f"plate centre {d_t * 100:.2f} cm from the goal")
+    return Outcome(ok, d_t, 0.0, outcome_score(task, d_t, 0.0), f"plate centre {d_t * 100:.2f} cm from the goal")
 
 
 def push_goal_W(task: TaskConfig, nominal_W: tuple[float, float, float]) -> tuple[float, float]:

@@ -9,7 +9,7 @@ from ml.descriptor_config import DescriptorTrainingConfig
 from server.errors import InvalidInputError
 from server.queue.context import JobContext
 from server.queue.registry import register
-from server.services.episode_sets import select_episodes
+from server.services.episode_sets import demo_episode_ids, select_episodes
 
 
 @register("train_descriptors", DescriptorTrainingConfig, "Train dense descriptors on demonstrations (no extra data).")
@@ -18,7 +18,8 @@ def run(config: DescriptorTrainingConfig, ctx: JobContext) -> dict[str, Any]:
     from ml.descriptor_training import TrainingHooks, train_descriptors
 
     cfg = config.resolve()
-    chosen = select_episodes(ctx.db, ctx.data_dir, cfg.task, cfg.split, cfg.episode_ids, cfg.max_episodes)
+    ids = demo_episode_ids(ctx.db, cfg.demos_job_id, cfg.episode_ids)
+    chosen = select_episodes(ctx.db, ctx.data_dir, cfg.task, cfg.split, ids, cfg.max_episodes)
     if len(chosen) <= cfg.held_out_episodes:
         raise InvalidInputError(
             "config.episode_ids",

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from server.db.models import Artifact
-from server.errors import NotFoundError
+from server.db.models import Artifact, Job, JobStatus
+from server.errors import InvalidInputError, NotFoundError
 
 
 def get(session: Session, artifact_id: int) -> Artifact:
@@ -24,3 +25,32 @@ def resolve_file(data_dir: Path, relative: str) -> Path:
     if not path.is_relative_to(root) or not path.is_file():
         raise NotFoundError("file", repr(relative))
     return path
+
+
+def job_artifact(session: Session, data_dir: Path, job_id: int, kind: str, field: str) -> tuple[Artifact, Path]:
+    """The newest artifact of `kind` made by job `job_id`, and its file; errors name the config `field`."""
+    job = session.get(Job, job_id)
+    if job is None:
+        raise InvalidInputError(field, f"no job with id {job_id}")
+    artifact = session.scalars(
+        select(Artifact).where(Artifact.job_id == job_id, Artifact.kind == kind).order_by(Artifact.id.desc())
+    ).first()
+    if artifact is None:
+        raise InvalidInputError(field, f"job {job_id} ({job.kind}, {job.status.value}) has no {kind} artifact")
+    try:
+        return artifact, resolve_file(data_dir, artifact.path)
+    except NotFoundError:
+        raise InvalidInputError(field, f"the {kind} file of job {job_id} is missing: {artifact.path}") from None
+
+
+def newest_job_artifact(
+    session: Session, data_dir: Path, job_kind: str, task: str, kind: str, field: str
+) -> tuple[Artifact, Path]:
+    """The newest artifact of `kind` from a succeeded `job_kind` job on `task`."""
+    jobs = session.scalars(
+        select(Job).where(Job.kind == job_kind, Job.status == JobStatus.succeeded).order_by(Job.id.desc())
+    )
+    for job in jobs:
+        if job.config.get("task") == task:
+            return job_artifact(session, data_dir, job.id, kind, field)
+    raise InvalidInputError(field, f"no succeeded {job_kind} job for task {task!r}; run one or name a job id")

@@ -1,0 +1,189 @@
+"""`vmc train policy`, `vmc eval` and `vmc experiment compare`: policy jobs run from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from server.db.engine import Database
+from server.settings import Settings
+
+DEFAULT_METHODS = ("gt_2d", "dd_2d", "e2e", "ae")
+
+
+def _bar(settings: Settings, db: Database, roots: list[int], helpers: int) -> dict[int, Any]:
+    from tqdm import tqdm
+
+    from server.job_runner import run_tree
+
+    with tqdm(total=1000, bar_format="{desc} {bar}| {postfix}") as bar:
+
+        def show(job_id: int, kind: str, fraction: float, message: str | None) -> None:
+            bar.set_description_str(f"{kind} (job {job_id})")
+            bar.n = int(1000 * fraction)
+            bar.set_postfix_str(message or "", refresh=True)
+
+        return run_tree(settings, db, roots, helpers, show)
+
+
+def _submit(db: Database, kind: str, config: dict[str, Any], depends_on: list[int] | None = None) -> int:
+    from server.schemas.jobs import JobCreate
+    from server.services import jobs
+
+    with db.write() as s:
+        return jobs.submit(s, JobCreate(kind=kind, config=config, depends_on=depends_on or [])).id
+
+
+def policy_config_from_args(args: argparse.Namespace, parse_set: Any) -> dict[str, Any]:
+    config: dict[str, Any] = json.loads(args.config) if args.config else {}
+    config.update(parse_set(args.set or []))
+    for key in ("task", "representation", "policy", "preset", "steps", "seed", "descriptor_job_id", "demos_job_id"):
+        if getattr(args, key, None) is not None:
+            config[key] = getattr(args, key)
+    if args.no_noise:
+        config["noise"] = {**config.get("noise", {}), "enabled": False}
+    return config
+
+
+def cmd_train_policy(settings: Settings, db: Database, config: dict[str, Any]) -> int:
+    job_id = _submit(db, "train_policy", config)
+    jobs = _bar(settings, db, [job_id], 0)
+    job = jobs[job_id]
+    result = job.result or {}
+    print(json.dumps({"job": job_id, "status": job.status, "message": job.message, "result": result}, default=str))
+    return 0 if job.status == "succeeded" else 1
+
+
+def _evaluation_summary(db: Database, jobs: dict[int, Any]) -> dict[str, Any] | None:
+    summaries = [j for j in jobs.values() if j.kind == "summarize_evaluation"]
+    if not summaries or summaries[-1].result is None:
+        return None
+    return dict(summaries[-1].result)
+
+
+def cmd_eval(settings: Settings, db: Database, config: dict[str, Any]) -> int:
+    shards = int(config.get("shards") or max(1, settings.workers))
+    config["shards"] = shards
+    job_id = _submit(db, "evaluate", config)
+    jobs = _bar(settings, db, [job_id], shards - 1)
+    summary = _evaluation_summary(db, jobs)
+    failed = [f"job {j.id} ({j.kind}): {j.error}" for j in jobs.values() if j.status != "succeeded"]
+    print(json.dumps({"job": job_id, "summary": summary, "failed": failed}, default=str))
+    return 0 if summary is not None and not failed else 1
+
+
+def _methods(args: argparse.Namespace) -> list[dict[str, Any]]:
+    names = [m.strip() for m in (args.methods or ",".join(DEFAULT_METHODS)).split(",") if m.strip()]
+    variants = []
+    for name in names:
+        variants.append({"representation": name})
+        if args.ablation == "noise":
+            variants.append({"representation": name, "noise": {"enabled": False}})
+    return variants
+
+
+def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Namespace) -> int:
+    """Demonstrations -> descriptors -> one policy per method -> evaluations, as dependent jobs; then the table."""
+    from ml.policy_config import DESCRIPTOR_REPRESENTATIONS
+
+    variants = _methods(args)
+    common = {"task": args.task, "preset": args.preset, "policy": args.policy, "seed": args.seed}
+    if args.steps is not None:
+        common["steps"] = args.steps
+    demos_job = args.demos_job
+    if demos_job is None:
+        demos_cfg = {"task": args.task, "episodes": args.demos, "split": "train", "seed": args.seed}
+        demos_job = _submit(db, "generate_demos", demos_cfg)
+    descriptor_job = args.descriptor_job
+    needs_descriptors = any(v["representation"] in DESCRIPTOR_REPRESENTATIONS for v in variants)
+    if needs_descriptors and descriptor_job is None:
+        descriptor_cfg = {"task": args.task, "preset": args.preset, "demos_job_id": demos_job}
+        descriptor_job = _submit(db, "train_descriptors", descriptor_cfg, [demos_job])
+    evaluations = []
+    for variant in variants:
+        cfg = {**common, **variant, "demos_job_id": demos_job}
+        parents = [demos_job]
+        if variant["representation"] in DESCRIPTOR_REPRESENTATIONS:
+            cfg["descriptor_job_id"] = descriptor_job
+            parents.append(descriptor_job)
+        policy_job = _submit(db, "train_policy", cfg, parents)
+        eval_cfg = {"policy_job_id": policy_job, "rollouts": args.rollouts, "shards": args.shards or settings.workers}
+        evaluations.append((variant, policy_job, _submit(db, "evaluate", eval_cfg, [policy_job])))
+    roots = [demos_job] + ([descriptor_job] if descriptor_job else [])
+    jobs = _bar(settings, db, roots, max(0, (args.shards or settings.workers) - 1))
+    table = compare_table(db, args.task, evaluations, jobs)
+    stored = store_table(db, settings.data_dir, table)
+    print(table["markdown"])
+    print(json.dumps({**{k: v for k, v in table.items() if k != "markdown"}, "stored": stored}, default=str))
+    return 0 if all(r["success_rate"] is not None for r in table["rows"]) else 1
+
+
+def compare_table(db: Database, task: str, evaluations: list[Any], jobs: dict[int, Any]) -> dict[str, Any]:
+    """Rows shaped like the paper's Table I: method, success %, its 95 % interval, rollouts."""
+    from server.db.models import Evaluation
+
+    rows = []
+    for variant, policy_job, eval_job in evaluations:
+        result = jobs.get(eval_job)
+        evaluation_id = (result.result or {}).get("evaluation_id") if result is not None else None
+        row: dict[str, Any] = {
+            "representation": variant["representation"],
+            "noise": variant.get("noise", {}).get("enabled", True),
+            "policy_job_id": policy_job,
+            "evaluate_job_id": eval_job,
+            "evaluation_id": evaluation_id,
+            "method": None,
+            "success_rate": None,
+            "ci95": None,
+            "rollouts": 0,
+        }
+        if evaluation_id is not None:
+            with db.read() as s:
+                ev = s.get(Evaluation, evaluation_id)
+                if ev is not None:
+                    row.update(
+                        method=ev.method,
+                        success_rate=ev.success_rate,
+                        ci95=ev.config.get("ci95"),
+                        rollouts=ev.rollout_count,
+                    )
+        rows.append(row)
+    lines = [f"| method | {task} success % | 95 % interval | rollouts |", "|---|---|---|---|"]
+    for r in rows:
+        rate = "-" if r["success_rate"] is None else f"{100 * r['success_rate']:.1f}"
+        ci = "-" if not r["ci95"] else f"{100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f}"
+        lines.append(f"| {r['method'] or r['representation']} | {rate} | {ci} | {r['rollouts']} |")
+    return {"task": task, "rows": rows, "markdown": "\n".join(lines)}
+
+
+def store_table(db: Database, data_dir: Path, table: dict[str, Any]) -> dict[str, Any]:
+    """Write the table as JSON and Markdown under `experiments/` and register both as artifacts."""
+    from server.db.models import Artifact
+    from sim.atomic_io import atomic_write_bytes
+
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    folder = data_dir.resolve() / "experiments"
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "json": folder / f"compare_{table['task']}_{stamp}.json",
+        "markdown": folder / f"compare_{table['task']}_{stamp}.md",
+    }
+    atomic_write_bytes(paths["json"], json.dumps(table, default=str).encode())
+    atomic_write_bytes(paths["markdown"], (table["markdown"] + "\n").encode())
+    ids = {}
+    with db.write() as s:
+        for fmt, path in paths.items():
+            artifact = Artifact(
+                job_id=None,
+                kind="comparison",
+                path=str(path.relative_to(data_dir.resolve())),
+                size_bytes=path.stat().st_size,
+                meta={"task": table["task"], "format": fmt},
+            )
+            s.add(artifact)
+            s.flush()
+            ids[fmt] = artifact.id
+    return {"artifact_ids": ids, "paths": {k: str(v) for k, v in paths.items()}}

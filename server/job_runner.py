@@ -1,0 +1,77 @@
+"""Run a job and everything that depends on it from the command line, with helper worker processes.
+
+The jobs go through the queue like any other (they show in the dashboard); this process works on them itself
+and `helpers` extra `vmc worker` processes take the ones it is not running, so an evaluation's shards roll out
+side by side. The helpers are stopped (releasing whatever they hold) when the tree is done.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+from sqlalchemy import select
+
+from server.db.engine import Database
+from server.db.models import Job, JobDependency, JobStatus
+from server.settings import Settings
+
+FINISHED = (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
+POLL_S = 1.0
+
+
+def descendants(db: Database, roots: list[int]) -> list[int]:
+    """Every job that depends, directly or not, on one of `roots` (roots included), in id order."""
+    seen = set(roots)
+    frontier = list(roots)
+    with db.read() as s:
+        while frontier:
+            children = s.scalars(select(JobDependency.job_id).where(JobDependency.parent_id.in_(frontier))).all()
+            frontier = [c for c in children if c not in seen]
+            seen.update(frontier)
+    return sorted(seen)
+
+
+def run_tree(
+    settings: Settings,
+    db: Database,
+    roots: list[int],
+    helpers: int = 0,
+    on_progress: Callable[[int, str, float, str | None], None] | None = None,
+) -> dict[int, Job]:
+    """Run `roots` and their descendants to the end; returns every job of the tree by id (detached rows)."""
+    from server.queue.worker import Worker
+    from server.supervisor import WorkerPool
+
+    pool = WorkerPool(settings, helpers) if helpers > 0 else None
+    current: dict[str, object] = {"id": 0, "kind": ""}
+
+    def show(fraction: float, message: str | None) -> None:
+        if on_progress is not None:
+            on_progress(int(current["id"]), str(current["kind"]), fraction, message)  # type: ignore[call-overload]
+
+    worker = Worker(settings, db, on_progress=show)
+    worker.install_signal_handlers()
+    if pool is not None:
+        pool.start()
+    try:
+        while True:
+            tree = descendants(db, roots)
+            with db.read() as s:
+                jobs = {j.id: j for j in s.scalars(select(Job).where(Job.id.in_(tree)))}
+                s.expunge_all()
+            waiting = [j for j in jobs.values() if j.status not in FINISHED]
+            if not waiting:
+                return jobs
+            ran = False
+            for job in sorted(waiting, key=lambda j: j.id):
+                if job.status is JobStatus.queued:
+                    current.update(id=job.id, kind=job.kind)
+                    if worker.run_one(job.id):
+                        ran = True
+                        break
+            if not ran:
+                time.sleep(POLL_S)  # the rest is running in a helper, or waits for a parent there
+    finally:
+        if pool is not None:
+            pool.stop()

@@ -1,0 +1,126 @@
+"""Closed-loop evaluation as jobs: `evaluate` fans out into `evaluate_rollouts` shards and a summary job.
+
+`evaluate` creates the evaluation row and queues one shard job per worker (each rolls out every `shards`-th test
+configuration) and a `summarize_evaluation` job that depends on all of them. Shards write one rollout row as each
+rollout ends, so a shard restarted after its worker died skips the rollouts already done.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.errors import InvalidInputError
+from server.queue.context import JobContext
+from server.queue.registry import register
+from server.schemas.jobs import JobCreate
+from server.services import artifacts as artifact_service
+from server.services import jobs as job_service
+from server.services import policy_evaluations as evals
+
+
+class EvaluateConfig(BaseModel):
+    """Which policy, how many test configurations, how to spread them."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    policy_job_id: int | None = Field(default=None, ge=1, description="train_policy job whose policy to evaluate.")
+    policy_artifact_id: int | None = Field(default=None, ge=1, description="Or the policy artifact itself.")
+    task: str | None = Field(default=None, max_length=100, description="Default: the task the policy learned.")
+    rollouts: int = Field(default=50, ge=1, le=10_000, description="Test configurations (uniform test split).")
+    seed: int = Field(default=1000, ge=0, le=2**31 - 1, description="Configuration i and its pushes use seed + i.")
+    shards: int = Field(default=0, ge=0, le=64, description="Parallel shard jobs (0: one per local worker).")
+    disturbances: bool | None = Field(default=None, description="Override the task's pushes on/off.")
+    record: bool = Field(default=True, description="Record each rollout as an episode for replay.")
+    method: str | None = Field(default=None, max_length=100, description="Label in tables (default: the policy's).")
+
+
+class RolloutShardConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    evaluation_id: int = Field(ge=1)
+    shard: int = Field(default=0, ge=0)
+    shards: int = Field(default=1, ge=1)
+
+
+class SummaryConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    evaluation_id: int = Field(ge=1)
+
+
+def _policy_artifact(config: EvaluateConfig, ctx: JobContext) -> tuple[int, Path, dict[str, Any]]:
+    with ctx.db.read() as s:
+        if config.policy_artifact_id is not None:
+            artifact = artifact_service.get(s, config.policy_artifact_id)
+            if artifact.kind != "policy":
+                raise InvalidInputError("config.policy_artifact_id", f"artifact {artifact.id} is a {artifact.kind}")
+            path = artifact_service.resolve_file(ctx.data_dir, artifact.path)
+        elif config.policy_job_id is not None:
+            artifact, path = artifact_service.job_artifact(
+                s, ctx.data_dir, config.policy_job_id, "policy", "config.policy_job_id"
+            )
+        else:
+            raise InvalidInputError("config.policy_job_id", "name the policy: policy_job_id or policy_artifact_id")
+        return artifact.id, path, dict(artifact.meta)
+
+
+@register("evaluate", EvaluateConfig, "Roll a trained policy out on the task's test configurations.")
+def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
+    """Create the evaluation and queue its shard jobs and summary job."""
+    from server.settings import Settings
+
+    artifact_id, _path, meta = _policy_artifact(config, ctx)
+    policy_config = dict(meta.get("config", {}))
+    task = config.task or str(policy_config.get("task", ""))
+    shards = min(config.shards or max(1, Settings().workers), config.rollouts)
+    resolved = config.model_copy(update={"task": task, "shards": shards, "policy_artifact_id": artifact_id})
+    method = config.method or str(meta.get("method", "policy"))
+    evaluation_id = evals.create_evaluation(ctx.db, ctx.job_id, task, method, artifact_id, resolved, meta)
+    with ctx.db.write() as s:
+        shard_ids = [
+            job_service.submit(
+                s,
+                JobCreate(
+                    kind="evaluate_rollouts",
+                    config={"evaluation_id": evaluation_id, "shard": i, "shards": shards},
+                    depends_on=[ctx.job_id],
+                ),
+            ).id
+            for i in range(shards)
+        ]
+        summary = job_service.submit(
+            s, JobCreate(kind="summarize_evaluation", config={"evaluation_id": evaluation_id}, depends_on=shard_ids)
+        )
+        summary_id = summary.id
+    ctx.log(f"evaluation {evaluation_id}: {config.rollouts} rollouts in {shards} shard job(s) {shard_ids}")
+    return {"evaluation_id": evaluation_id, "shard_job_ids": shard_ids, "summary_job_id": summary_id}
+
+
+@register("evaluate_rollouts", RolloutShardConfig, "One shard of an evaluation's rollouts (queued by evaluate).")
+def run_shard(config: RolloutShardConfig, ctx: JobContext) -> dict[str, Any]:
+    """Roll out this shard's configurations that have no rollout row yet."""
+    from ml.rollouts import RolloutRecord, run_rollouts
+
+    plan = evals.shard_plan(ctx.db, ctx.data_dir, config.evaluation_id, config.shard, config.shards)
+    todo = plan.todo
+    ctx.log(f"shard {config.shard}/{config.shards}: {len(todo)} rollouts to run, {plan.done} already done")
+    finished = 0
+
+    def on_rollout(record: RolloutRecord) -> None:
+        nonlocal finished
+        evals.store_rollout(ctx.db, ctx.data_dir, plan, record)
+        finished += 1
+        ctx.progress(finished / max(len(todo), 1), f"{finished}/{len(todo)} rollouts")
+        ctx.check()
+
+    run_rollouts(plan.policy_path, plan.task, todo, plan.record_dir, plan.disturbances, on_rollout)
+    return {"evaluation_id": config.evaluation_id, "rollouts": finished, "skipped": plan.done}
+
+
+@register("summarize_evaluation", SummaryConfig, "Success rate, confidence interval and success map of an evaluation.")
+def run_summary(config: SummaryConfig, ctx: JobContext) -> dict[str, Any]:
+    """Aggregate the rollouts; write the success map (JSON and PNG) as artifacts."""
+    return evals.summarize(ctx, config.evaluation_id)

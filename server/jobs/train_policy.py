@@ -1,0 +1,117 @@
+"""`train_policy`: a behaviour-cloning policy on demonstrations, with its lineage stored beside the model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from ml.policy_config import PolicyTrainingConfig
+from server.errors import InvalidInputError
+from server.queue.context import JobContext
+from server.queue.registry import register
+from server.services import artifacts as artifact_service
+from server.services.episode_sets import demo_episode_ids, select_episodes
+
+DESCRIPTOR_IMAGE_CACHE = Path("cache") / "descriptor_images"
+
+
+def _descriptor_model(cfg: PolicyTrainingConfig, ctx: JobContext) -> tuple[int | None, Path | None]:
+    if not cfg.uses_descriptors:
+        return None, None
+    with ctx.db.read() as s:
+        if cfg.descriptor_job_id is not None:
+            artifact, path = artifact_service.job_artifact(
+                s, ctx.data_dir, cfg.descriptor_job_id, "descriptor_model", "config.descriptor_job_id"
+            )
+        else:
+            artifact, path = artifact_service.newest_job_artifact(
+                s, ctx.data_dir, "train_descriptors", cfg.task, "descriptor_model", "config.descriptor_job_id"
+            )
+        return artifact.id, path
+
+
+def _descriptor_set(cfg: PolicyTrainingConfig, ctx: JobContext) -> list[list[float]] | None:
+    """A picked descriptor set: a JSON artifact {"descriptors": [[...], ...]}."""
+    if cfg.descriptor_set_artifact_id is None:
+        return None
+    field = "config.descriptor_set_artifact_id"
+    with ctx.db.read() as s:
+        try:
+            artifact = artifact_service.get(s, cfg.descriptor_set_artifact_id)
+            path = artifact_service.resolve_file(ctx.data_dir, artifact.path)
+        except Exception:
+            raise InvalidInputError(field, f"no descriptor set artifact {cfg.descriptor_set_artifact_id}") from None
+    try:
+        descriptors = json.loads(path.read_text())["descriptors"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InvalidInputError(field, f"{artifact.path} is not a descriptor set: {e}") from None
+    if not isinstance(descriptors, list) or not descriptors:
+        raise InvalidInputError(field, f"{artifact.path} holds no descriptors")
+    return [[float(v) for v in row] for row in descriptors]
+
+
+@register("train_policy", PolicyTrainingConfig, "Train a visuomotor policy (MLP or LSTM) on demonstrations.")
+def run(config: PolicyTrainingConfig, ctx: JobContext) -> dict[str, Any]:
+    """Train on the selected demonstrations minus the held-out ones; register the policy with its lineage."""
+    import numpy as np
+
+    from ml.descriptor_training import TrainingHooks
+    from ml.policy_training import train_policy
+
+    cfg = config.resolve()
+    ids = demo_episode_ids(ctx.db, cfg.demos_job_id, cfg.episode_ids)
+    chosen = select_episodes(ctx.db, ctx.data_dir, cfg.task, cfg.split, ids, cfg.max_episodes)
+    if len(chosen) <= cfg.held_out_episodes:
+        raise InvalidInputError(
+            "config.episode_ids",
+            f"{len(chosen)} usable demonstrations of {cfg.task!r}/{cfg.split}; need more than the "
+            f"{cfg.held_out_episodes} held out",
+        )
+    held = cfg.held_out_episodes
+    train, held_out = (chosen[:-held], chosen[-held:]) if held else (chosen, [])
+    descriptor_artifact_id, descriptor_path = _descriptor_model(cfg, ctx)
+    picked = _descriptor_set(cfg, ctx)
+    ctx.log(f"training {cfg.method} on episodes {[i for i, _ in train]}, held out {[i for i, _ in held_out]}")
+
+    def on_metrics(step: int, metrics: dict[str, float]) -> None:
+        if "loss" in metrics:
+            ctx.progress(0.98 * metrics["progress"], f"step {step + 1}/{cfg.steps}, loss {metrics['loss']:.4f}")
+        for name, value in metrics.items():
+            if name != "progress":
+                ctx.metric(step, name, value)
+
+    def save_state(step: int, state: dict[str, Any]) -> None:
+        ctx.save_checkpoint(step, state)
+
+    hooks = TrainingHooks(
+        on_metrics=on_metrics,
+        save_state=save_state,
+        check=lambda checkpoint: ctx.check(checkpoint=checkpoint),
+        log=ctx.log,
+    )
+    result = train_policy(
+        cfg,
+        [p for _, p in train],
+        [p for _, p in held_out],
+        ctx.job_dir,
+        ctx.load_checkpoint(),
+        hooks,
+        descriptor_model_path=descriptor_path,
+        descriptor_set=None if picked is None else np.asarray(picked, np.float32),
+        cache_dir=ctx.data_dir / DESCRIPTOR_IMAGE_CACHE,
+    )
+    lineage = {
+        "train_episode_ids": [i for i, _ in train],
+        "held_out_episode_ids": [i for i, _ in held_out],
+        "descriptor_model_artifact_id": descriptor_artifact_id,
+        "descriptor_set_artifact_id": cfg.descriptor_set_artifact_id,
+        "descriptor_set": result.pop("descriptor_set"),
+        "seed": cfg.seed,
+    }
+    result["policy_artifact_id"] = ctx.add_artifact(
+        "policy", Path(result["model_path"]), {"config": cfg.model_dump(mode="json"), "method": cfg.method, **lineage}
+    )
+    result.update(lineage)
+    result["config"] = cfg.model_dump(mode="json")
+    return result

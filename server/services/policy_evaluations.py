@@ -1,0 +1,195 @@
+"""Evaluations run by the job queue: the evaluation row, each shard's work, the rollout rows, the summary."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from pydantic import BaseModel
+from sqlalchemy import select
+
+from server.db.engine import Database
+from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus, Evaluation, Rollout
+from server.errors import InvalidInputError
+from server.services import artifacts as artifact_service
+from server.services import tasks as task_service
+
+if TYPE_CHECKING:
+    from ml.rollouts import RolloutRecord
+    from server.queue.context import JobContext
+    from sim.task_runtime import ObjectConfig
+
+
+def create_evaluation(
+    db: Database, job_id: int, task: str, method: str, policy_artifact_id: int, config: BaseModel, meta: dict[str, Any]
+) -> int:
+    """The evaluation row (no rollouts yet); its config holds the evaluation settings and the policy's lineage."""
+    with db.write() as s:
+        try:
+            task_id = task_service.get_by_name(s, task).id
+        except Exception:
+            raise InvalidInputError("config.task", f"no task named {task!r}") from None
+        evaluation = Evaluation(
+            task_id=task_id,
+            job_id=job_id,
+            method=method,
+            policy_artifact_id=policy_artifact_id,
+            config={
+                **config.model_dump(mode="json"),
+                "status": "running",
+                "train_episode_ids": list(meta.get("train_episode_ids", [])),
+            },
+        )
+        s.add(evaluation)
+        s.flush()
+        return evaluation.id
+
+
+@dataclass
+class ShardPlan:
+    evaluation_id: int
+    task: str
+    task_id: int
+    policy_path: Path
+    todo: list[tuple[int, ObjectConfig, int]]  # (index, configuration, seed)
+    done: int
+    record_dir: Path | None
+    disturbances: bool | None
+
+
+def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, shards: int) -> ShardPlan:
+    """This shard's test configurations that have no rollout row yet."""
+    from sim.scenario import scenario_for_task
+    from sim.task_runtime import configurations
+
+    with db.read() as s:
+        evaluation = s.get(Evaluation, evaluation_id)
+        if evaluation is None:
+            raise InvalidInputError("config.evaluation_id", f"no evaluation with id {evaluation_id}")
+        cfg = dict(evaluation.config)
+        if evaluation.policy_artifact_id is None:
+            raise InvalidInputError("config.evaluation_id", f"evaluation {evaluation_id} names no policy")
+        artifact = artifact_service.get(s, evaluation.policy_artifact_id)
+        policy_path = artifact_service.resolve_file(data_dir, artifact.path)
+        done = set(s.scalars(select(Rollout.index).where(Rollout.evaluation_id == evaluation_id)))
+        task_id = evaluation.task_id
+    task = str(cfg["task"])
+    seed, count = int(cfg["seed"]), int(cfg["rollouts"])
+    all_configs = configurations(scenario_for_task(task, render=False).task, "test", seed, count)
+    mine = [i for i in range(count) if i % shards == shard]
+    todo = [(i, all_configs[i], seed + i) for i in mine if i not in done]
+    record_dir = data_dir / "episodes" / task / "rollouts" / f"evaluation_{evaluation_id}" if cfg["record"] else None
+    return ShardPlan(
+        evaluation_id, task, task_id, policy_path, todo, len(mine) - len(todo), record_dir, cfg.get("disturbances")
+    )
+
+
+def store_rollout(db: Database, data_dir: Path, plan: ShardPlan, record: RolloutRecord) -> int:
+    """The rollout row (and the episode row of its recording); returns the rollout id."""
+    with db.write() as s:
+        episode_id = None
+        if record.path is not None:
+            episode = Episode(
+                task_id=plan.task_id,
+                source=EpisodeSource.policy,
+                split=EpisodeSplit.test,
+                status=EpisodeStatus.complete,
+                success=record.success,
+                frame_count=record.steps,
+                duration_s=record.steps * 0.1,
+                store_path=str(record.path.resolve().relative_to(data_dir.resolve())),
+                object_x=record.config.x,
+                object_y=record.config.y,
+                object_yaw_deg=record.config.yaw_deg,
+                seed=record.seed,
+            )
+            s.add(episode)
+            s.flush()
+            episode_id = episode.id
+        rollout = Rollout(
+            evaluation_id=plan.evaluation_id,
+            index=record.index,
+            object_x=record.config.x,
+            object_y=record.config.y,
+            object_yaw_deg=record.config.yaw_deg,
+            success=record.success,
+            translation_error_m=record.translation_error_m,
+            rotation_error_deg=record.rotation_error_deg,
+            termination=record.termination,
+            episode_id=episode_id,
+        )
+        s.add(rollout)
+        s.flush()
+        return rollout.id
+
+
+def summarize(ctx: JobContext, evaluation_id: int) -> dict[str, Any]:
+    """Success count and rate with a 95 % Wilson interval, and the success map (JSON + PNG artifacts)."""
+    from ml.success_map import success_map_data, success_map_png, wilson_interval
+    from sim.atomic_io import atomic_write_bytes
+    from sim.scenario import scenario_for_task
+    from sim.task_runtime import outcome_score
+
+    with ctx.db.read() as s:
+        evaluation = s.get(Evaluation, evaluation_id)
+        if evaluation is None:
+            raise InvalidInputError("config.evaluation_id", f"no evaluation with id {evaluation_id}")
+        cfg = dict(evaluation.config)
+        rows = list(s.scalars(select(Rollout).where(Rollout.evaluation_id == evaluation_id).order_by(Rollout.index)))
+        train_ids = [int(i) for i in cfg.get("train_episode_ids", [])]
+        train = list(s.scalars(select(Episode).where(Episode.id.in_(train_ids)))) if train_ids else []
+        method = evaluation.method
+    task = scenario_for_task(str(cfg["task"]), render=False).task
+    rollouts = [
+        {
+            "index": r.index,
+            "x": r.object_x,
+            "y": r.object_y,
+            "yaw_deg": r.object_yaw_deg,
+            "success": r.success,
+            "score": outcome_score(task, r.translation_error_m or 0.0, r.rotation_error_deg or 0.0),
+            "translation_error_m": r.translation_error_m,
+            "rotation_error_deg": r.rotation_error_deg,
+            "rollout_id": r.id,
+            "episode_id": r.episode_id,
+        }
+        for r in rows
+    ]
+    train_configs = [
+        {"x": e.object_x or 0.0, "y": e.object_y or 0.0, "yaw_deg": e.object_yaw_deg or 0.0} for e in train
+    ]
+    successes = sum(r.success for r in rows)
+    low, high = wilson_interval(successes, len(rows))
+    data = success_map_data(str(cfg["task"]), rollouts, train_configs)
+    data.update({"evaluation_id": evaluation_id, "method": method, "ci95": [low, high]})
+    for point, rollout in zip(data["points"], rollouts, strict=True):
+        point["rollout_id"], point["episode_id"] = rollout["rollout_id"], rollout["episode_id"]
+    ctx.job_dir.mkdir(parents=True, exist_ok=True)
+    json_path = ctx.job_dir / "success_map.json"
+    atomic_write_bytes(json_path, json.dumps(data).encode())
+    png_path = success_map_png(data, ctx.job_dir / "success_map.png", title=f"{method} on {cfg['task']}")
+    json_id = ctx.add_artifact("success_map", json_path, {"evaluation_id": evaluation_id, "format": "json"})
+    png_id = ctx.add_artifact("success_map", png_path, {"evaluation_id": evaluation_id, "format": "png"})
+    rate = successes / len(rows) if rows else None
+    summary = {
+        "status": "done",
+        "ci95": [low, high],
+        "success_map_artifact_id": json_id,
+        "success_map_png_artifact_id": png_id,
+    }
+    with ctx.db.write() as s:
+        evaluation = s.get(Evaluation, evaluation_id)
+        assert evaluation is not None
+        evaluation.rollout_count = len(rows)
+        evaluation.success_count = successes
+        evaluation.success_rate = rate
+        evaluation.config = {**dict(evaluation.config), **summary}
+    return {
+        "evaluation_id": evaluation_id,
+        "rollouts": len(rows),
+        "successes": successes,
+        "success_rate": rate,
+        **summary,
+    }
