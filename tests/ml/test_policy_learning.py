@@ -1,0 +1,158 @@
+"""Policy learning: targets and noise augmentation, the loss, what trains, policy files, the runtime policy."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from pydrake.math import RigidTransform
+
+from ml.behavior_cloning import actions_from_setpoints, bc_loss, perturb_hand, robot_observations
+from ml.descriptor_cache import cached_coarse_descriptors
+from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
+from ml.policy import Policy, PolicyFileError, load_policy, load_policy_model
+from ml.policy_config import PolicyTrainingConfig
+from ml.policy_data import GT_2D, GT_3D, PolicyDataset, load_policy_episode
+from ml.policy_training import train_policy
+from ml.representations import DescriptorKeypoints
+from sim.commands import setpoint_from_action
+from sim.episode_store import EpisodeReader
+from sim.scenario import scenario_for_task
+from sim.simulation import StationSim
+from sim.task_runtime import ObjectConfig
+
+
+def _dataset(paths: list[Path], stride: int = 1) -> PolicyDataset:
+    return PolicyDataset([load_policy_episode(p, None, {GT_2D, GT_3D}) for p in paths], stride=stride)
+
+
+def test_recomputed_observations_and_actions_match_the_recording(reach_episodes: list[Path]) -> None:
+    data = _dataset(reach_episodes)
+    o_robot, action = data.robot_and_action(np.arange(len(data)))
+    recorded = np.concatenate([EpisodeReader(p).array("o_robot") for p in reach_episodes])
+    recorded_action = np.concatenate([EpisodeReader(p).array("action") for p in reach_episodes])
+    np.testing.assert_allclose(o_robot, recorded, atol=1e-6)
+    np.testing.assert_allclose(action, recorded_action, atol=1e-6)
+
+
+def test_noise_augmentation_keeps_the_global_setpoint(reach_episodes: list[Path]) -> None:
+    data = _dataset(reach_episodes)
+    rng = np.random.default_rng(0)
+    X_noisy, width = perturb_hand(data.X_WE, data.width_m, rng, 0.001, 1.0, 0.01)
+    assert np.abs(X_noisy[:, :3, 3] - data.X_WE[:, :3, 3]).max() > 1e-4
+    actions = actions_from_setpoints(X_noisy, data.X_WE_cmd, data.width_cmd_m)
+    for i in range(len(data)):
+        X_cmd, width_cmd = setpoint_from_action(RigidTransform(X_noisy[i]), actions[i])
+        np.testing.assert_allclose(X_cmd.GetAsMatrix4(), data.X_WE_cmd[i], atol=1e-9)
+        assert width_cmd == pytest.approx(data.width_cmd_m[i])
+    # The perturbed observation describes the perturbed hand.
+    o_noisy = robot_observations(X_noisy, data.R_WE_start, width)
+    np.testing.assert_allclose(o_noisy[:, :3], X_noisy[:, :3, 3])
+    np.testing.assert_allclose(o_noisy[:, 12], width)
+
+
+def test_the_loss_matches_a_hand_computation() -> None:
+    predicted = torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.0, 0.02, 0.05]])
+    target = torch.tensor([[0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 0.05]])
+    # Paper scale: translation x1, rotation x10, gripper x1 -> diff = (0.01, 0, 0.02, 0, 0, 0.2, 0).
+    expected = (0.01**2 + 0.02**2 + 0.2**2) + 0.1 * (0.01 + 0.02 + 0.2)
+    assert float(bc_loss(predicted, target)) == pytest.approx(expected)
+    # 1 cm = 0.1 rad = 1 cm: diff = (1, 0, 2, 0, 0, 0.2, 0).
+    expected = (1 + 4 + 0.04) + 0.1 * (1 + 2 + 0.2)
+    assert float(bc_loss(predicted, target, scale=(100.0, 10.0, 100.0))) == pytest.approx(expected)
+    # Masked samples do not count.
+    both = bc_loss(torch.cat([predicted, target]), torch.cat([target, target]), torch.tensor([0.0, 1.0]))
+    assert float(both) == pytest.approx(0.0)
+
+
+def _small_net() -> DenseDescriptorNet:
+    torch.manual_seed(0)
+    return DenseDescriptorNet(DescriptorNetConfig(backbone="resnet18", descriptor_dim=3, pretrained="none"))
+
+
+def test_descriptor_set_optimization_trains_the_descriptors_but_not_the_network() -> None:
+    net = _small_net().requires_grad_(False)
+    images = torch.rand(2, 3, 48, 64)
+    des = net.forward_coarse(images)
+    common: dict[str, Any] = {
+        "eta": 0.05,
+        "three_d": False,
+        "camera_K": torch.eye(3),
+        "camera_X_WC": torch.eye(4),
+        "image_hw": (48, 64),
+    }
+    rep = DescriptorKeypoints(torch.randn(4, 3), mode="optimize", **common)
+    rep({"des": des}).pow(2).sum().backward()
+    assert rep.descriptors.grad is not None and rep.descriptors.grad.abs().sum() > 0
+    assert all(p.grad is None for p in net.parameters())
+    # Fixed: nothing trains. Dense: the network trains too.
+    fixed = DescriptorKeypoints(torch.randn(4, 3), mode="fixed", **common)
+    assert not any(p.requires_grad for p in fixed.parameters())
+    dense_net = _small_net()
+    dense = DescriptorKeypoints(torch.randn(4, 3), mode="dense", net=dense_net, **common)
+    dense({"rgb": images}).pow(2).sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in dense_net.parameters())
+
+
+def test_descriptor_images_are_computed_once_and_reused(reach_episodes: list[Path], tmp_path: Path) -> None:
+    net = _small_net()
+    rgb = EpisodeReader(reach_episodes[0]).array("cameras/left/rgb")[:3]
+    first = cached_coarse_descriptors(net, "ab" * 32, reach_episodes[0], "left", rgb, tmp_path)
+    files = list(tmp_path.rglob("*.npy"))
+    assert len(files) == 1
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(1.0)  # a changed network would give other images: the cache must answer
+    again = cached_coarse_descriptors(net, "ab" * 32, reach_episodes[0], "left", rgb, tmp_path)
+    np.testing.assert_array_equal(first, again)
+
+
+def _train(paths: list[Path], out: Path, **overrides: Any) -> dict[str, object]:
+    config = PolicyTrainingConfig(representation="gt_2d", steps=30, eval_every=10, **overrides)
+    return train_policy(config, paths[:1], paths[1:], out)
+
+
+def test_a_trained_policy_file_round_trips_and_needs_its_normalization(
+    reach_episodes: list[Path], tmp_path: Path
+) -> None:
+    result = _train(reach_episodes, tmp_path / "run")
+    path = Path(str(result["model_path"]))
+    assert result["held_out_loss"] is not None and result["train_frames"] == len(EpisodeReader(reach_episodes[0]))
+    policy = load_policy(path)
+    sim = StationSim(scenario_for_task("reach_tr", render=False))
+    obs = sim.reset(ObjectConfig(0.0, 0.0, 5.0))
+    action = policy.select_action(obs)
+    assert action.shape == (7,) and np.all(np.isfinite(action))
+    assert policy.last_keypoints is not None and policy.last_keypoints.shape == (16, 2)
+    again = load_policy(path).select_action(obs)
+    np.testing.assert_allclose(action, again, atol=1e-6)
+
+    payload = torch.load(path, weights_only=True)
+    del payload["normalization"]
+    broken = tmp_path / "broken.pt"
+    torch.save(payload, broken)
+    with pytest.raises(PolicyFileError, match="normalization"):
+        load_policy_model(broken)
+    with pytest.raises(PolicyFileError, match="no policy"):
+        load_policy_model(tmp_path / "missing.pt")
+
+
+def test_lstm_windows_step_at_its_rate_and_the_policy_interpolates(reach_episodes: list[Path], tmp_path: Path) -> None:
+    data = _dataset(reach_episodes, stride=2)
+    idx, valid = data.sample_windows(np.random.default_rng(0), 4, 6)
+    assert idx.shape == valid.shape == (4, 6)
+    steps = np.diff(idx, axis=1)[valid[:, 1:]]
+    assert set(steps.tolist()) <= {2}  # every other recorded frame, i.e. 5 Hz
+    assert data.target_index(np.array([0]))[0] == 1  # the setpoint one policy step ahead
+
+    result = _train(reach_episodes, tmp_path / "lstm", policy="lstm", sequence_length=5)
+    policy = load_policy(Path(str(result["model_path"])))
+    assert isinstance(policy, Policy) and policy.stride == 2
+    sim = StationSim(scenario_for_task("reach_tr", render=False))
+    obs = sim.reset(ObjectConfig(0.0, 0.0, 0.0))
+    first = policy.select_action(obs)
+    second = policy.select_action(obs)  # same pose: the second half step reaches the same goal
+    np.testing.assert_allclose(second[:3], 2 * first[:3], atol=1e-9)

@@ -1,0 +1,103 @@
+"""Demonstrations -> policy training -> evaluation as dependent jobs run by real worker processes: the rollouts,
+the success rate with its interval, the success map artifacts and the recorded rollouts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+from sqlalchemy import select
+
+from server.db.engine import Database
+from server.db.models import Artifact, Episode, EpisodeSource, Evaluation, Job, JobStatus, Rollout
+from server.schemas.jobs import JobCreate
+from server.services import jobs
+from server.settings import Settings
+from sim.episode_store import EpisodeReader
+from tests.conftest import worker_env
+
+pytestmark = [pytest.mark.slow, pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)]
+
+FINISHED = (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
+
+
+def _submit(db: Database, kind: str, config: dict[str, object], depends_on: list[int]) -> int:
+    with db.write() as s:
+        return jobs.submit(s, JobCreate(kind=kind, config=config, depends_on=depends_on)).id
+
+
+def _wait_all(db: Database, timeout_s: float) -> list[Job]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with db.read() as s:
+            rows = list(s.scalars(select(Job).order_by(Job.id)))
+            s.expunge_all()
+        if rows and all(j.status in FINISHED for j in rows):
+            return rows
+        time.sleep(0.5)
+    raise AssertionError(f"jobs still running after {timeout_s} s: {[(j.id, j.kind, j.status) for j in rows]}")
+
+
+def test_train_and_evaluate_a_policy_through_workers(settings: Settings, db: Database) -> None:
+    demos = _submit(
+        db,
+        "generate_demos",
+        {"task": "reach_tr", "episodes": 3, "seed": 7, "resolution": [64, 48], "hold_after_done_s": 0.5},
+        [],
+    )
+    train = _submit(
+        db,
+        "train_policy",
+        {"task": "reach_tr", "representation": "gt_2d", "steps": 40, "demos_job_id": demos, "held_out_episodes": 1},
+        [demos],
+    )
+    evaluate = _submit(db, "evaluate", {"policy_job_id": train, "rollouts": 3, "shards": 2}, [train])
+    workers = [
+        subprocess.Popen(
+            [sys.executable, "-m", "server.cli", "worker"],
+            env=worker_env(settings),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for _ in range(2)
+    ]
+    try:
+        finished = _wait_all(db, timeout_s=600)
+    finally:
+        for w in workers:
+            w.terminate()
+        for w in workers:
+            w.wait(timeout=60)
+    by_kind = {j.kind: j for j in finished}
+    assert all(j.status is JobStatus.succeeded for j in finished), [(j.kind, j.error) for j in finished]
+    assert [j.kind for j in finished].count("evaluate_rollouts") == 2
+    assert by_kind["evaluate"].id == evaluate
+    evaluation_id = by_kind["evaluate"].result["evaluation_id"]  # type: ignore[index]
+    assert by_kind["train_policy"].result["train_episode_ids"] == [1, 2]  # type: ignore[index]
+
+    with db.read() as s:
+        evaluation = s.get(Evaluation, evaluation_id)
+        assert evaluation is not None
+        rollouts = list(s.scalars(select(Rollout).where(Rollout.evaluation_id == evaluation_id)))
+        artifacts = list(s.scalars(select(Artifact).where(Artifact.kind == "success_map")))
+        recorded = list(s.scalars(select(Episode).where(Episode.source == EpisodeSource.policy)))
+        assert sorted(r.index for r in rollouts) == [0, 1, 2]
+        assert evaluation.rollout_count == 3 and evaluation.success_rate is not None
+        low, high = evaluation.config["ci95"]
+        assert 0.0 <= low <= evaluation.success_rate <= high <= 1.0
+        assert evaluation.method == "gt_2d/mlp" and evaluation.config["status"] == "done"
+        by_format = {a.meta["format"]: settings.data_dir / a.path for a in artifacts}
+        episode_paths = [settings.data_dir / e.store_path for e in recorded]
+        rollout_episodes = {r.episode_id for r in rollouts}
+    data = json.loads(by_format["json"].read_text())
+    assert len(data["points"]) == 3 and len(data["train"]) == 2
+    assert {p["rollout_id"] for p in data["points"]} == {r.id for r in rollouts}
+    assert by_format["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Every rollout was recorded for replay, with the policy's keypoints.
+    assert len(episode_paths) == 3 and rollout_episodes == {e.id for e in recorded}
+    reader = EpisodeReader(episode_paths[0])
+    assert reader.array("policy/keypoints").shape == (len(reader), 16, 2)
+    assert reader.attrs["source"] == "rollout"
