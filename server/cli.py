@@ -361,11 +361,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
 
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
-    p.add_argument("name", choices=["queue", "sim", "descriptors"], help="benchmark name")
+    p.add_argument("name", choices=["queue", "sim", "descriptors", "policy"], help="benchmark name")
     p.add_argument("--jobs", type=int, default=500, help="jobs per run (queue)")
     p.add_argument("--task", default="push_box", help="task to simulate (sim)")
     p.add_argument("--episodes", type=int, default=2, help="expert episodes per mode (sim)")
     p.add_argument("--steps", type=int, default=10, help="training steps of each kind (descriptors)")
+    p.add_argument("--policy-steps", type=int, default=200, help="dd_2d training steps (policy)")
+    p.add_argument("--resnet-steps", type=int, default=10, help="e2e_resnet34 training steps (policy)")
+    p.add_argument("--control-steps", type=int, default=50, help="closed-loop steps timed (policy)")
     return parser
 
 

@@ -22,4 +22,8 @@ def run_bench(name: str, settings: Settings, args: argparse.Namespace) -> dict[s
         from server.bench.descriptors import bench_descriptors
 
         return bench_descriptors(steps=args.steps)
+    if name == "policy":
+        from server.bench.policy import bench_policy
+
+        return bench_policy(steps=args.policy_steps, resnet_steps=args.resnet_steps, control_steps=args.control_steps)
     raise ValueError(f"unknown benchmark {name!r}")

@@ -1,0 +1,105 @@
+"""Policy training throughput and closed-loop control rate.
+
+- Training: steps per second of the policy training loop (batch 16, MLP) for dd_2d with descriptor images
+  computed once and cached, against e2e_resnet34, which runs the ResNet-34 forward and backward every step. The
+  paper reports 1-2 orders of magnitude between the two.
+- Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset's resolution: render the
+  policy camera, describe the image, compute the keypoints, pick the action, simulate 0.1 s. Target >= 10 Hz.
+
+The descriptor network is untrained (speed does not depend on its weights); demonstrations are recorded fresh.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from server.bench.descriptors import _episodes
+from server.settings import Settings
+from sim.scenario import CPU_RESOLUTION
+
+
+def _descriptor_model(path: Path) -> Path:
+    from ml.descriptor_config import DescriptorTrainingConfig
+    from ml.descriptor_model import DescriptorModel, save_descriptor_model
+    from ml.descriptor_net import DenseDescriptorNet
+
+    config = DescriptorTrainingConfig(image_size=CPU_RESOLUTION).resolve()
+    torch.manual_seed(0)
+    return save_descriptor_model(DescriptorModel(DenseDescriptorNet(config.network()), config), path)
+
+
+def _train(rep: str, steps: int, paths: list[Path], out: Path, descriptors: Path | None) -> dict[str, Any]:
+    from ml.policy_config import PolicyTrainingConfig
+    from ml.policy_training import train_policy
+
+    config = PolicyTrainingConfig(representation=rep, steps=steps, eval_every=10 * steps, checkpoint_every=10 * steps)
+    started = time.perf_counter()
+    result = train_policy(config, paths, [], out, descriptor_model_path=descriptors, cache_dir=out / "cache")
+    return {
+        "representation": rep,
+        "steps": steps,
+        "steps_per_second": round(float(result["steps_per_second"]), 2),
+        "setup_seconds": round(time.perf_counter() - started - steps / float(result["steps_per_second"]), 2),
+        "model_path": result["model_path"],
+    }
+
+
+def _control_rate(policy_path: Path, steps: int) -> dict[str, Any]:
+    from ml.policy import load_policy
+    from ml.rollouts import rollout_scenario
+    from sim.simulation import StationSim
+    from sim.task_runtime import ObjectConfig
+
+    policy = load_policy(policy_path)
+    sim = StationSim(rollout_scenario(policy, "reach_tr"))
+    obs = sim.reset(ObjectConfig(0.0, 0.0, 10.0))
+    decide = 0.0
+    started = time.perf_counter()
+    for _ in range(steps):
+        obs = sim.observe(render=True)
+        t0 = time.perf_counter()
+        action = policy.select_action(obs)
+        decide += time.perf_counter() - t0
+        sim.apply_action(action)
+        sim.advance()
+    wall = time.perf_counter() - started
+    sim.close()
+    return {
+        "resolution": f"{policy.model.camera.width}x{policy.model.camera.height}",
+        "steps": steps,
+        "control_rate_hz": round(steps / wall, 2),
+        "ms_per_step": round(1000 * wall / steps, 1),
+        "ms_policy_per_step": round(1000 * decide / steps, 1),
+        "target_10hz_met": steps / wall >= 10.0,
+    }
+
+
+def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 50) -> dict[str, Any]:
+    """Training steps/s of dd_2d (cached descriptor images) vs e2e_resnet34, and the dd_2d control rate."""
+    with tempfile.TemporaryDirectory(prefix="vmc-bench-policy-") as tmp:
+        root = Path(tmp)
+        settings = Settings(data_dir=root / "data", database_url=f"sqlite:///{root / 'bench.db'}")
+        paths = [p for _, p in _episodes(settings, 4, CPU_RESOLUTION)]
+        descriptors = _descriptor_model(root / "descriptor_model.pt")
+        dd = _train("dd_2d", steps, paths, root / "dd", descriptors)
+        e2e = _train("e2e_resnet34", resnet_steps, paths, root / "e2e", None)
+        control = _control_rate(Path(dd.pop("model_path")), control_steps)
+        e2e.pop("model_path")
+    return {
+        "bench": "policy",
+        "command": (
+            f"vmc bench policy --policy-steps {steps} --resnet-steps {resnet_steps} --control-steps {control_steps}"
+        ),
+        "torch_threads": torch.get_num_threads(),
+        "training": {
+            "dd_2d_cached": dd,
+            "e2e_resnet34": e2e,
+            "speedup": round(dd["steps_per_second"] / e2e["steps_per_second"], 1),
+        },
+        "control": control,
+    }
