@@ -13,6 +13,7 @@ from pydrake.math import RigidTransform
 from ml.behavior_cloning import actions_from_setpoints, bc_loss, perturb_hand, robot_observations
 from ml.descriptor_cache import cached_coarse_descriptors
 from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
+from ml.descriptor_training import TrainingHooks
 from ml.policy import Policy, PolicyFileError, load_policy, load_policy_model
 from ml.policy_config import PolicyTrainingConfig
 from ml.policy_data import GT_2D, GT_3D, PolicyDataset, load_policy_episode
@@ -156,3 +157,28 @@ def test_lstm_windows_step_at_its_rate_and_the_policy_interpolates(reach_episode
     first = policy.select_action(obs)
     second = policy.select_action(obs)  # same pose: the second half step reaches the same goal
     np.testing.assert_allclose(second[:3], 2 * first[:3], atol=1e-9)
+
+
+class _Interrupt(Exception):
+    pass
+
+
+@pytest.mark.parametrize("policy", ["mlp", "lstm"])
+def test_an_interrupted_policy_run_resumes_exactly(reach_episodes: list[Path], tmp_path: Path, policy: str) -> None:
+    config = PolicyTrainingConfig(representation="gt_3d", policy=policy, steps=12, sequence_length=4)
+    straight = train_policy(config, reach_episodes[:1], [], tmp_path / "straight")
+    saved: dict[str, Any] = {}
+
+    def stop_at_7(checkpoint: Any) -> None:
+        state = checkpoint()
+        if state["step"] == 7:
+            saved.update(state)  # what the job context stores when its worker is told to stop
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        train_policy(config, reach_episodes[:1], [], tmp_path / "cut", hooks=TrainingHooks(check=stop_at_7))
+    resumed = train_policy(config, reach_episodes[:1], [], tmp_path / "cut", resume=saved)
+    a = load_policy_model(Path(str(straight["model_path"]))).net.state_dict()
+    b = load_policy_model(Path(str(resumed["model_path"]))).net.state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], msg=key)
