@@ -101,3 +101,9 @@ def test_train_and_evaluate_a_policy_through_workers(settings: Settings, db: Dat
     reader = EpisodeReader(episode_paths[0])
     assert reader.array("policy/keypoints").shape == (len(reader), 16, 2)
     assert reader.attrs["source"] == "rollout"
+    # A shard started again (its worker died after the rollouts) has nothing left to do.
+    from server.services.policy_evaluations import shard_plan
+
+    for shard in (0, 1):
+        plan = shard_plan(db, settings.data_dir, evaluation_id, shard, 2)
+        assert plan.todo == [] and plan.done == len(range(shard, 3, 2))
