@@ -1,7 +1,8 @@
-"""Coarse descriptor images of whole episodes, computed once per (descriptor model, episode, camera) and kept.
+"""Descriptor images of whole episodes, computed once per (descriptor model, episode, camera, resolution) and kept.
 
 With a frozen descriptor network (fixed descriptor set or descriptor-set optimization) a policy step never needs
-the ResNet: the stride-8 descriptor images are computed here once and stored as .npy files beside the data.
+the ResNet: the descriptor images are computed here once and stored as .npy files beside the data, either the
+network's stride-8 map (`coarse`) or that map upsampled to the image (`image`, float16 to halve the memory).
 """
 
 from __future__ import annotations
@@ -18,24 +19,41 @@ from sim.atomic_io import atomic_write_bytes
 BATCH = 16
 
 
+def describe(net: DenseDescriptorNet, images: torch.Tensor, resolution: str) -> torch.Tensor:
+    """Descriptor images of (B, 3, H, W) images in [0, 1] at `resolution`: "coarse" (stride s) or "image"."""
+    if resolution == "coarse":
+        return net.forward_coarse(images)
+    if resolution == "image":
+        return net(images)
+    raise ValueError(f"descriptor resolution must be 'coarse' or 'image', got {resolution!r}")
+
+
 @torch.no_grad()
-def coarse_descriptors(net: DenseDescriptorNet, rgb: np.ndarray) -> np.ndarray:
-    """(T, H, W, 3) uint8 -> (T, D, H/s, W/s) float32 stride-s descriptor images."""
+def episode_descriptors(net: DenseDescriptorNet, rgb: np.ndarray, resolution: str = "coarse") -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, D, h, w) descriptor images (float32 coarse, float16 at image size)."""
     net.eval()
     out = []
+    dtype = np.float32 if resolution == "coarse" else np.float16
     for start in range(0, len(rgb), BATCH):
         images = torch.from_numpy(rgb[start : start + BATCH]).permute(0, 3, 1, 2).float() / 255.0
-        out.append(net.forward_coarse(images).cpu().numpy().astype(np.float32))
+        out.append(describe(net, images, resolution).cpu().numpy().astype(dtype))
     return np.concatenate(out)
 
 
-def cached_coarse_descriptors(
-    net: DenseDescriptorNet, model_sha256: str, episode: Path, camera: str, rgb: np.ndarray, cache_dir: Path | None
+def cached_descriptors(
+    net: DenseDescriptorNet,
+    model_sha256: str,
+    episode: Path,
+    camera: str,
+    rgb: np.ndarray,
+    cache_dir: Path | None,
+    resolution: str = "coarse",
 ) -> np.ndarray:
-    """`coarse_descriptors`, read from / written to `cache_dir/<model hash>/<episode>-<camera>.npy`."""
+    """`episode_descriptors`, read from / written to `cache_dir/<model hash>/<episode>-<camera>-<size>.npy`."""
     if cache_dir is None:
-        return coarse_descriptors(net, rgb)
-    path = cache_dir / model_sha256[:16] / f"{episode.name}-{camera}-{rgb.shape[2]}x{rgb.shape[1]}.npy"
+        return episode_descriptors(net, rgb, resolution)
+    name = f"{episode.name}-{camera}-{rgb.shape[2]}x{rgb.shape[1]}-{resolution}.npy"
+    path = cache_dir / model_sha256[:16] / name
     if path.is_file():
         try:
             cached = np.load(path)
@@ -43,7 +61,7 @@ def cached_coarse_descriptors(
                 return cached
         except (OSError, ValueError):
             pass  # unreadable: compute it again and replace it
-    des = coarse_descriptors(net, rgb)
+    des = episode_descriptors(net, rgb, resolution)
     path.parent.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
     np.save(buffer, des)

@@ -17,6 +17,7 @@ import torch
 from pydrake.math import RigidTransform
 from torch import Tensor, nn
 
+from ml.descriptor_cache import describe
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet
 from ml.policy_config import PolicyTrainingConfig
@@ -228,7 +229,7 @@ class Policy:
             batch[RGB] = torch.from_numpy(frame.rgb).permute(2, 0, 1)[None].float() / 255.0
             batch[DEPTH] = torch.from_numpy(frame.depth_mm.astype(np.float32) / 1000.0)[None]
         if self.model.descriptor_net is not None:
-            batch[DES] = self.model.descriptor_net.forward_coarse(batch[RGB])
+            batch[DES] = describe(self.model.descriptor_net, batch[RGB], self.model.config.descriptor_resolution)
         return batch
 
     @torch.no_grad()

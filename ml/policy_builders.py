@@ -60,6 +60,7 @@ def make_representation(
                 camera_X_WC=torch.as_tensor(camera.X_WC),
                 image_hw=(camera.height, camera.width),
                 net=descriptor_net if config.descriptor_mode == "dense" else None,
+                resolution=config.descriptor_resolution,
             )
     elif rep == "e2e_resnet34":
         module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("auto")))

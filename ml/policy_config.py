@@ -67,6 +67,9 @@ class PolicyTrainingConfig(BaseModel):
     descriptor_set_artifact_id: int | None = Field(
         default=None, ge=1, description="A picked descriptor set (default: sampled from a reference frame)."
     )
+    descriptor_resolution: Literal["image", "coarse"] = Field(
+        default="image", description="Keypoints on the descriptor map upsampled to the image, or on the stride-8 map."
+    )
     keypoints: int = Field(default=16, ge=1, le=256, description="P, the number of descriptors / feature points.")
     eta: float = Field(default=0.02, gt=0, description="Kernel width of the correspondence softmax.")
     camera: str | None = Field(default=None, description="The policy's camera (default: the first).")

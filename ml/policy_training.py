@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from ml.behavior_cloning import bc_loss
-from ml.descriptor_cache import cached_coarse_descriptors
+from ml.descriptor_cache import cached_descriptors, episode_descriptors
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet
 from ml.descriptor_set import sample_descriptor_set
@@ -62,7 +62,7 @@ def _reference_descriptor_set(
     label = reader.frame(0, [f"ground_truth/cameras/{cam}/label"])[f"ground_truth/cameras/{cam}/label"]
     mask = torch.from_numpy(label == int(reader.attrs["labels"]["object"]))
     assert episode.des is not None
-    des = torch.from_numpy(episode.des[0])
+    des = torch.from_numpy(episode.des[0].astype(np.float32))
     h, w = des.shape[-2:]
     rows = ((torch.arange(h) + 0.5) * (mask.shape[0] / h)).long()
     cols = ((torch.arange(w) + 0.5) * (mask.shape[1] / w)).long()
@@ -148,7 +148,9 @@ def _load(
         assert descriptor_sha is not None
         for e in episodes:
             assert e.rgb is not None
-            e.des = cached_coarse_descriptors(descriptor_net, descriptor_sha, e.path, e.camera.name, e.rgb, cache_dir)
+            e.des = cached_descriptors(
+                descriptor_net, descriptor_sha, e.path, e.camera.name, e.rgb, cache_dir, config.descriptor_resolution
+            )
             e.rgb = None  # the frozen network never runs during training
     sizes = {(e.camera.name, e.camera.width, e.camera.height) for e in episodes}
     if len(sizes) > 1:
@@ -209,9 +211,7 @@ def train_policy(
         else:  # dense: sample from the network's own reference descriptor image
             first = train.episodes[0]
             assert first.rgb is not None
-            from ml.descriptor_cache import coarse_descriptors
-
-            first.des = coarse_descriptors(descriptor_net, first.rgb[:1])
+            first.des = episode_descriptors(descriptor_net, first.rgb[:1], cfg.descriptor_resolution)
             d_set = _reference_descriptor_set(descriptor_net, first, cfg)
             first.des = None
     encoder = None

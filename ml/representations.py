@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ml.descriptor_cache import describe
 from ml.descriptor_net import DenseDescriptorNet
 from ml.keypoints import (
     channel_spatial_expectation_2d,
@@ -52,7 +53,8 @@ class DescriptorKeypoints(nn.Module):
 
     Modes: `fixed` (descriptor set frozen), `optimize` (d_i trained with the policy, the network frozen; the
     descriptor images come precomputed in the batch's `des`), `dense` (the network trained too: the batch brings
-    `rgb` and the network runs here). Keypoints come from the coarse (stride-8) descriptor map.
+    `rgb` and the network runs here). Keypoints come from the stride-8 map (`coarse`) or from the map upsampled to
+    the image (`image`).
     """
 
     def __init__(
@@ -65,8 +67,10 @@ class DescriptorKeypoints(nn.Module):
         camera_X_WC: Tensor,
         image_hw: tuple[int, int],
         net: DenseDescriptorNet | None = None,
+        resolution: str = "coarse",
     ) -> None:
         super().__init__()
+        self.resolution = resolution
         if mode not in ("fixed", "optimize", "dense"):
             raise ValueError(f"descriptor mode must be fixed, optimize or dense, got {mode!r}")
         if mode == "dense" and net is None:
@@ -85,8 +89,8 @@ class DescriptorKeypoints(nn.Module):
 
     def _des(self, batch: dict[str, Tensor]) -> Tensor:
         if self.net is not None:
-            return self.net.forward_coarse(batch[RGB])
-        return batch[DES]
+            return describe(self.net, batch[RGB], self.resolution)
+        return batch[DES].float()
 
     def keypoints(self, batch: dict[str, Tensor]) -> Tensor:
         """(B, P, 2) in [-1, 1], or (B, P, 3) world points for DD-3D."""

@@ -11,7 +11,7 @@ import torch
 from pydrake.math import RigidTransform
 
 from ml.behavior_cloning import actions_from_setpoints, bc_loss, perturb_hand, robot_observations
-from ml.descriptor_cache import cached_coarse_descriptors
+from ml.descriptor_cache import cached_descriptors
 from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
 from ml.descriptor_training import TrainingHooks
 from ml.policy import Policy, PolicyFileError, load_policy, load_policy_model
@@ -101,13 +101,13 @@ def test_descriptor_set_optimization_trains_the_descriptors_but_not_the_network(
 def test_descriptor_images_are_computed_once_and_reused(reach_episodes: list[Path], tmp_path: Path) -> None:
     net = _small_net()
     rgb = EpisodeReader(reach_episodes[0]).array("cameras/left/rgb")[:3]
-    first = cached_coarse_descriptors(net, "ab" * 32, reach_episodes[0], "left", rgb, tmp_path)
+    first = cached_descriptors(net, "ab" * 32, reach_episodes[0], "left", rgb, tmp_path)
     files = list(tmp_path.rglob("*.npy"))
     assert len(files) == 1
     with torch.no_grad():
         for p in net.parameters():
             p.add_(1.0)  # a changed network would give other images: the cache must answer
-    again = cached_coarse_descriptors(net, "ab" * 32, reach_episodes[0], "left", rgb, tmp_path)
+    again = cached_descriptors(net, "ab" * 32, reach_episodes[0], "left", rgb, tmp_path)
     np.testing.assert_array_equal(first, again)
 
 
