@@ -182,3 +182,47 @@ def test_an_interrupted_policy_run_resumes_exactly(reach_episodes: list[Path], t
     b = load_policy_model(Path(str(resumed["model_path"]))).net.state_dict()
     for key in a:
         torch.testing.assert_close(a[key], b[key], msg=key)
+
+
+@pytest.fixture(scope="module")
+def descriptor_model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from ml.descriptor_config import DescriptorTrainingConfig
+    from ml.descriptor_model import DescriptorModel, save_descriptor_model
+
+    config = DescriptorTrainingConfig(image_size=(160, 120), backbone="resnet18", pretrained="none").resolve()
+    path = tmp_path_factory.mktemp("descriptors") / "descriptor_model.pt"
+    torch.manual_seed(0)
+    return save_descriptor_model(DescriptorModel(DenseDescriptorNet(config.network()), config), path)
+
+
+@pytest.mark.parametrize(
+    ("representation", "extra"),
+    [
+        ("gt_3d", {}),
+        ("dd_2d", {"descriptor_mode": "fixed"}),
+        ("dd_3d", {}),
+        ("dd_2d", {"descriptor_mode": "dense", "descriptor_resolution": "coarse"}),
+        ("dd_2d", {"descriptor_mode": "pretrained_channels"}),
+        ("e2e", {}),
+        ("ae", {"ae_masked": True, "ae_pretrain_steps": 2}),
+    ],
+)
+def test_every_representation_trains_and_acts(
+    reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path, representation: str, extra: dict[str, Any]
+) -> None:
+    config = PolicyTrainingConfig(representation=representation, steps=2, batch_size=2, **extra)
+    result = train_policy(
+        config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
+    )
+    policy = load_policy(Path(str(result["model_path"])))
+    scenario = scenario_for_task("reach_tr", render=policy.uses_images).with_resolution(160, 120)
+    sim = StationSim(scenario)
+    obs = sim.reset(ObjectConfig(0.0, 0.0, 0.0))
+    if policy.uses_images:
+        obs = sim.observe(render=True)
+    action = policy.select_action(obs)
+    assert action.shape == (7,) and np.all(np.isfinite(action))
+    assert policy.last_keypoints is not None and np.all(np.isfinite(policy.last_keypoints))
+    if representation == "dd_3d":
+        assert policy.last_keypoints.shape == (16, 3)  # world points, near the table
+        assert np.all(np.abs(policy.last_keypoints[:, 2]) < 1.0)
