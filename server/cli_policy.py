@@ -139,6 +139,11 @@ def compare_table(db: Database, task: str, evaluations: list[Any], jobs: dict[in
             "success_rate": None,
             "ci95": None,
             "rollouts": 0,
+            "errors": [
+                f"job {j.id} ({j.kind}): {j.error}"
+                for j in (jobs.get(policy_job), result)
+                if j is not None and j.status != "succeeded"
+            ],
         }
         if evaluation_id is not None:
             with db.read() as s:

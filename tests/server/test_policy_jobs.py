@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from sqlalchemy import select
@@ -107,3 +108,24 @@ def test_train_and_evaluate_a_policy_through_workers(settings: Settings, db: Dat
     for shard in (0, 1):
         plan = shard_plan(db, settings.data_dir, evaluation_id, shard, 2)
         assert plan.todo == [] and plan.done == len(range(shard, 3, 2))
+
+
+def test_experiment_compare_prints_and_stores_a_table(settings: Settings, db: Database) -> None:
+    args = ["--task", "reach_tr", "--demos", "3", "--methods", "gt_2d,gt_3d", "--steps", "20", "--rollouts", "2"]
+    run = subprocess.run(
+        [sys.executable, "-m", "server.cli", "experiment", "compare", *args, "--shards", "1"],
+        env=worker_env(settings),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stdout[-3000:]
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert [r["representation"] for r in summary["rows"]] == ["gt_2d", "gt_3d"]
+    assert all(r["rollouts"] == 2 and r["success_rate"] is not None and not r["errors"] for r in summary["rows"])
+    assert "| gt_2d/mlp |" in run.stdout and "| gt_3d/mlp |" in run.stdout
+    stored = {k: Path(v) for k, v in summary["stored"]["paths"].items()}
+    assert json.loads(stored["json"].read_text())["rows"] == summary["rows"]
+    with db.read() as s:
+        kinds = sorted(a.kind for a in s.scalars(select(Artifact).where(Artifact.kind == "comparison")))
+    assert kinds == ["comparison", "comparison"]
