@@ -115,6 +115,7 @@ def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Name
     roots = [demos_job] + ([descriptor_job] if descriptor_job else [])
     jobs = _bar(settings, db, roots, max(0, (args.shards or settings.workers) - 1))
     table = compare_table(db, args.task, evaluations, jobs)
+    table.update(demos_job_id=demos_job, descriptor_job_id=descriptor_job, preset=args.preset, policy=args.policy)
     stored = store_table(db, settings.data_dir, table)
     print(table["markdown"])
     print(json.dumps({**{k: v for k, v in table.items() if k != "markdown"}, "stored": stored}, default=str))
