@@ -73,6 +73,9 @@ class PolicyTrainingConfig(BaseModel):
     keypoints: int = Field(default=16, ge=1, le=256, description="P, the number of descriptors / feature points.")
     eta: float = Field(default=0.02, gt=0, description="Kernel width of the correspondence softmax.")
     camera: str | None = Field(default=None, description="The policy's camera (default: the first).")
+    image_size: tuple[int, int] | None = Field(
+        default=None, description="(width, height) images are resized to for ae / e2e (default: as recorded)."
+    )
     policy: PolicyKind = "mlp"
     preset: Literal["cpu", "paper"] = "cpu"
     steps: int | None = Field(default=None, ge=1, le=10_000_000)

@@ -14,9 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from ml.behavior_cloning import actions_from_setpoints, perturb_hand, robot_observations
+from ml.frames import scale_intrinsics
 from ml.policy_config import NoiseConfig
 from sim.episode_store import EpisodeReader
 
@@ -88,15 +90,47 @@ class PolicyEpisode:
         return len(self.X_WE)
 
 
-def load_policy_episode(path: Path, camera: str | None, needs: Collection[str]) -> PolicyEpisode:
-    """Read what a policy of the given needs trains on from one recorded episode."""
+NO_CAMERA = "none"
+
+
+def _resize_frames(images: np.ndarray, size: tuple[int, int], mode: str) -> np.ndarray:
+    """(T, H, W[, C]) -> (T, h, w[, C]) at `size` = (width, height), in the image's dtype."""
+    t = torch.from_numpy(np.ascontiguousarray(images)).float()
+    t = t.permute(0, 3, 1, 2) if t.ndim == 4 else t[:, None]
+    kwargs = {"align_corners": False, "antialias": True} if mode == "bilinear" else {}
+    out = F.interpolate(t, size=(size[1], size[0]), mode=mode, **kwargs)
+    out = out.permute(0, 2, 3, 1) if images.ndim == 4 else out[:, 0]
+    if images.dtype == np.bool_:
+        return out.numpy() > 0.5
+    if np.issubdtype(images.dtype, np.integer):
+        return out.round().clamp(0, np.iinfo(images.dtype).max).numpy().astype(images.dtype)
+    return out.numpy().astype(images.dtype)
+
+
+def load_policy_episode(
+    path: Path, camera: str | None, needs: Collection[str], size: tuple[int, int] | None = None
+) -> PolicyEpisode:
+    """Read what a policy of the given needs trains on from one recorded episode.
+
+    With `size` = (width, height), images are resized to it (intrinsics scaled to match). A policy that needs no
+    camera (gt_3d) also trains on episodes recorded without images.
+    """
     reader = EpisodeReader(path)
     if len(reader) < 2:
         raise PolicyDataError(f"episode {path} has {len(reader)} frame(s); a demonstration needs at least 2")
-    cam = policy_camera(reader, camera)
-    geometry = reader.camera_geometry(cam, 0)
-    rgb0 = reader.frame(0, [f"cameras/{cam}/rgb"])[f"cameras/{cam}/rgb"]
-    info = CameraInfo(cam, geometry.K, geometry.X_WC, int(rgb0.shape[1]), int(rgb0.shape[0]))
+    if not ({GT_2D, RGB, DEPTH, MASK} & set(needs)) and not reader.camera_names() and camera is None:
+        info = CameraInfo(NO_CAMERA, np.eye(3), np.eye(4), 0, 0)
+        cam = NO_CAMERA
+    else:
+        cam = policy_camera(reader, camera)
+        geometry = reader.camera_geometry(cam, 0)
+        rgb0 = reader.frame(0, [f"cameras/{cam}/rgb"])[f"cameras/{cam}/rgb"]
+        info = CameraInfo(cam, geometry.K, geometry.X_WC, int(rgb0.shape[1]), int(rgb0.shape[0]))
+    resize = size is not None and cam != NO_CAMERA and tuple(size) != (info.width, info.height)
+    if resize:
+        assert size is not None
+        K = scale_intrinsics(info.K, size[0] / info.width, size[1] / info.height)
+        info = CameraInfo(cam, K, info.X_WC, int(size[0]), int(size[1]))
     X_WE = reader.array("X_WE").astype(np.float64)
     episode = PolicyEpisode(
         path=Path(path),
@@ -111,14 +145,20 @@ def load_policy_episode(path: Path, camera: str | None, needs: Collection[str]) 
         episode.gt_3d = reader.array("ground_truth/object_points_W").astype(np.float32)
     if GT_2D in needs:
         uv = reader.array(f"ground_truth/cameras/{cam}/object_points_uv")
+        if resize:
+            uv = (uv + 0.5) * np.array([info.width / rgb0.shape[1], info.height / rgb0.shape[0]]) - 0.5
         episode.gt_2d = normalize_uv(uv, info.width, info.height).astype(np.float32)
+    size_now = (info.width, info.height)
     if RGB in needs:
-        episode.rgb = reader.array(f"cameras/{cam}/rgb")
+        rgb = reader.array(f"cameras/{cam}/rgb")
+        episode.rgb = _resize_frames(rgb, size_now, "bilinear") if resize else rgb
     if DEPTH in needs:
-        episode.depth_m = reader.array(f"cameras/{cam}/depth_mm").astype(np.float32) / 1000.0
+        depth = reader.array(f"cameras/{cam}/depth_mm")
+        depth = _resize_frames(depth, size_now, "nearest") if resize else depth
+        episode.depth_m = depth.astype(np.float32) / 1000.0
     if MASK in needs:
-        label = reader.array(f"ground_truth/cameras/{cam}/label")
-        episode.mask = label == int(reader.attrs["labels"]["object"])
+        label = reader.array(f"ground_truth/cameras/{cam}/label") == int(reader.attrs["labels"]["object"])
+        episode.mask = _resize_frames(label, size_now, "nearest") if resize else label
     return episode
 
 

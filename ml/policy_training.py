@@ -141,9 +141,10 @@ def _load(
     descriptor_net: DenseDescriptorNet | None,
     descriptor_sha: str | None,
     cache_dir: Path | None,
+    image_size: tuple[int, int] | None,
 ) -> PolicyDataset:
     needs = needs_for(config)
-    episodes = [load_policy_episode(p, config.camera, needs) for p in paths]
+    episodes = [load_policy_episode(p, config.camera, needs, image_size) for p in paths]
     if descriptor_net is not None:
         assert descriptor_sha is not None
         for e in episodes:
@@ -188,16 +189,20 @@ def train_policy(
 
     descriptor_net = frozen_net = None
     sha = None
+    descriptor_size = None
     if cfg.uses_descriptors:
         if descriptor_model_path is None:
             raise ValueError(f"{cfg.representation} needs a descriptor model")
-        descriptor_net = load_descriptor_model(descriptor_model_path).net
+        descriptor_model = load_descriptor_model(descriptor_model_path)
+        descriptor_net, descriptor_size = descriptor_model.net, descriptor_model.image_size
         sha = file_sha256(descriptor_model_path)
         if cfg.frozen_descriptors:
             frozen_net = descriptor_net.requires_grad_(False)
     t_load = time.perf_counter()
-    train = _load(train_paths, cfg, stride, frozen_net, sha, cache_dir)
-    held_out = _load(eval_paths, cfg, stride, frozen_net, sha, cache_dir) if eval_paths else None
+    # Descriptor networks see the images at the size they were trained on; the other encoders at cfg.image_size.
+    image_size = descriptor_size if cfg.uses_descriptors else cfg.image_size
+    train = _load(train_paths, cfg, stride, frozen_net, sha, cache_dir, image_size)
+    held_out = _load(eval_paths, cfg, stride, frozen_net, sha, cache_dir, image_size) if eval_paths else None
     hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
 
     d_set = None

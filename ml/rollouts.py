@@ -61,11 +61,14 @@ def rollout_scenario(policy: Policy, task: str, disturbances: bool | None = None
     """The task's scenario with only the policy's camera, at the policy's resolution."""
     cam = policy.model.camera
     scenario = scenario_for_task(task, render=policy.uses_images)
-    scenario = scenario.with_resolution(cam.width, cam.height)
-    cameras = [c for c in scenario.cameras if c.name == cam.name]
-    if policy.uses_images and not cameras:
-        raise ValueError(f"the task's scenario has no camera {cam.name!r} for this policy")
-    scenario = scenario.model_copy(update={"cameras": cameras})
+    if policy.uses_images:
+        scenario = scenario.with_resolution(cam.width, cam.height)
+        cameras = [c for c in scenario.cameras if c.name == cam.name]
+        if not cameras:
+            raise ValueError(f"the task's scenario has no camera {cam.name!r} for this policy")
+        scenario = scenario.model_copy(update={"cameras": cameras})
+    else:
+        scenario = scenario.model_copy(update={"cameras": []})
     if disturbances is not None:
         pushes = scenario.task.disturbances.model_copy(update={"enabled": disturbances})
         scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"disturbances": pushes})})

@@ -226,3 +226,43 @@ def test_every_representation_trains_and_acts(
     if representation == "dd_3d":
         assert policy.last_keypoints.shape == (16, 3)  # world points, near the table
         assert np.all(np.abs(policy.last_keypoints[:, 2]) < 1.0)
+
+
+def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
+    reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
+) -> None:
+    # Recorded at 160 x 120, the descriptor model trained at 80 x 60: images and intrinsics follow the model.
+    from ml.descriptor_model import load_descriptor_model, save_descriptor_model
+
+    model = load_descriptor_model(descriptor_model_file)
+    model.config = model.config.model_copy(update={"image_size": (80, 60)})
+    small = save_descriptor_model(model, tmp_path / "small.pt")
+    config = PolicyTrainingConfig(representation="dd_3d", steps=2, batch_size=2)
+    result = train_policy(config, reach_episodes[:1], [], tmp_path / "dd", descriptor_model_path=small)
+    camera = load_policy(Path(str(result["model_path"]))).model.camera
+    assert (camera.width, camera.height) == (80, 60)
+    recorded = EpisodeReader(reach_episodes[0]).camera_geometry("left", 0).K
+    assert camera.K[0, 0] == pytest.approx(recorded[0, 0] / 2)
+
+    # gt_3d needs no camera: episodes recorded without images are enough, and rollouts render nothing.
+    from sim.episodes import run_episode
+    from sim.experts import expert_for
+
+    scenario = scenario_for_task("reach_tr", render=False)
+    scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"time_limit_s": 1.0})})
+    sim = StationSim(scenario)
+    blind = tmp_path / "blind.zarr"
+    run_episode(
+        sim,
+        ObjectConfig(0.0, 0.0, 0.0),
+        expert_for(scenario.task, scenario.object_nominal_W),
+        seed=0,
+        record_to=blind,
+        stop_when_done=False,
+    )
+    assert EpisodeReader(blind).camera_names() == []
+    result = train_policy(PolicyTrainingConfig(representation="gt_3d", steps=2), [blind], [], tmp_path / "gt")
+    from ml.rollouts import run_rollouts
+
+    records = run_rollouts(Path(str(result["model_path"])), "reach_tr", [(0, ObjectConfig(0.0, 0.0, 0.0), 0)])
+    assert len(records) == 1 and records[0].steps == 100
