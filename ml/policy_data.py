@@ -118,7 +118,7 @@ def load_policy_episode(
     reader = EpisodeReader(path)
     if len(reader) < 2:
         raise PolicyDataError(f"episode {path} has {len(reader)} frame(s); a demonstration needs at least 2")
-    if not ({GT_2D, RGB, DEPTH, MASK} & set(needs)) and not reader.camera_names() and camera is None:
+    if not ({GT_2D, RGB, DEPTH, MASK} & set(needs)) and camera is None:  # gt_3d: no camera involved
         info = CameraInfo(NO_CAMERA, np.eye(3), np.eye(4), 0, 0)
         cam = NO_CAMERA
     else:
