@@ -115,7 +115,10 @@ def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Name
         policy_job = _submit(db, "train_policy", cfg, parents)
         eval_cfg = {"policy_job_id": policy_job, "rollouts": args.rollouts, "shards": args.shards or settings.workers}
         evaluations.append((variant, policy_job, _submit(db, "evaluate", eval_cfg, [policy_job])))
-    roots = [demos_job] + ([descriptor_job] if descriptor_job else [])
+    # Only what this command queued (a given demos or descriptor job may have other descendants).
+    roots = [demos_job] if args.demos_job is None else []
+    roots += [descriptor_job] if descriptor_job is not None and args.descriptor_job is None else []
+    roots += [job for _, policy_job, eval_job in evaluations for job in (policy_job, eval_job)]
     jobs = _bar(settings, db, roots, max(0, (args.shards or settings.workers) - 1))
     table = compare_table(db, args.task, evaluations, jobs)
     table.update(demos_job_id=demos_job, descriptor_job_id=descriptor_job, preset=args.preset, policy=args.policy)
