@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from ml.policy import Policy, load_policy
+from sim.episode_store import remove_leftovers
 from sim.episodes import run_episode
 from sim.scenario import Scenario, scenario_for_task
 from sim.simulation import StationSim
@@ -91,6 +92,8 @@ def run_rollouts(
     try:
         for index, config, seed in configs:
             path = None if record_dir is None else record_dir / f"rollout_{index:05d}.zarr"
+            if path is not None:
+                remove_leftovers(path)  # a shard killed mid-rollout left it; the rollout is redone from its seed
 
             def extras() -> dict[str, Any]:
                 points = policy.last_keypoints

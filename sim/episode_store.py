@@ -384,6 +384,13 @@ class EpisodeWriter:
         await asyncio.gather(*(self._arrays[key].setitem(index, value) for key, value in values.items()))
 
 
+def remove_leftovers(final_path: Path) -> None:
+    """Delete what a killed writer left of an episode that is about to be recorded again (final and partial)."""
+    for leftover in (final_path, partial_path_for(final_path)):
+        if leftover.exists():
+            shutil.rmtree(leftover)
+
+
 def write_episode(
     final_path: str | os.PathLike[str], frames: Iterable[Frame], attrs: Mapping[str, Any] | None = None
 ) -> Path:

@@ -6,7 +6,6 @@ job) skips episodes already complete and re-records any that were cut short, so 
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,6 +98,7 @@ def _record_all(
     on_episode: Callable[[DemoProgress], None],
     should_stop: Callable[[], bool],
 ) -> dict[str, Any]:
+    from sim.episode_store import remove_leftovers
     from sim.episodes import run_episode
     from sim.experts import expert_for
     from sim.task_runtime import configurations
@@ -117,7 +117,7 @@ def _record_all(
             ids.append(episode_id)
             continue
         final = data_dir / rel
-        _clear_leftovers(final)
+        remove_leftovers(final)  # a re-recorded episode is reproducible from its seed
         final.parent.mkdir(parents=True, exist_ok=True)
         result = run_episode(
             sim,
@@ -162,12 +162,3 @@ def _episode_row(
             s.add(episode)
             s.flush()
         return episode.id, episode.status is EpisodeStatus.complete
-
-
-def _clear_leftovers(final: Path) -> None:
-    # A re-recorded episode is reproducible from its seed, so whatever a crash left behind can go.
-    from sim.episode_store import partial_path_for
-
-    for leftover in (final, partial_path_for(final)):
-        if leftover.exists():
-            shutil.rmtree(leftover)

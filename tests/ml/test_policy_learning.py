@@ -264,5 +264,11 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     result = train_policy(PolicyTrainingConfig(representation="gt_3d", steps=2), [blind], [], tmp_path / "gt")
     from ml.rollouts import run_rollouts
 
-    records = run_rollouts(Path(str(result["model_path"])), "reach_tr", [(0, ObjectConfig(0.0, 0.0, 0.0), 0)])
+    # A shard killed mid-rollout left a partial recording: the rollout is recorded again from its seed.
+    record_dir = tmp_path / "rollouts"
+    (record_dir / "rollout_00000.zarr.partial").mkdir(parents=True)
+    records = run_rollouts(
+        Path(str(result["model_path"])), "reach_tr", [(0, ObjectConfig(0.0, 0.0, 0.0), 0)], record_dir=record_dir
+    )
     assert len(records) == 1 and records[0].steps == 100
+    assert records[0].path == record_dir / "rollout_00000.zarr" and len(EpisodeReader(records[0].path)) == 100
