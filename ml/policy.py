@@ -215,8 +215,9 @@ class Policy:
         if GT_3D in self._needs or GT_2D in self._needs:
             points_W = (obs.X_WO.GetAsMatrix4() @ np.c_[self._points_O, np.ones(len(self._points_O))].T).T[:, :3]
             batch[GT_3D] = torch.tensor(points_W[None], dtype=torch.float32)
-            uv = normalize_uv(project(points_W, cam.K, cam.X_WC), cam.width, cam.height)
-            batch[GT_2D] = torch.tensor(uv[None], dtype=torch.float32)
+            if GT_2D in self._needs:
+                uv = normalize_uv(project(points_W, cam.K, cam.X_WC), cam.width, cam.height)
+                batch[GT_2D] = torch.tensor(uv[None], dtype=torch.float32)
         if RGB in self._needs or DEPTH in self._needs:
             if cam.name not in obs.cameras:
                 raise RuntimeError(f"the policy needs the images of camera {cam.name!r}; the observation has none")
