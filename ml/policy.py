@@ -21,12 +21,13 @@ from ml.descriptor_cache import describe
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet
 from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, CameraInfo, normalize_uv
+from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, camera_from_json, camera_to_json, normalize_uv
 from ml.policy_nets import LSTMPolicy, LSTMState, MLPPolicy
 from sim.atomic_io import atomic_open
-from sim.commands import action_from_setpoint, setpoint_from_action
+from sim.commands import action_from_setpoint, rotation_from_vector, rotation_vector, setpoint_from_action
 from sim.object_points import object_points_O, project
 from sim.simulation import Observation
+from sim.station import CameraSpec
 
 FORMAT = "vmc-policy"
 FORMAT_VERSION = 1
@@ -94,7 +95,7 @@ class PolicyModel:
     representation: nn.Module  # one of ml.representations
     net: MLPPolicy | LSTMPolicy
     normalization: Normalization
-    camera: CameraInfo
+    camera: CameraSpec
     object_name: str
     control_rate_hz: float
     descriptor_net: DenseDescriptorNet | None = None  # frozen network computing `des` (fixed / optimize)
@@ -117,7 +118,7 @@ def save_policy(model: PolicyModel, path: Path) -> Path:
         "format_version": FORMAT_VERSION,
         "config": model.config.model_dump(mode="json"),
         "normalization": model.normalization.to_json(),
-        "camera": model.camera.to_json(),
+        "camera": camera_to_json(model.camera),
         "object_name": model.object_name,
         "control_rate_hz": model.control_rate_hz,
         "representation": model.representation.state_dict(),
@@ -151,7 +152,7 @@ def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
         raise PolicyFileError(f"{path} has no normalization statistics; it cannot be used")
     normalization = Normalization.from_json(payload["normalization"], path)
     config = PolicyTrainingConfig.model_validate(payload["config"])
-    camera = CameraInfo.from_json(payload["camera"])
+    camera = camera_from_json(payload["camera"])
     descriptor_path = None
     frozen_net = None
     if payload.get("descriptor_model"):
@@ -255,8 +256,6 @@ def _interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransfo
     """The pose a fraction `s` of the way from `a` to `b` (translation linear, rotation along the geodesic)."""
     if s >= 1.0:
         return b
-    from sim.commands import rotation_from_vector, rotation_vector
-
     dR = b.rotation() @ a.rotation().inverse()
     R = rotation_from_vector(s * rotation_vector(dR)) @ a.rotation()
     return RigidTransform(R, (1 - s) * a.translation() + s * b.translation())

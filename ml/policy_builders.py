@@ -9,11 +9,12 @@ from torch import nn
 
 from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
 from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import GT_2D, GT_3D, CameraInfo
+from ml.policy_data import GT_2D, GT_3D
 from ml.policy_nets import LSTMPolicy, MLPPolicy, make_policy_net
 from ml.representations import ChannelKeypoints, DescriptorKeypoints, FeaturePoints, GroundTruthPoints
 from ml.spatial_softmax_net import SpatialSoftmaxEncoder
 from sim.commands import O_ROBOT_DIM
+from sim.station import CameraSpec
 
 E2E_RESNET_CHANNELS = 16  # E2E on the DD architecture: ResNet-34, D = 16 (PAPER)
 
@@ -26,7 +27,7 @@ def _e2e_resnet_config(pretrained: str) -> DescriptorNetConfig:
 
 def make_representation(
     config: PolicyTrainingConfig,
-    camera: CameraInfo,
+    camera: CameraSpec,
     descriptor_net: DenseDescriptorNet | None = None,
     descriptor_set: torch.Tensor | None = None,
     encoder: SpatialSoftmaxEncoder | None = None,
@@ -83,7 +84,7 @@ def make_net(config: PolicyTrainingConfig, z_dim: int) -> MLPPolicy | LSTMPolicy
 
 def build_policy_parts(
     config: PolicyTrainingConfig,
-    camera: CameraInfo,
+    camera: CameraSpec,
     init: dict[str, Any],
     frozen_net: DenseDescriptorNet | None,
     z_dim: int,

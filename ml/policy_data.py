@@ -21,6 +21,7 @@ from ml.behavior_cloning import actions_from_setpoints, perturb_hand, robot_obse
 from ml.frames import scale_intrinsics
 from ml.policy_config import NoiseConfig
 from sim.episode_store import EpisodeReader
+from sim.station import CameraSpec
 
 # Batch fields a representation may ask for.
 GT_3D, GT_2D, RGB, DEPTH, MASK, DES = "gt_3d", "gt_2d", "rgb", "depth_m", "mask", "des"
@@ -36,24 +37,20 @@ def normalize_uv(uv: np.ndarray, width: int, height: int) -> np.ndarray:
     return (np.asarray(uv, np.float64) + 0.5) / size * 2.0 - 1.0
 
 
-@dataclass
-class CameraInfo:
-    """The policy camera as recorded: name, intrinsics, pose, image size."""
+def camera_to_json(camera: CameraSpec) -> dict[str, object]:
+    """The policy camera as stored in a policy file."""
+    return {
+        "name": camera.name,
+        "K": camera.K.tolist(),
+        "X_WC": camera.X_WC.tolist(),
+        "size": [camera.width, camera.height],
+    }
 
-    name: str
-    K: np.ndarray  # (3, 3)
-    X_WC: np.ndarray  # (4, 4)
-    width: int
-    height: int
 
-    def to_json(self) -> dict[str, object]:
-        return {"name": self.name, "K": self.K.tolist(), "X_WC": self.X_WC.tolist(), "size": [self.width, self.height]}
-
-    @classmethod
-    def from_json(cls, obj: dict[str, object]) -> CameraInfo:
-        size = obj["size"]
-        assert isinstance(size, list)
-        return cls(str(obj["name"]), np.asarray(obj["K"], float), np.asarray(obj["X_WC"], float), *map(int, size))
+def camera_from_json(obj: dict[str, object]) -> CameraSpec:
+    size = obj["size"]
+    assert isinstance(size, list)
+    return CameraSpec(str(obj["name"]), np.asarray(obj["K"], float), np.asarray(obj["X_WC"], float), *map(int, size))
 
 
 def policy_camera(reader: EpisodeReader, camera: str | None) -> str:
@@ -78,7 +75,7 @@ class PolicyEpisode:
     width_m: np.ndarray  # (T,)
     width_cmd_m: np.ndarray  # (T,)
     R_WE_start: np.ndarray  # (3, 3)
-    camera: CameraInfo
+    camera: CameraSpec
     gt_3d: np.ndarray | None = None  # (T, P, 3) world frame
     gt_2d: np.ndarray | None = None  # (T, P, 2) in [-1, 1]
     rgb: np.ndarray | None = None  # (T, H, W, 3) uint8
@@ -119,18 +116,18 @@ def load_policy_episode(
     if len(reader) < 2:
         raise PolicyDataError(f"episode {path} has {len(reader)} frame(s); a demonstration needs at least 2")
     if not ({GT_2D, RGB, DEPTH, MASK} & set(needs)) and camera is None:  # gt_3d: no camera involved
-        info = CameraInfo(NO_CAMERA, np.eye(3), np.eye(4), 0, 0)
+        info = CameraSpec(NO_CAMERA, np.eye(3), np.eye(4), 0, 0)
         cam = NO_CAMERA
     else:
         cam = policy_camera(reader, camera)
         geometry = reader.camera_geometry(cam, 0)
         rgb0 = reader.frame(0, [f"cameras/{cam}/rgb"])[f"cameras/{cam}/rgb"]
-        info = CameraInfo(cam, geometry.K, geometry.X_WC, int(rgb0.shape[1]), int(rgb0.shape[0]))
+        info = CameraSpec(cam, geometry.K, geometry.X_WC, int(rgb0.shape[1]), int(rgb0.shape[0]))
     resize = size is not None and cam != NO_CAMERA and tuple(size) != (info.width, info.height)
     if resize:
         assert size is not None
         K = scale_intrinsics(info.K, size[0] / info.width, size[1] / info.height)
-        info = CameraInfo(cam, K, info.X_WC, int(size[0]), int(size[1]))
+        info = CameraSpec(cam, K, info.X_WC, int(size[0]), int(size[1]))
     X_WE = reader.array("X_WE").astype(np.float64)
     episode = PolicyEpisode(
         path=Path(path),

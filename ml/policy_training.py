@@ -50,27 +50,24 @@ def needs_for(config: PolicyTrainingConfig) -> set[str]:
 class _Parts:
     representation: nn.Module
     net: nn.Module
-    descriptor_net: DenseDescriptorNet | None
 
 
-def _reference_descriptor_set(
-    net: DenseDescriptorNet, episode: PolicyEpisode, config: PolicyTrainingConfig
-) -> torch.Tensor:
-    """P descriptors spread over the object in the first frame of the first training episode (masked by its label)."""
+def _reference_descriptor_set(des: np.ndarray, episode: PolicyEpisode, config: PolicyTrainingConfig) -> torch.Tensor:
+    """P descriptors spread over the object in `des` (D, h, w), the descriptor image of the first frame of the
+    first training episode (masked by that frame's label)."""
     reader = EpisodeReader(episode.path)
     cam = episode.camera.name
     label = reader.frame(0, [f"ground_truth/cameras/{cam}/label"])[f"ground_truth/cameras/{cam}/label"]
     mask = torch.from_numpy(label == int(reader.attrs["labels"]["object"]))
-    assert episode.des is not None
-    des = torch.from_numpy(episode.des[0].astype(np.float32))
-    h, w = des.shape[-2:]
+    reference = torch.from_numpy(des.astype(np.float32))
+    h, w = reference.shape[-2:]
     rows = ((torch.arange(h) + 0.5) * (mask.shape[0] / h)).long()
     cols = ((torch.arange(w) + 0.5) * (mask.shape[1] / w)).long()
     coarse_mask = mask[rows[:, None], cols[None, :]]
     if not coarse_mask.any():
         raise ValueError(f"the object is not visible in the reference frame of {episode.path} (camera {cam})")
     generator = torch.Generator().manual_seed(config.seed)
-    return sample_descriptor_set(des, coarse_mask, config.keypoints, generator)
+    return sample_descriptor_set(reference, coarse_mask, config.keypoints, generator)
 
 
 def _fit_normalization(data: PolicyDataset, representation: nn.Module, rng: np.random.Generator) -> Normalization:
@@ -211,14 +208,14 @@ def train_policy(
             d_set = torch.as_tensor(descriptor_set, dtype=torch.float32)
         elif resume is not None:
             d_set = torch.as_tensor(resume["descriptor_set"], dtype=torch.float32)
-        elif frozen_net is not None:
-            d_set = _reference_descriptor_set(frozen_net, train.episodes[0], cfg)
-        else:  # dense: sample from the network's own reference descriptor image
+        else:
             first = train.episodes[0]
-            assert first.rgb is not None
-            first.des = episode_descriptors(descriptor_net, first.rgb[:1], cfg.descriptor_resolution)
-            d_set = _reference_descriptor_set(descriptor_net, first, cfg)
-            first.des = None
+            if first.des is not None:  # frozen network: the cached descriptor images
+                reference = first.des[0]
+            else:  # dense: the network's own descriptor image of the reference frame
+                assert first.rgb is not None and descriptor_net is not None
+                reference = episode_descriptors(descriptor_net, first.rgb[:1], cfg.descriptor_resolution)[0]
+            d_set = _reference_descriptor_set(reference, first, cfg)
     encoder = None
     if cfg.representation == "ae":
         encoder = _pretrain_autoencoder(cfg, train, resume, hooks)
@@ -229,7 +226,7 @@ def train_policy(
     else:
         normalization = _fit_normalization(train, representation, rng)
     net = make_net(cfg, int(normalization.stats["z"][0].shape[0]))
-    parts = _Parts(representation, net, frozen_net)
+    parts = _Parts(representation, net)
     params = list(net.parameters()) + [p for p in representation.parameters() if p.requires_grad]
     optimizer = torch.optim.RMSprop(params, lr=cfg.lr, alpha=0.9)
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)

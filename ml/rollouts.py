@@ -37,6 +37,7 @@ class RolloutRecord:
     rotation_error_deg: float
     termination: str
     steps: int
+    sim_time_s: float
     wall_time_s: float
     path: Path | None = None
 
@@ -53,6 +54,7 @@ class RolloutRecord:
             "rotation_error_deg": self.rotation_error_deg,
             "termination": self.termination,
             "steps": self.steps,
+            "sim_time_s": self.sim_time_s,
             "wall_time_s": self.wall_time_s,
             "path": None if self.path is None else str(self.path),
         }
@@ -120,6 +122,7 @@ def run_rollouts(
                 rotation_error_deg=float(result.outcome.rotation_error_deg),
                 termination=result.termination,
                 steps=result.steps,
+                sim_time_s=result.sim_time_s,
                 wall_time_s=time.perf_counter() - started,
                 path=result.path,
             )

@@ -57,7 +57,7 @@ def cmd_train_policy(settings: Settings, db: Database, config: dict[str, Any]) -
     return 0 if job.status == "succeeded" else 1
 
 
-def _evaluation_summary(db: Database, jobs: dict[int, Any]) -> dict[str, Any] | None:
+def _evaluation_summary(jobs: dict[int, Any]) -> dict[str, Any] | None:
     summaries = [j for j in jobs.values() if j.kind == "summarize_evaluation"]
     if not summaries or summaries[-1].result is None:
         return None
@@ -69,7 +69,7 @@ def cmd_eval(settings: Settings, db: Database, config: dict[str, Any]) -> int:
     config["shards"] = shards
     job_id = _submit(db, "evaluate", config)
     jobs = _bar(settings, db, [job_id], shards - 1)
-    summary = _evaluation_summary(db, jobs)
+    summary = _evaluation_summary(jobs)
     failed = [f"job {j.id} ({j.kind}): {j.error}" for j in jobs.values() if j.status != "succeeded"]
     print(json.dumps({"job": job_id, "summary": summary, "failed": failed}, default=str))
     return 0 if summary is not None and not failed else 1

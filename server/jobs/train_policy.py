@@ -8,10 +8,10 @@ from typing import Any
 
 from ml.policy_config import PolicyTrainingConfig
 from server.errors import InvalidInputError
+from server.jobs.training_support import job_hooks, split_demonstrations
 from server.queue.context import JobContext
 from server.queue.registry import register
 from server.services import artifacts as artifact_service
-from server.services.episode_sets import demo_episode_ids, select_episodes
 
 DESCRIPTOR_IMAGE_CACHE = Path("cache") / "descriptor_images"
 
@@ -56,40 +56,14 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> dict[str, Any]:
     """Train on the selected demonstrations minus the held-out ones; register the policy with its lineage."""
     import numpy as np
 
-    from ml.descriptor_training import TrainingHooks
     from ml.policy_training import train_policy
 
     cfg = config.resolve()
-    ids = demo_episode_ids(ctx.db, cfg.demos_job_id, cfg.episode_ids)
-    chosen = select_episodes(ctx.db, ctx.data_dir, cfg.task, cfg.split, ids, cfg.max_episodes)
-    if len(chosen) <= cfg.held_out_episodes:
-        raise InvalidInputError(
-            "config.episode_ids",
-            f"{len(chosen)} usable demonstrations of {cfg.task!r}/{cfg.split}; need more than the "
-            f"{cfg.held_out_episodes} held out",
-        )
-    held = cfg.held_out_episodes
-    train, held_out = (chosen[:-held], chosen[-held:]) if held else (chosen, [])
+    train, held_out = split_demonstrations(ctx, cfg)
     descriptor_artifact_id, descriptor_path = _descriptor_model(cfg, ctx)
     picked = _descriptor_set(cfg, ctx)
     ctx.log(f"training {cfg.method} on episodes {[i for i, _ in train]}, held out {[i for i, _ in held_out]}")
-
-    def on_metrics(step: int, metrics: dict[str, float]) -> None:
-        if "loss" in metrics:
-            ctx.progress(0.98 * metrics["progress"], f"step {step + 1}/{cfg.steps}, loss {metrics['loss']:.4f}")
-        for name, value in metrics.items():
-            if name != "progress":
-                ctx.metric(step, name, value)
-
-    def save_state(step: int, state: dict[str, Any]) -> None:
-        ctx.save_checkpoint(step, state)
-
-    hooks = TrainingHooks(
-        on_metrics=on_metrics,
-        save_state=save_state,
-        check=lambda checkpoint: ctx.check(checkpoint=checkpoint),
-        log=ctx.log,
-    )
+    hooks = job_hooks(ctx, cfg.steps or 0, 0.98)
     result = train_policy(
         cfg,
         [p for _, p in train],

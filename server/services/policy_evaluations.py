@@ -98,7 +98,7 @@ def store_rollout(db: Database, data_dir: Path, plan: ShardPlan, record: Rollout
                 status=EpisodeStatus.complete,
                 success=record.success,
                 frame_count=record.steps,
-                duration_s=record.steps * 0.1,
+                duration_s=record.sim_time_s,
                 store_path=str(record.path.resolve().relative_to(data_dir.resolve())),
                 object_x=record.config.x,
                 object_y=record.config.y,

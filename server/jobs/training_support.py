@@ -1,0 +1,51 @@
+"""What the training job kinds share: choosing the demonstrations and reporting through the job context."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from server.errors import InvalidInputError
+from server.queue.context import JobContext
+from server.services.episode_sets import demo_episode_ids, select_episodes
+
+if TYPE_CHECKING:  # ml.descriptor_training imports torch; job registration must not
+    from ml.descriptor_training import TrainingHooks
+
+Episodes = list[tuple[int, Path]]
+
+
+def split_demonstrations(ctx: JobContext, config: Any) -> tuple[Episodes, Episodes]:
+    """(train, held out) of the demonstrations a training config selects; the held-out ones come last."""
+    ids = demo_episode_ids(ctx.db, config.demos_job_id, config.episode_ids)
+    chosen = select_episodes(ctx.db, ctx.data_dir, config.task, config.split, ids, config.max_episodes)
+    held = int(config.held_out_episodes)
+    if len(chosen) <= held:
+        raise InvalidInputError(
+            "config.episode_ids",
+            f"{len(chosen)} usable demonstrations of {config.task!r}/{config.split}; "
+            f"need more than the {held} held out",
+        )
+    return (chosen[:-held], chosen[-held:]) if held else (chosen, [])
+
+
+def job_hooks(ctx: JobContext, steps: int, share: float) -> TrainingHooks:
+    """Training hooks that report progress (up to `share`), metrics, checkpoints, stops and logs to the job."""
+    from ml.descriptor_training import TrainingHooks
+
+    def on_metrics(step: int, metrics: dict[str, float]) -> None:
+        if "loss" in metrics:
+            ctx.progress(share * metrics["progress"], f"step {step + 1}/{steps}, loss {metrics['loss']:.4f}")
+        for name, value in metrics.items():
+            if name != "progress":
+                ctx.metric(step, name, value)
+
+    def save_state(step: int, state: dict[str, Any]) -> None:
+        ctx.save_checkpoint(step, state)
+
+    return TrainingHooks(
+        on_metrics=on_metrics,
+        save_state=save_state,
+        check=lambda checkpoint: ctx.check(checkpoint=checkpoint),
+        log=ctx.log,
+    )
