@@ -9,6 +9,7 @@ ever downloaded.
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Literal
 from urllib.parse import urlparse
@@ -18,6 +19,7 @@ import torch.nn.functional as F
 import torchvision
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor, nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -79,6 +81,7 @@ class DenseDescriptorNet(nn.Module):
     """
 
     initialized_from: str  # "imagenet" or "random"
+    channels_last = False  # inference_net's copies take channels-last input
     weights_path: Path | None  # the ImageNet file that was loaded, if any
 
     def __init__(self, config: DescriptorNetConfig | None = None) -> None:
@@ -135,12 +138,14 @@ class DenseDescriptorNet(nn.Module):
         if not image.is_floating_point():
             raise TypeError(f"expected float RGB in [0, 1], got {image.dtype} (divide uint8 images by 255)")
         x = (image - self.mean) / self.std
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         x = self.stem(x)
         x = self.layer1(x)
         x = self.layer2(x)
         x = self.layer3(x)
         x = self.layer4(x)
-        des = self.head(x)
+        des = self.head(x).contiguous()
         return F.normalize(des, dim=1) if self.config.normalize else des
 
     def upsample(self, coarse: Tensor, size: tuple[int, int]) -> Tensor:
@@ -152,3 +157,28 @@ class DenseDescriptorNet(nn.Module):
         """Full-resolution descriptor image: (B, 3, H, W) in [0, 1] -> (B, D, H, W)."""
         h, w = image.shape[-2:]
         return self.upsample(self.forward_coarse(image), (int(h), int(w)))
+
+
+def _fuse_pairs(module: nn.Module, pairs: list[tuple[str, str]]) -> None:
+    """Fold each eval-mode BatchNorm `bn` into the convolution `conv` before it; the BatchNorm becomes Identity."""
+    for conv_name, bn_name in pairs:
+        conv, bn = getattr(module, conv_name), getattr(module, bn_name)
+        assert isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)
+        setattr(module, conv_name, fuse_conv_bn_eval(conv, bn))
+        setattr(module, bn_name, nn.Identity())
+
+
+def inference_net(net: DenseDescriptorNet) -> DenseDescriptorNet:
+    """A frozen copy of `net` for the control loop: BatchNorms folded into the convolutions, channels-last memory.
+
+    The same outputs as `net.eval()` up to float rounding, with fewer passes over memory. The copy cannot be trained.
+    """
+    fused = copy.deepcopy(net).eval().requires_grad_(False)
+    _fuse_pairs(fused.stem, [("0", "1")])
+    for layer in (fused.layer1, fused.layer2, fused.layer3, fused.layer4):
+        for block in layer:
+            _fuse_pairs(block, [(f"conv{i}", f"bn{i}") for i in (1, 2, 3) if hasattr(block, f"bn{i}")])
+            if block.downsample is not None:
+                _fuse_pairs(block.downsample, [("0", "1")])
+    fused.channels_last = True
+    return fused.to(memory_format=torch.channels_last)

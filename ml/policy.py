@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from ml.descriptor_cache import describe
 from ml.descriptor_model import load_descriptor_model
-from ml.descriptor_net import DenseDescriptorNet
+from ml.descriptor_net import DenseDescriptorNet, inference_net
 from ml.policy_config import PolicyTrainingConfig
 from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, camera_from_json, camera_to_json, normalize_uv
 from ml.policy_nets import LSTMPolicy, LSTMState, MLPPolicy
@@ -103,7 +103,11 @@ class PolicyModel:
 
     def action(self, batch: dict[str, Tensor], o_robot: Tensor, state: LSTMState | None = None) -> Any:
         """Normalized inputs -> de-normalized action; (B, T, ...) and a state for the LSTM."""
-        z = self.normalization.apply("z", self.representation(batch))
+        return self.action_from_z(self.representation(batch), o_robot, state)
+
+    def action_from_z(self, z: Tensor, o_robot: Tensor, state: LSTMState | None = None) -> Any:
+        """`action` for an already computed representation z (B, Z)."""
+        z = self.normalization.apply("z", z)
         x = torch.cat([z, self.normalization.apply("o_robot", o_robot)], dim=-1)
         if isinstance(self.net, LSTMPolicy):
             out, state = self.net(x[:, None], state)
@@ -176,7 +180,7 @@ def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
         camera=camera,
         object_name=str(payload["object_name"]),
         control_rate_hz=float(payload.get("control_rate_hz", 10.0)),
-        descriptor_net=frozen_net if config.frozen_descriptors else None,
+        descriptor_net=inference_net(frozen_net) if frozen_net is not None and config.frozen_descriptors else None,
         descriptor_model_path=descriptor_path,
     )
 
@@ -234,15 +238,14 @@ class Policy:
             batch[DES] = describe(self.model.descriptor_net, batch[RGB], self.model.config.descriptor_resolution)
         return batch
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def select_action(self, obs: Observation) -> np.ndarray:
         if self._step % self.stride == 0:
             batch = self._batch(obs)
             o_robot = torch.tensor(obs.o_robot[None], dtype=torch.float32)
-            action, self._state = self.model.action(batch, o_robot, self._state)
-            keypoints = getattr(self.model.representation, "keypoints", None)
-            if keypoints is not None:
-                self.last_keypoints = keypoints(batch)[0].cpu().numpy()
+            keypoints = self.model.representation.keypoints(batch)  # z is the keypoints, flattened
+            action, self._state = self.model.action_from_z(keypoints.flatten(1), o_robot, self._state)
+            self.last_keypoints = keypoints[0].cpu().numpy()
             self._start = obs.X_WE
             self._goal = setpoint_from_action(obs.X_WE, action[0].cpu().numpy().astype(np.float64))
         self._step += 1

@@ -10,7 +10,7 @@ import torch
 import torchvision
 from pydantic import ValidationError
 
-from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig, imagenet_weights_path
+from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig, imagenet_weights_path, inference_net
 
 H, W = 96, 128
 Backbone = Literal["resnet34", "resnet18"]
@@ -128,3 +128,24 @@ def test_dilated_stages_keep_the_pretrained_parameter_shapes() -> None:
     ours = [tuple(t.shape) for name, t in dilated.state_dict().items() if not name.startswith("head.")]
     theirs = [tuple(t.shape) for name, t in plain.state_dict().items() if not name.startswith("fc.")]
     assert ours == theirs
+
+
+@pytest.mark.parametrize("backbone", ["resnet34", "resnet18"])
+def test_inference_copy_gives_the_same_descriptors_and_leaves_the_original_trainable(backbone: Backbone) -> None:
+    torch.manual_seed(0)
+    net = DenseDescriptorNet(DescriptorNetConfig(backbone=backbone, descriptor_dim=3))
+    for module in net.modules():  # BatchNorm statistics unlike the identity, as after training
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-0.2, 0.2)
+            module.running_var.uniform_(0.5, 1.5)
+            module.weight.data.uniform_(0.5, 1.5)
+    net.eval()
+    fast = inference_net(net)
+    image = torch.rand(2, 3, H, W)
+    with torch.no_grad():
+        expected, got = net(image), fast(image)
+    assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, rtol=1e-3, atol=1e-3 * float(expected.abs().max()))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules()) > 0
+    assert all(p.requires_grad for p in net.parameters())

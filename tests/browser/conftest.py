@@ -1,0 +1,126 @@
+"""Real-browser fixtures: Debian's Chromium driven by Playwright, a real `vmc serve`, screenshots as artifacts.
+
+Chromium comes from the `chromium` Debian package (`.ci/run` installs it); Playwright's own browser downloads do
+not work here. Screenshots go to `test-artifacts/screenshots/` (or `$VMC_TEST_ARTIFACTS/screenshots/`).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+from playwright.sync_api import Browser, Page, sync_playwright
+
+from tests.server.test_serve import free_port
+
+CHROMIUM = os.environ.get("VMC_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--headless",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+]
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Browser]:
+    """One headless Chromium for the whole session."""
+    if not Path(CHROMIUM).is_file():
+        pytest.fail(f"the browser tests need Chromium at {CHROMIUM}: apt-get install chromium (see .ci/run)")
+    with sync_playwright() as pw:
+        instance = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        yield instance
+        instance.close()
+
+
+@pytest.fixture
+def page(browser: Browser) -> Iterator[Page]:
+    """A fresh browser context and page; console errors fail the test."""
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    tab = context.new_page()
+    errors: list[str] = []
+    tab.on("pageerror", lambda exc: errors.append(str(exc)))
+    yield tab
+    context.close()
+    assert not errors, f"the page raised: {errors}"
+
+
+@pytest.fixture(scope="session")
+def screenshot_dir() -> Path:
+    root = Path(os.environ.get("VMC_TEST_ARTIFACTS", REPO / "test-artifacts"))
+    folder = root / "screenshots"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def screenshot(page: Page, folder: Path, name: str) -> Path:
+    """Save a full-page screenshot as a test artifact."""
+    path = folder / f"{name}.png"
+    page.screenshot(path=str(path), full_page=True)
+    return path
+
+
+@dataclass
+class LiveServer:
+    base: str
+    data_dir: Path
+    process: subprocess.Popen[bytes]
+
+
+def start_server(cwd: Path, extra_args: list[str] | None = None, env_extra: dict[str, str] | None = None) -> LiveServer:
+    """`vmc serve` on a free port in `cwd` (its data folder is `cwd/data`), with one local worker."""
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("VMC_")}
+    env.update({"VMC_WORKER_POLL_SECONDS": "0.1", "VMC_WORKER_HEARTBEAT_SECONDS": "0.5", **(env_extra or {})})
+    log = (cwd / "serve.log").open("wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--workers", "1", *(extra_args or [])],
+        cwd=cwd,
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while True:
+        try:
+            if httpx.get(f"{base}/api/v1/health", timeout=2, headers=_auth(env_extra)).status_code == 200:
+                return LiveServer(base, cwd / "data", proc)
+        except httpx.TransportError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(f"vmc serve did not come up:\n{(cwd / 'serve.log').read_text()[-4000:]}")
+        time.sleep(0.2)
+
+
+def _auth(env: dict[str, str] | None) -> dict[str, str]:
+    token = (env or {}).get("VMC_API_TOKEN")
+    return {"Authorization": f"Bearer {token}"} if token else {}
+
+
+def stop_server(server: LiveServer) -> None:
+    server.process.terminate()
+    try:
+        server.process.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        server.process.kill()
+        server.process.wait()
+
+
+@pytest.fixture
+def live_server(tmp_path: Path) -> Iterator[LiveServer]:
+    """A real `vmc serve` (API, pages, one worker) on the embedded SQLite default in a fresh folder."""
+    server = start_server(tmp_path)
+    yield server
+    stop_server(server)
