@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
-import secrets
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Query, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from server.api.auth import request_authorized
 from server.db.engine import Database
 from server.schemas.common import MAX_PAGE, Pagination
 from server.settings import Settings
 
-SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
 MAX_ID = 2**63 - 1
 
-_bearer = HTTPBearer(auto_error=False, description="Required on mutating routes when VMC_API_TOKEN is set.")
+_bearer = HTTPBearer(
+    auto_error=False,
+    description="Required on every route when VMC_API_TOKEN is set (or the session cookie set by `/?token=`).",
+)
 
 
 def get_db(request: Request) -> Database:
@@ -30,18 +32,17 @@ def get_settings(request: Request) -> Settings:
 
 def require_token(
     request: Request,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+    _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
-    """With a token configured, every mutating request must carry `Authorization: Bearer <token>`."""
+    """With a token configured, every request carries it: `Authorization: Bearer <token>` or the session cookie."""
     token = get_settings(request).api_token
-    if token is None or request.method in SAFE_METHODS:
+    if token is None or request_authorized(request, token):
         return
-    if credentials is None or not secrets.compare_digest(credentials.credentials.encode(), token.encode()):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "missing or wrong bearer token",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
+    raise HTTPException(
+        status.HTTP_401_UNAUTHORIZED,
+        "missing or wrong token: send 'Authorization: Bearer <token>' or open the page with ?token=",
+        headers={"WWW-Authenticate": "Bearer"},
+    )
 
 
 def pagination(

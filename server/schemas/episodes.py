@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
 from pydantic import Field
 
@@ -57,3 +58,26 @@ class EpisodePublic(Orm):
     seed: int | None
     created_at: datetime
     updated_at: datetime
+
+
+class CameraInfo(Strict):
+    name: str
+    width: int
+    height: int
+
+
+class EpisodeReplay(Strict):
+    """What the in-page replay needs; keypoints are (u, v) pixels per camera, per frame, per point."""
+
+    frame_count: int
+    time_s: list[float]
+    cameras: list[CameraInfo]
+    keypoints: dict[str, list[list[list[float] | None]]] | None = Field(
+        description="Policy keypoints in pixels of each camera, per frame (None where behind the camera)."
+    )
+    keypoints_unit: list[list[list[float]]] | None = Field(
+        description="2D policy keypoints in [-1, 1] when the episode recorded no images to draw them on."
+    )
+    has_keypoints: bool
+    complete: bool
+    attrs: dict[str, Any]

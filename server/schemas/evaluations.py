@@ -57,3 +57,58 @@ class EvaluationPublic(Orm):
     success_rate: float | None
     created_at: datetime
     updated_at: datetime
+
+
+class SuccessMapPoint(Strict):
+    index: int
+    u: float
+    v: float
+    success: bool
+    score: float
+    translation_error_m: float | None
+    rotation_error_deg: float | None
+    x: float
+    y: float
+    yaw_deg: float
+    rollout_id: int
+    episode_id: int | None
+    termination: str
+
+
+class SuccessMapPublic(Strict):
+    """One point per rollout at its initial configuration (u, v on `axes`), training configurations and hull."""
+
+    evaluation_id: int
+    task: str
+    method: str
+    status: str
+    axes: dict[str, dict[str, str]]
+    points: list[SuccessMapPoint]
+    train: list[dict[str, float]]
+    hull: list[list[float]]
+    score_range: list[float]
+    success_count: int
+    rollout_count: int
+    ci95: list[float]
+
+
+class ComparisonRow(Strict):
+    evaluation_id: int
+    task: str
+    method: str
+    job_id: int | None
+    policy_job_id: int | None
+    status: str
+    rollouts: int
+    successes: int
+    success_rate: float | None
+    ci95: list[float] | None
+    created_at: datetime
+
+
+class ComparisonPublic(Strict):
+    """The method comparison table: one row per evaluation, newest first."""
+
+    task_id: int | None
+    rows: list[ComparisonRow]
+    count: int

@@ -62,3 +62,26 @@ class ArtifactPublic(Orm):
     size_bytes: int
     meta: dict[str, Any] = Field(serialization_alias="metadata")
     created_at: datetime
+
+
+class LineageNode(Strict):
+    id: int
+    kind: str
+    status: JobStatus
+    progress: float
+    message: str
+
+
+class LineageEdge(Strict):
+    parent: int
+    child: int
+    via: str = Field(description="depends_on, config.<field> or queued (by the parent's handler).")
+
+
+class JobLineage(Strict):
+    """The job's ancestors and descendants."""
+
+    job_id: int
+    nodes: list[LineageNode]
+    edges: list[LineageEdge]
+    truncated: bool

@@ -6,8 +6,14 @@ from fastapi import APIRouter, Response, status
 
 from server.api.deps import DbDep, Id, PageDep
 from server.schemas.common import Page
-from server.schemas.evaluations import EvaluationCreate, EvaluationPublic, RolloutPublic
-from server.services import evaluations
+from server.schemas.evaluations import (
+    ComparisonPublic,
+    EvaluationCreate,
+    EvaluationPublic,
+    RolloutPublic,
+    SuccessMapPublic,
+)
+from server.services import evaluation_views, evaluations
 
 router = APIRouter(prefix="/evaluations", tags=["evaluations"])
 
@@ -25,6 +31,13 @@ def list_evaluations(
 def create_evaluation(db: DbDep, body: EvaluationCreate) -> EvaluationPublic:
     with db.write() as s:
         return EvaluationPublic.model_validate(evaluations.create(s, body))
+
+
+@router.get("/comparison")
+def compare_methods(db: DbDep, task_id: Id | None = None) -> ComparisonPublic:
+    """The method comparison table: success rate with its 95 % Wilson interval per evaluation."""
+    with db.read() as s:
+        return ComparisonPublic.model_validate(evaluation_views.comparison(s, task_id))
 
 
 @router.get("/{evaluation_id}")
@@ -45,3 +58,11 @@ def delete_evaluation(db: DbDep, evaluation_id: Id) -> Response:
     with db.write() as s:
         evaluations.delete(s, evaluation_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get("/{evaluation_id}/success-map")
+def success_map(db: DbDep, evaluation_id: Id) -> SuccessMapPublic:
+    """One point per rollout (configuration, success, errors, rollout and episode ids), training configurations
+    and their convex hull; computed from the rollouts stored so far."""
+    with db.read() as s:
+        return SuccessMapPublic.model_validate(evaluation_views.success_map(s, evaluation_id))

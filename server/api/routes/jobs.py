@@ -1,4 +1,4 @@
-"""Job routes: submit, list, show, cancel, metrics, artifacts, log, and the registered kinds."""
+"""Job routes: submit, list, show, cancel, metrics, artifacts, log, lineage, and the registered kinds."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from server.api.deps import DbDep, Id, PageDep, SettingsDep
 from server.db.models import JobStatus
 from server.queue.registry import all_kinds
 from server.schemas.common import Page
-from server.schemas.jobs import ArtifactPublic, JobCreate, JobKindPublic, JobPublic, MetricPublic
-from server.services import jobs
+from server.schemas.jobs import ArtifactPublic, JobCreate, JobKindPublic, JobLineage, JobPublic, MetricPublic
+from server.services import job_lineage, jobs
 
 router = APIRouter(tags=["jobs"])
 
@@ -70,3 +70,10 @@ def job_log(db: DbDep, settings: SettingsDep, job_id: Id) -> str:
         jobs.get(s, job_id)
     path = settings.data_dir / "jobs" / str(job_id) / "log.txt"
     return path.read_text(encoding="utf-8", errors="replace") if path.exists() else ""
+
+
+@router.get("/jobs/{job_id}/lineage")
+def lineage(db: DbDep, job_id: Id) -> JobLineage:
+    """The jobs this one came from and the jobs that came from it."""
+    with db.read() as s:
+        return JobLineage.model_validate(job_lineage.lineage(s, job_id))

@@ -1,0 +1,145 @@
+"""What the pages show of an episode: PNG frames (thumbnails) and the replay summary with keypoints in pixels.
+
+The arrays come from the episode store; nothing here writes. Policy keypoints recorded under `policy/keypoints`
+are either (P, 2) in [-1, 1] over the policy camera's image (2D representations) or (P, 3) world points
+(3D representations); both are turned into (u, v) pixels of the recorded cameras for drawing.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from server.errors import InvalidInputError, NotFoundError
+from sim.episode_store import EpisodeFormatError, EpisodeReader, partial_path_for
+
+KEYPOINTS_KEY = "policy/keypoints"  # as written by ml.rollouts (not imported: it pulls in torch)
+SUMMARY_ATTRS = (
+    "task",
+    "source",
+    "split",
+    "seed",
+    "success",
+    "termination",
+    "translation_error_m",
+    "rotation_error_deg",
+    "object_config",
+    "policy",
+    "control_rate_hz",
+)
+
+
+def open_episode(data_dir: Path, store_path: str) -> EpisodeReader:
+    """The episode's reader (the finalized group, else the one still being written); missing is 404."""
+    root = data_dir.resolve()
+    final = (root / store_path).resolve()
+    if not final.is_relative_to(root):
+        raise NotFoundError("episode store", repr(store_path))
+    for path in (final, partial_path_for(final)):
+        if path.exists():
+            try:
+                return EpisodeReader(path)
+            except (FileNotFoundError, EpisodeFormatError):
+                break
+    raise NotFoundError("episode store", repr(store_path))
+
+
+def _has(reader: EpisodeReader, key: str) -> bool:
+    return key in set(reader.keys())
+
+
+def _camera(reader: EpisodeReader, camera: str) -> str:
+    if camera not in reader.camera_names() or not _has(reader, f"cameras/{camera}/rgb"):
+        known = ", ".join(reader.camera_names()) or "none"
+        raise InvalidInputError("camera", f"the episode has no images of camera {camera!r} (cameras: {known})")
+    return camera
+
+
+def frame_png(reader: EpisodeReader, camera: str, frame: int, width: int | None = None) -> bytes:
+    """PNG of `camera`'s RGB image at `frame` (negative counts from the end), scaled down to `width` if given."""
+    key = f"cameras/{_camera(reader, camera)}/rgb"
+    if not -reader.frame_count <= frame < reader.frame_count:
+        raise InvalidInputError("frame", f"frame {frame} is outside the episode's {reader.frame_count} frames")
+    rgb = reader.frame(frame, [key])[key]  # (H, W, 3) uint8
+    image = Image.fromarray(np.ascontiguousarray(rgb[..., :3]).astype(np.uint8))
+    if width is not None and width < image.width:
+        image = image.resize((width, max(1, round(image.height * width / image.width))), Image.Resampling.BILINEAR)
+    out = io.BytesIO()
+    image.save(out, format="PNG", optimize=False, compress_level=3)
+    return out.getvalue()
+
+
+def _project(points_W: np.ndarray, K: np.ndarray, X_WC: np.ndarray) -> np.ndarray:
+    """(P, 3) world points -> (P, 2) pixels; points behind the camera become NaN."""
+    X_CW = np.linalg.inv(X_WC)
+    p_C = points_W @ X_CW[:3, :3].T + X_CW[:3, 3]  # (P, 3)
+    z = p_C[:, 2:3]
+    uv = (p_C @ K.T)[:, :2] / np.where(z > 1e-9, z, np.nan)
+    return uv
+
+
+def _camera_size(reader: EpisodeReader, camera: str) -> tuple[int, int] | None:
+    """(width, height) of `camera`'s images, from the episode's attrs or its first frame; None with no frames."""
+    spec = dict(reader.attrs.get("cameras") or {}).get(camera)
+    if isinstance(spec, dict) and "width" in spec and "height" in spec:
+        return int(spec["width"]), int(spec["height"])
+    if reader.frame_count == 0:
+        return None
+    shape = reader.frame(0, [f"cameras/{camera}/rgb"])[f"cameras/{camera}/rgb"].shape
+    return int(shape[1]), int(shape[0])
+
+
+def keypoints_px(reader: EpisodeReader, cameras: dict[str, tuple[int, int]]) -> dict[str, list[Any]] | None:
+    """Per camera, per frame, the policy keypoints as [[u, v] | None, ...]; None when none were recorded."""
+    if not _has(reader, KEYPOINTS_KEY) or reader.frame_count == 0:
+        return None
+    points = reader.array(KEYPOINTS_KEY).astype(np.float64)  # (T, P, 2) or (T, P, 3)
+    out: dict[str, list[Any]] = {}
+    for camera, (width, height) in cameras.items():
+        if points.shape[-1] == 2:
+            if len(cameras) != 1:
+                continue  # 2D keypoints belong to the policy's camera, the only one a rollout records
+            size = np.array([width, height], dtype=np.float64)
+            uv = (points + 1.0) / 2.0 * size - 0.5  # (T, P, 2)
+        else:
+            K_all = reader.array(f"cameras/{camera}/K")
+            X_all = reader.array(f"cameras/{camera}/X_WC")
+            uv = np.stack([_project(points[t], K_all[t], X_all[t]) for t in range(reader.frame_count)])
+        out[camera] = [
+            [None if not np.isfinite(p).all() else [round(float(p[0]), 2), round(float(p[1]), 2)] for p in frame]
+            for frame in uv
+        ]
+    return out
+
+
+def keypoints_unit(reader: EpisodeReader) -> list[Any] | None:
+    """2D policy keypoints in [-1, 1] per frame, for an episode with no images to draw them on."""
+    if not _has(reader, KEYPOINTS_KEY) or reader.frame_count == 0:
+        return None
+    points = reader.array(KEYPOINTS_KEY).astype(np.float64)  # (T, P, 2) or (T, P, 3)
+    if points.shape[-1] != 2:
+        return None
+    rounded: list[Any] = np.round(points, 4).tolist()
+    return rounded
+
+
+def replay(reader: EpisodeReader) -> dict[str, Any]:
+    """What the in-page replay needs: frame count, times, cameras and their sizes, keypoints in pixels, outcome."""
+    sizes = {c: _camera_size(reader, c) for c in reader.camera_names() if _has(reader, f"cameras/{c}/rgb")}
+    cameras = {c: size for c, size in sizes.items() if size is not None}
+    times = reader.array("time").astype(float).ravel().tolist() if _has(reader, "time") else []
+    attrs = reader.attrs
+    return {
+        "frame_count": reader.frame_count,
+        "time_s": [round(t, 4) for t in times],
+        "cameras": [{"name": c, "width": w, "height": h} for c, (w, h) in cameras.items()],
+        "keypoints": keypoints_px(reader, cameras) if reader.frame_count and cameras else None,
+        "keypoints_unit": keypoints_unit(reader) if not cameras else None,
+        "has_keypoints": _has(reader, KEYPOINTS_KEY),
+        "complete": bool(attrs.get("complete", False)),
+        "attrs": {k: attrs[k] for k in SUMMARY_ATTRS if k in attrs},
+    }
