@@ -8,7 +8,7 @@ Everything is held in memory: fine for the cpu preset's 160 x 120 images, not fo
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +25,7 @@ from sim.station import CameraSpec
 
 # Batch fields a representation may ask for.
 GT_3D, GT_2D, RGB, DEPTH, MASK, DES = "gt_3d", "gt_2d", "rgb", "depth_m", "mask", "des"
+Z = "z"  # the representation itself, precomputed when nothing in it is trained
 
 
 class PolicyDataError(ValueError):
@@ -216,6 +217,16 @@ class PolicyDataset:
         o_robot = robot_observations(X_WE, self.R_WE_start[idx], width)
         action = actions_from_setpoints(X_WE, self.X_WE_cmd[target], self.width_cmd_m[target])
         return o_robot, action
+
+    def precompute_z(self, representation: Callable[[dict[str, Tensor]], Tensor], batch: int = 64) -> None:
+        """Compute z once for every frame (a representation with nothing to train: the frozen AE encoder, a
+        fixed descriptor set, ground truth); the fields it was computed from are dropped."""
+        with torch.no_grad():
+            z = [
+                representation(self.features(np.arange(i, min(i + batch, len(self)))))
+                for i in range(0, len(self), batch)
+            ]
+        self._fields = {Z: torch.cat(z).numpy().astype(np.float32)}
 
     def features(self, idx: np.ndarray) -> dict[str, Tensor]:
         """The loaded fields of frames `idx` as tensors (images as float RGB in [0, 1], (B, 3, H, W))."""

@@ -23,7 +23,7 @@ from ml.descriptor_training import TrainingHooks
 from ml.policy import Normalization, PolicyModel, file_sha256, save_policy
 from ml.policy_builders import make_net, make_representation
 from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import DEPTH, GT_2D, GT_3D, MASK, RGB, PolicyDataset, PolicyEpisode, load_policy_episode
+from ml.policy_data import DEPTH, GT_2D, GT_3D, MASK, RGB, PolicyDataset, PolicyEpisode, Z, load_policy_episode
 from ml.policy_nets import LSTMPolicy
 from sim.episode_store import EpisodeReader
 
@@ -70,6 +70,11 @@ def _reference_descriptor_set(des: np.ndarray, episode: PolicyEpisode, config: P
     return sample_descriptor_set(reference, coarse_mask, config.keypoints, generator)
 
 
+def _z(representation: nn.Module, features: dict[str, Tensor]) -> Tensor:
+    """The batch's z: precomputed (see PolicyDataset.precompute_z) or computed from its fields."""
+    return features[Z] if Z in features else representation(features)
+
+
 def _fit_normalization(data: PolicyDataset, representation: nn.Module, rng: np.random.Generator) -> Normalization:
     idx = np.arange(len(data))
     o_robot, action = data.robot_and_action(idx)
@@ -92,7 +97,7 @@ class _Fitter:
     def _inputs(self, data: PolicyDataset, idx: np.ndarray, rng: np.random.Generator | None) -> tuple[Tensor, Tensor]:
         noise = self.config.noise if rng is not None else None
         o_robot, action = data.robot_and_action(idx, rng, noise)
-        z = self.parts.representation(data.features(idx))
+        z = _z(self.parts.representation, data.features(idx))
         x = torch.cat([self.norm.apply("z", z), self.norm.apply("o_robot", torch.from_numpy(o_robot).float())], -1)
         return x, torch.from_numpy(action).float()
 
@@ -226,6 +231,12 @@ def train_policy(
     else:
         normalization = _fit_normalization(train, representation, rng)
     net = make_net(cfg, int(normalization.stats["z"][0].shape[0]))
+    if not any(p.requires_grad for p in representation.parameters()):
+        representation.eval()
+        for data in (train, held_out):
+            if data is not None:
+                data.precompute_z(representation)
+        hooks.log("the representation has nothing to train: z computed once per frame")
     parts = _Parts(representation, net)
     params = list(net.parameters()) + [p for p in representation.parameters() if p.requires_grad]
     optimizer = torch.optim.RMSprop(params, lr=cfg.lr, alpha=0.9)

@@ -7,6 +7,7 @@ side by side. The helpers are stopped (releasing whatever they hold) when the tr
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 
@@ -32,6 +33,21 @@ def descendants(db: Database, roots: list[int]) -> list[int]:
     return sorted(seen)
 
 
+def share_cores(processes: int) -> int:
+    """Give each of `processes` working processes an equal share of the cores for torch's intra-op threads.
+
+    Without this every process starts as many threads as there are cores and they slow each other down. Sets the
+    share for this process and, through OMP_NUM_THREADS, for the helper workers it starts next. An
+    OMP_NUM_THREADS the user set is kept.
+    """
+    import torch
+
+    threads = int(os.environ.get("OMP_NUM_THREADS") or max(1, (os.cpu_count() or 1) // processes))
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    torch.set_num_threads(threads)
+    return threads
+
+
 def run_tree(
     settings: Settings,
     db: Database,
@@ -43,6 +59,8 @@ def run_tree(
     from server.queue.worker import Worker
     from server.supervisor import WorkerPool
 
+    if helpers > 0:
+        share_cores(helpers + 1)
     pool = WorkerPool(settings, helpers) if helpers > 0 else None
     current: dict[str, object] = {"id": 0, "kind": ""}
 

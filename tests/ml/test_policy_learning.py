@@ -16,9 +16,10 @@ from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
 from ml.descriptor_training import TrainingHooks
 from ml.policy import Policy, PolicyFileError, load_policy, load_policy_model
 from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import GT_2D, GT_3D, PolicyDataset, load_policy_episode
+from ml.policy_data import GT_2D, GT_3D, RGB, PolicyDataset, Z, load_policy_episode
 from ml.policy_training import train_policy
-from ml.representations import DescriptorKeypoints
+from ml.representations import DescriptorKeypoints, FeaturePoints
+from ml.spatial_softmax_net import SpatialSoftmaxEncoder
 from sim.commands import setpoint_from_action
 from sim.episode_store import EpisodeReader
 from sim.scenario import scenario_for_task
@@ -272,3 +273,15 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     )
     assert len(records) == 1 and records[0].steps == 100
     assert records[0].path == record_dir / "rollout_00000.zarr" and len(EpisodeReader(records[0].path)) == 100
+
+
+def test_a_frozen_encoder_is_run_once_per_frame_not_every_step(reach_episodes: list[Path]) -> None:
+    data = PolicyDataset([load_policy_episode(reach_episodes[0], None, {RGB})])
+    torch.manual_seed(0)
+    frozen = FeaturePoints(SpatialSoftmaxEncoder(feature_points=4), trainable=False).eval()
+    idx = np.array([0, 3, len(data) - 1])
+    with torch.no_grad():
+        expected = frozen(data.features(idx))
+    data.precompute_z(frozen)
+    assert data.fields() == {Z}  # the images are no longer kept
+    torch.testing.assert_close(data.features(idx)[Z], expected)
