@@ -1,53 +1,75 @@
-// Minimal dashboard: tasks, episodes and jobs from the REST API, refreshed every few seconds.
-"use strict";
+// The dashboard: a hash router over the pages in pages/, the health line and the link to the viser app.
+import { get } from "./api.js";
+import { el, errorBox } from "./dom.js";
+import { tasksPage } from "./pages/tasks.js";
+import { episodesPage } from "./pages/episodes.js";
+import { jobsPage, jobPage } from "./pages/jobs.js";
+import { launchPage } from "./pages/launch.js";
+import { evaluationsPage, evaluationPage } from "./pages/evaluations.js";
+import { replayPage } from "./pages/replay.js";
 
-const API = "/api/v1";
+const ROUTES = [
+  [/^#?\/?$/, () => tasksPage()],
+  [/^#\/tasks$/, () => tasksPage()],
+  [/^#\/episodes$/, () => episodesPage()],
+  [/^#\/jobs$/, () => jobsPage()],
+  [/^#\/jobs\/(\d+)$/, (m) => jobPage(Number(m[1]))],
+  [/^#\/launch$/, () => launchPage()],
+  [/^#\/evaluations$/, () => evaluationsPage()],
+  [/^#\/evaluations\/(\d+)$/, (m) => evaluationPage(Number(m[1]))],
+  [/^#\/episodes\/(\d+)\/replay(?:\/(\d+))?$/, (m) => replayPage(Number(m[1]), m[2] ? Number(m[2]) : null)],
+];
 
-async function getJSON(path) {
-  const response = await fetch(API + path);
-  if (!response.ok) throw new Error(`${path}: ${response.status}`);
-  return response.json();
+let stopCurrent = null;
+
+async function route() {
+  if (stopCurrent) stopCurrent();
+  stopCurrent = null;
+  const view = document.getElementById("view");
+  const hash = (location.hash || "#/tasks").split("?")[0];
+  const page = hash.split("/")[1] || "tasks";
+  for (const link of document.querySelectorAll("nav a[data-page]")) {
+    link.classList.toggle("active", link.dataset.page === page);
+  }
+  for (const [pattern, make] of ROUTES) {
+    const match = hash.match(pattern);
+    if (!match) continue;
+    try {
+      const { node, stop } = await make(match);
+      view.replaceChildren(node);
+      stopCurrent = stop || null;
+    } catch (err) {
+      view.replaceChildren(errorBox(err));
+    }
+    return;
+  }
+  view.replaceChildren(el("p", { class: "error" }, `no page ${hash}`));
 }
 
-function cell(text, className) {
-  const td = document.createElement("td");
-  td.textContent = text === null || text === undefined ? "" : String(text);
-  if (className) td.className = className;
-  return td;
-}
-
-function fill(bodyId, rows, columns) {
-  const body = document.getElementById(bodyId);
-  body.replaceChildren(...rows.map((row) => {
-    const tr = document.createElement("tr");
-    tr.append(...columns.map((col) => (typeof col === "function" ? col(row) : cell(row[col]))));
-    return tr;
-  }));
-}
-
-let taskNames = {};
-
-async function refresh() {
+async function health() {
+  const line = document.getElementById("health");
   try {
-    const health = await getJSON("/health");
-    document.getElementById("health").textContent = `ok · ${health.database}`;
-    const tasks = await getJSON("/tasks?limit=500");
-    taskNames = Object.fromEntries(tasks.data.map((t) => [t.id, t.name]));
-    fill("tasks-body", tasks.data, ["name", "kind", "description"]);
-    const episodes = await getJSON("/episodes?limit=100");
-    document.getElementById("episodes-count").textContent = `(${episodes.count})`;
-    fill("episodes-body", episodes.data, ["id", (e) => cell(taskNames[e.task_id] ?? e.task_id), "status", "source",
-      "split", "success", "frame_count"]);
-    const jobs = await getJSON("/jobs?limit=100");
-    document.getElementById("jobs-count").textContent = `(${jobs.count})`;
-    fill("jobs-body", jobs.data, ["id", "kind", (j) => cell(j.status, `status-${j.status}`),
-      (j) => { const td = cell(""); const bar = document.createElement("progress"); bar.max = 1;
-        bar.value = j.progress; td.append(bar); return td; },
-      (j) => cell(`${j.attempts}/${j.max_attempts}`), "message"]);
+    const h = await get("/health");
+    const jobs = Object.entries(h.jobs || {}).map(([k, v]) => `${v} ${k}`).join(", ");
+    line.textContent = `ok · ${h.database}${jobs ? " · jobs: " + jobs : ""}`;
+    line.classList.remove("error");
+    const link = document.getElementById("viser-link");
+    if (h.viser_url) {
+      link.href = h.viser_url;
+      link.hidden = false;
+    }
   } catch (err) {
-    document.getElementById("health").textContent = `error: ${err.message}`;
+    line.textContent = `error: ${err.message}`;
+    line.classList.add("error");
   }
 }
 
-refresh();
-setInterval(refresh, 3000);
+window.addEventListener("vmc-unauthorized", () => {
+  document.getElementById("view").replaceChildren(el("div", { class: "error", id: "token-required" },
+    el("h2", {}, "Token required"),
+    el("p", {}, "This server requires its access token. Open the page once as /?token=<VMC_API_TOKEN>.")));
+});
+window.addEventListener("hashchange", route);
+route();
+health();
+setInterval(health, 5000);
