@@ -124,3 +124,63 @@ def live_server(tmp_path: Path) -> Iterator[LiveServer]:
     server = start_server(tmp_path)
     yield server
     stop_server(server)
+
+
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+def wait_for_jobs(base: str, timeout_s: float, headers: dict[str, str] | None = None) -> list[dict[str, object]]:
+    """Poll the API until every job has finished; returns them (newest first)."""
+    deadline = time.monotonic() + timeout_s
+    jobs: list[dict[str, object]] = []
+    while time.monotonic() < deadline:
+        jobs = httpx.get(f"{base}/api/v1/jobs", params={"limit": 500}, headers=headers, timeout=10).json()["data"]
+        if jobs and all(j["status"] in FINISHED for j in jobs):
+            return jobs
+        time.sleep(0.5)
+    raise AssertionError(f"jobs still running after {timeout_s} s: {[(j['id'], j['kind'], j['status']) for j in jobs]}")
+
+
+@dataclass
+class EvaluatedServer:
+    """A live server holding two recorded expert demonstrations, a policy trained on one, and its evaluation."""
+
+    server: LiveServer
+    demo_episode_ids: list[int]
+    evaluation_id: int
+    rollout_episode_ids: list[int]
+
+
+@pytest.fixture(scope="module")
+def evaluated_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EvaluatedServer]:
+    """Demonstrations -> policy -> evaluation the cheap way, as a user queues them: 2 expert episodes at 160x120,
+    a gt_2d MLP trained for 40 steps on one (the other held out), 2 recorded rollouts (about 30 s of CPU)."""
+    server = start_server(tmp_path_factory.mktemp("evaluated"))
+    base = server.base + "/api/v1"
+
+    def submit(kind: str, config: dict[str, object], after: list[int]) -> int:
+        response = httpx.post(f"{base}/jobs", json={"kind": kind, "config": config, "depends_on": after}, timeout=10)
+        assert response.status_code == 201, response.text
+        return int(response.json()["id"])
+
+    try:
+        demos = submit(
+            "generate_demos",
+            {"task": "reach_tr", "episodes": 2, "seed": 3, "resolution": [160, 120], "hold_after_done_s": 0.5},
+            [],
+        )
+        policy = submit(
+            "train_policy",
+            {"task": "reach_tr", "representation": "gt_2d", "steps": 40, "demos_job_id": demos, "held_out_episodes": 1},
+            [demos],
+        )
+        submit("evaluate", {"policy_job_id": policy, "rollouts": 2, "shards": 1}, [policy])
+        jobs = wait_for_jobs(server.base, timeout_s=600)
+        assert all(j["status"] == "succeeded" for j in jobs), [(j["kind"], j["error"]) for j in jobs]
+        evaluation = httpx.get(f"{base}/evaluations", timeout=10).json()["data"][0]
+        rollouts = httpx.get(f"{base}/evaluations/{evaluation['id']}/rollouts", timeout=10).json()["data"]
+        demos_job = next(j for j in jobs if j["kind"] == "generate_demos")
+        demo_ids = [int(i) for i in demos_job["result"]["episode_ids"]]  # type: ignore[index]
+        yield EvaluatedServer(server, demo_ids, int(evaluation["id"]), [r["episode_id"] for r in rollouts])
+    finally:
+        stop_server(server)

@@ -1,13 +1,15 @@
-"""The web dashboard in a real browser, served by a real `vmc serve`."""
+"""The web dashboard in a real browser, served by a real `vmc serve`: tasks, the job launcher, episodes, the
+success map and the rollout replay, and the token rules. Every test saves a screenshot of each page it visits."""
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
 
+import httpx
 from playwright.sync_api import Page, expect
 
-from tests.browser.conftest import LiveServer, screenshot
+from tests.browser.conftest import EvaluatedServer, LiveServer, screenshot, start_server, stop_server
 
 PAPER_TASKS = ("reach_t", "reach_tr", "push_box", "push_plate")
 
@@ -18,3 +20,129 @@ def test_dashboard_lists_the_four_tasks(live_server: LiveServer, page: Page, scr
     for name in PAPER_TASKS:
         expect(names.filter(has_text=re.compile(f"^{name}$"))).to_have_count(1)
     screenshot(page, screenshot_dir, "dashboard-tasks")
+
+
+def test_launcher_queues_a_job_and_shows_it_finish(live_server: LiveServer, page: Page, screenshot_dir: Path) -> None:
+    page.goto(live_server.base + "/#/launch")
+    page.select_option("#job-kind", "count")
+    expect(page.locator("#field-steps")).to_have_value("10")  # the config model's default, from its schema
+    page.fill("#field-steps", "6")
+    page.fill("#field-step_seconds", "0.2")
+    screenshot(page, screenshot_dir, "launcher-count")
+    page.click("#launch-submit")
+    expect(page).to_have_url(re.compile(r"#/jobs/\d+$"))
+    expect(page.locator("#job h2")).to_contain_text("succeeded", timeout=60_000)
+    expect(page.locator("#job-config")).to_contain_text('"steps": 6')
+    expect(page.locator("#job-metrics polyline[data-metric='count']")).to_have_count(1)
+    expect(page.locator("#job-log")).to_contain_text("succeeded")
+    expect(page.locator("#job-lineage li")).to_have_count(1)
+    screenshot(page, screenshot_dir, "job-finished")
+
+    page.click("text=← all jobs")
+    row = page.locator("#jobs-body tr").first
+    expect(row).to_have_attribute("data-status", "succeeded")
+    screenshot(page, screenshot_dir, "jobs-list")
+
+
+def test_launcher_shows_the_servers_validation_error(live_server: LiveServer, page: Page, screenshot_dir: Path) -> None:
+    page.goto(live_server.base + "/#/launch")
+    page.select_option("#job-kind", "generate_demos")
+    expect(page.locator("#field-episodes")).to_have_attribute("min", "1")  # the browser checks the bounds
+    page.fill("#field-resolution", "[160]")  # the server checks the rest
+    page.click("#launch-submit")
+    expect(page.locator("#launch-message .error")).to_contain_text("config.resolution")
+    screenshot(page, screenshot_dir, "launcher-error")
+
+
+def test_episodes_show_thumbnails_filter_label_and_discard(
+    evaluated_server: EvaluatedServer, page: Page, screenshot_dir: Path
+) -> None:
+    base = evaluated_server.server.base
+    first, second = evaluated_server.demo_episode_ids
+    page.goto(base + "/#/episodes")
+    cards = page.locator("#episodes-list article")
+    expect(cards).to_have_count(4)  # two demonstrations and two recorded rollouts
+    thumb = page.locator(f"article[data-episode-id='{first}'] img.thumb")
+    expect(thumb).to_be_visible()
+    page.wait_for_function("img => img.complete && img.naturalWidth === 160", arg=thumb.element_handle())
+    screenshot(page, screenshot_dir, "episodes-all")
+
+    page.select_option("#filter-source", "expert")
+    expect(cards).to_have_count(2)
+    page.select_option("#filter-split", "test")
+    expect(cards).to_have_count(0)
+    page.select_option("#filter-split", "train")
+    expect(cards).to_have_count(2)
+    screenshot(page, screenshot_dir, "episodes-filtered")
+
+    card = page.locator(f"article[data-episode-id='{second}']")
+    card.locator("button.label-failure").click()
+    expect(card.locator(".label")).to_have_text("failure")
+    card.locator("button.discard").click()
+    expect(card.locator(".status")).to_have_text("discarded")
+    page.select_option("#filter-status", "discarded")
+    expect(cards).to_have_count(1)
+    screenshot(page, screenshot_dir, "episodes-discarded")
+    row = httpx.get(f"{base}/api/v1/episodes/{second}").json()
+    assert row["status"] == "discarded" and row["success"] is False
+
+    page.goto(base + f"/#/episodes/{first}/replay")
+    frame = page.locator("canvas.frame[data-camera='left']")
+    expect(frame).to_have_attribute("data-frame", "0")
+    page.locator("#replay-slider").fill("5")
+    expect(frame).to_have_attribute("data-frame", "5")
+    screenshot(page, screenshot_dir, "episode-replay")
+
+
+def test_success_map_hover_and_click_opens_the_replay(
+    evaluated_server: EvaluatedServer, page: Page, screenshot_dir: Path
+) -> None:
+    base = evaluated_server.server.base
+    page.goto(base + "/#/evaluations")
+    rows = page.locator("#comparison-body tr")
+    expect(rows).to_have_count(1)
+    expect(rows.first).to_contain_text("gt_2d/mlp")
+    expect(rows.first).to_contain_text("/2")
+    screenshot(page, screenshot_dir, "evaluations-comparison")
+
+    rows.first.locator("a").first.click()
+    points = page.locator("#success-map circle.point")
+    expect(points).to_have_count(2)
+    expect(page.locator("#success-map path.train")).to_have_count(1)  # one training episode, one held out
+    points.first.hover()
+    tooltip = page.locator("#map-tooltip")
+    expect(tooltip).to_be_visible()
+    expect(tooltip).to_contain_text("rollout 0")
+    expect(tooltip).to_contain_text("yaw")
+    expect(tooltip).to_contain_text("error")
+    screenshot(page, screenshot_dir, "success-map-hover")
+
+    points.first.click()
+    rollout_episode = evaluated_server.rollout_episode_ids[0]
+    expect(page).to_have_url(re.compile(rf"#/episodes/{rollout_episode}/replay/{evaluated_server.evaluation_id}$"))
+    info = page.locator("#replay-info")
+    expect(info).to_contain_text("configuration")
+    expect(info).to_contain_text("translation error")
+    expect(info).to_contain_text("recorded")  # the policy keypoints
+    canvas = page.locator("canvas.frame").first
+    expect(canvas).not_to_have_attribute("data-keypoints", "0")  # the gt_2d policy's 16 points, drawn
+    page.locator("#replay-slider").fill("20")
+    expect(canvas).to_have_attribute("data-frame", "20")
+    screenshot(page, screenshot_dir, "rollout-replay")
+
+
+def test_pages_need_the_token_when_one_is_set(tmp_path: Path, page: Page, screenshot_dir: Path) -> None:
+    server = start_server(tmp_path, env_extra={"VMC_API_TOKEN": "s3cret-token"})
+    try:
+        response = page.goto(server.base + "/")
+        assert response is not None and response.status == 401
+        expect(page.locator("#token-required")).to_have_text("Token required")
+        screenshot(page, screenshot_dir, "token-required")
+
+        page.goto(server.base + "/?token=s3cret-token")
+        expect(page).to_have_url(server.base + "/")  # the token leaves the address bar
+        names = page.locator("#tasks-body tr > td:first-child")
+        expect(names).to_have_count(len(PAPER_TASKS))
+        screenshot(page, screenshot_dir, "token-accepted")
+    finally:
+        stop_server(server)

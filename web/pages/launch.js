@@ -50,7 +50,8 @@ function inputFor(name, raw, root) {
     input = el("input", { id, name, type: "text", value: def ?? "", maxlength: schema.maxLength });
     read = () => (input.value === "" && nullable ? null : input.value);
   } else {
-    input = el("textarea", { id, name, rows: 2, class: "json" }, def === undefined ? "" : JSON.stringify(def));
+    input = el("textarea", { id, name, rows: 2, class: "json", placeholder: "JSON" },
+      def === undefined || def === null ? "" : JSON.stringify(def));
     read = () => {
       const text = input.value.trim();
       if (text === "") return null;
