@@ -83,6 +83,8 @@ def lineage(session: Session, job_id: int) -> dict[str, Any]:
     edges: set[tuple[int, int, str]] = set()
     _walk(session, job, True, seen, edges)
     _walk(session, job, False, seen, edges)
+    for other in list(seen.values()):  # edges between the nodes found that the walks did not follow
+        edges |= _edges_of(session, other)
     nodes = [
         {"id": j.id, "kind": j.kind, "status": j.status.value, "progress": j.progress, "message": j.message}
         for j in sorted(seen.values(), key=lambda j: j.id)

@@ -93,12 +93,13 @@ def test_oversized_body_is_413(client: TestClient, settings: Settings) -> None:
     assert client.post("/api/v1/tasks", json=big).status_code == 413
 
 
-def test_mutating_routes_require_the_token_when_set(settings: Settings) -> None:
+def test_routes_require_the_token_when_set(settings: Settings) -> None:
     from server.api.app import create_app
 
     secured = settings.model_copy(update={"api_token": "s3cret"})
     with TestClient(create_app(secured)) as c:
-        assert c.get("/api/v1/tasks").status_code == 200
+        assert c.get("/api/v1/tasks").status_code == 401  # reads too, since the dashboard's token rules
+        assert c.get("/api/v1/tasks", headers={"Authorization": "Bearer s3cret"}).status_code == 200
         assert c.post("/api/v1/jobs", json={"kind": "count"}).status_code == 401
         wrong = {"Authorization": "Bearer nope"}
         assert c.post("/api/v1/jobs", json={"kind": "count"}, headers=wrong).status_code == 401

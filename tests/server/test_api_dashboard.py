@@ -1,0 +1,190 @@
+"""The routes the web pages use: the token rules, episode images and replay, success maps, the comparison table
+and job lineage."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from server.api.app import create_app
+from server.api.auth import COOKIE_NAME
+from server.db.engine import Database
+from server.schemas.jobs import JobCreate
+from server.services import jobs
+from server.settings import Settings
+from sim.episode_store import EpisodeWriter
+
+pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+
+TOKEN = "s3cret-token"
+W, H = 32, 24
+K = np.array([[30.0, 0.0, W / 2], [0.0, 30.0, H / 2], [0.0, 0.0, 1.0]])
+
+
+def _task_id(client: TestClient, name: str = "reach_tr") -> int:
+    return int(next(t["id"] for t in client.get("/api/v1/tasks").json()["data"] if t["name"] == name))
+
+
+def _write_rollout_episode(data_dir: Path, rel: str, frames: int = 3) -> None:
+    """A recorded episode with one camera (identity pose: looking down +z) and 3D policy keypoints."""
+    with EpisodeWriter.create(data_dir / rel, {"task": "reach_tr", "source": "rollout", "success": False}) as w:
+        for t in range(frames):
+            rgb = np.zeros((H, W, 3), np.uint8)
+            rgb[..., 0] = 40 * t
+            w.append(
+                {
+                    "time": np.float64(0.1 * t),
+                    "cameras/left/rgb": rgb,
+                    "cameras/left/K": K,
+                    "cameras/left/X_WC": np.eye(4),
+                    "policy/keypoints": np.array([[0.0, 0.0, 1.0], [0.1 * t, 0.0, 2.0]], np.float32),
+                }
+            )
+        w.finalize()
+
+
+def _episode(client: TestClient, settings: Settings, rel: str) -> int:
+    _write_rollout_episode(settings.data_dir, rel)
+    body = {"task_id": _task_id(client), "source": "policy", "status": "complete", "frame_count": 3, "store_path": rel}
+    response = client.post("/api/v1/episodes", json=body)
+    assert response.status_code == 201, response.text
+    return int(response.json()["id"])
+
+
+def test_every_route_and_page_needs_the_token_when_set(settings: Settings) -> None:
+    secured = settings.model_copy(update={"api_token": TOKEN})
+    with TestClient(create_app(secured)) as c:
+        for path in ("/api/v1/health", "/api/v1/tasks", "/api/v1/jobs", "/api/v1/job-kinds", "/openapi.json"):
+            assert c.get(path).status_code == 401, path
+        assert c.post("/api/v1/jobs", json={"kind": "count"}).status_code == 401
+        assert c.get("/api/v1/tasks", headers={"Authorization": "Bearer nope"}).status_code == 401
+        c.cookies.set(COOKIE_NAME, "forged")
+        assert c.get("/api/v1/tasks").status_code == 401
+        c.cookies.clear()
+        page = c.get("/")
+        assert page.status_code == 401 and "Token required" in page.text and "text/html" in page.headers["content-type"]
+        assert c.get("/app.js").status_code == 401 and c.get("/docs").status_code == 401
+        assert c.get("/api/v1/../index.html").status_code in (401, 404)
+        assert c.get("/?token=wrong", follow_redirects=False).status_code == 401
+
+        right = {"Authorization": f"Bearer {TOKEN}"}
+        assert c.get("/api/v1/tasks", headers=right).status_code == 200
+        assert c.get("/app.js", headers=right).status_code == 200
+        assert c.post("/api/v1/jobs", json={"kind": "count"}, headers=right).status_code == 201
+
+
+def test_opening_the_page_with_the_token_sets_a_session_cookie(settings: Settings) -> None:
+    secured = settings.model_copy(update={"api_token": TOKEN})
+    with TestClient(create_app(secured)) as c:
+        response = c.get(f"/?token={TOKEN}&x=1", follow_redirects=False)
+        assert response.status_code == 303 and response.headers["location"] == "/?x=1"
+        cookie = response.headers["set-cookie"]
+        assert cookie.startswith(f"{COOKIE_NAME}=") and "HttpOnly" in cookie and "SameSite=strict" in cookie
+        assert TOKEN not in cookie  # a digest, never the token itself
+        # The client keeps the cookie: pages, reads and writes work without a header.
+        assert c.get("/").status_code == 200 and "Visuomotor Correspondence" in c.get("/").text
+        assert c.get("/api/v1/tasks").status_code == 200
+        assert c.post("/api/v1/jobs", json={"kind": "count"}).status_code == 201
+
+
+def test_without_a_token_everything_is_open_on_loopback(client: TestClient) -> None:
+    assert client.get("/").status_code == 200
+    assert client.get("/api/v1/health").status_code == 200
+    assert client.post("/api/v1/jobs", json={"kind": "count"}).status_code == 201
+
+
+def test_episode_image_and_thumbnail(client: TestClient, settings: Settings) -> None:
+    episode_id = _episode(client, settings, "episodes/reach_tr/test/rollout_0.zarr")
+    full = client.get(f"/api/v1/episodes/{episode_id}/image", params={"camera": "left", "frame": 2})
+    assert full.status_code == 200 and full.headers["content-type"] == "image/png"
+    image = np.asarray(Image.open(io.BytesIO(full.content)))
+    assert image.shape == (H, W, 3) and int(image[0, 0, 0]) == 80  # frame 2's red level
+    thumb = client.get(f"/api/v1/episodes/{episode_id}/image", params={"width": 16})
+    assert Image.open(io.BytesIO(thumb.content)).size == (16, 12)
+    last = client.get(f"/api/v1/episodes/{episode_id}/image", params={"frame": -1})
+    assert int(np.asarray(Image.open(io.BytesIO(last.content)))[0, 0, 0]) == 80
+
+    bad_camera = client.get(f"/api/v1/episodes/{episode_id}/image", params={"camera": "right"})
+    assert bad_camera.status_code == 422 and "cameras: left" in bad_camera.text
+    assert client.get(f"/api/v1/episodes/{episode_id}/image", params={"frame": 3}).status_code == 422
+    assert client.get(f"/api/v1/episodes/{episode_id}/image", params={"width": 2}).status_code == 422
+    assert client.get("/api/v1/episodes/999/image").status_code == 404
+    no_store = client.post("/api/v1/episodes", json={"task_id": _task_id(client), "source": "teleop"}).json()
+    assert client.get(f"/api/v1/episodes/{no_store['id']}/image").status_code == 404
+
+
+def test_episode_replay_projects_the_policy_keypoints(client: TestClient, settings: Settings) -> None:
+    episode_id = _episode(client, settings, "episodes/reach_tr/test/rollout_1.zarr")
+    replay = client.get(f"/api/v1/episodes/{episode_id}/replay").json()
+    assert replay["frame_count"] == 3 and replay["time_s"] == [0.0, 0.1, 0.2]
+    assert replay["cameras"] == [{"name": "left", "width": W, "height": H}]
+    assert replay["has_keypoints"] and replay["attrs"]["source"] == "rollout"
+    left = replay["keypoints"]["left"]
+    assert left[0] == [[W / 2, H / 2], [W / 2, H / 2]]  # on the optical axis: the principal point
+    assert left[2][1] == pytest.approx([W / 2 + 30.0 * 0.2 / 2.0, H / 2])  # u = cx + f x / z
+    assert client.get("/api/v1/episodes/424242/replay").status_code == 404
+
+
+def _evaluation(client: TestClient, episode_id: int | None) -> dict[str, object]:
+    rollouts = [
+        {
+            "index": i,
+            "object_x": 0.01 * i,
+            "object_y": 0.02,
+            "object_yaw_deg": 10.0 * i,
+            "success": i == 0,
+            "translation_error_m": 0.002 + 0.01 * i,
+            "rotation_error_deg": 0.5 * i,
+            "termination": "time_limit",
+            "episode_id": episode_id if i == 0 else None,
+        }
+        for i in range(3)
+    ]
+    body = {"task_id": _task_id(client), "method": "gt_2d/mlp", "rollouts": rollouts}
+    response = client.post("/api/v1/evaluations", json=body)
+    assert response.status_code == 201, response.text
+    return dict(response.json())
+
+
+def test_success_map_and_comparison(client: TestClient, settings: Settings) -> None:
+    episode_id = _episode(client, settings, "episodes/reach_tr/test/rollout_2.zarr")
+    evaluation = _evaluation(client, episode_id)
+    data = client.get(f"/api/v1/evaluations/{evaluation['id']}/success-map").json()
+    assert data["task"] == "reach_tr" and data["axes"]["x"]["key"] == "yaw_deg"
+    assert [p["index"] for p in data["points"]] == [0, 1, 2]
+    first = data["points"][0]
+    assert first["episode_id"] == episode_id and first["success"] and first["u"] == 0.0 and first["v"] == 2.0
+    assert data["points"][2]["score"] == -2.0 and data["points"][1]["episode_id"] is None
+    assert data["success_count"] == 1 and 0 < data["ci95"][0] < 1 / 3 < data["ci95"][1] < 1
+    assert client.get("/api/v1/evaluations/999/success-map").status_code == 404
+
+    other = client.post("/api/v1/evaluations", json={"task_id": _task_id(client, "push_box"), "method": "e2e"})
+    table = client.get("/api/v1/evaluations/comparison").json()
+    assert [r["evaluation_id"] for r in table["rows"]] == [other.json()["id"], evaluation["id"]]
+    row = table["rows"][1]
+    assert row["method"] == "gt_2d/mlp" and row["success_rate"] == pytest.approx(1 / 3) and row["rollouts"] == 3
+    assert table["rows"][0]["ci95"] is None  # no rollouts, no interval
+    only = client.get("/api/v1/evaluations/comparison", params={"task_id": _task_id(client)}).json()
+    assert only["count"] == 1 and only["rows"][0]["task"] == "reach_tr"
+    assert client.get("/api/v1/evaluations/comparison", params={"task_id": 0}).status_code == 422
+
+
+def test_job_lineage(client: TestClient, app_db: Database) -> None:
+    with app_db.write() as s:
+        demos = jobs.submit(s, JobCreate(kind="generate_demos", config={"episodes": 1})).id
+        policy = jobs.submit(s, JobCreate(kind="train_policy", config={"demos_job_id": demos}, depends_on=[demos])).id
+        evaluate = jobs.submit(s, JobCreate(kind="evaluate", config={"policy_job_id": policy}, depends_on=[policy])).id
+        unrelated = jobs.submit(s, JobCreate(kind="count")).id
+    lineage = client.get(f"/api/v1/jobs/{policy}/lineage").json()
+    assert [n["id"] for n in lineage["nodes"]] == [demos, policy, evaluate]
+    assert unrelated not in [n["id"] for n in lineage["nodes"]]
+    edges = {(e["parent"], e["child"], e["via"]) for e in lineage["edges"]}
+    assert (demos, policy, "depends_on") in edges and (demos, policy, "config.demos_job_id") in edges
+    assert (policy, evaluate, "config.policy_job_id") in edges
+    assert [n["id"] for n in client.get(f"/api/v1/jobs/{unrelated}/lineage").json()["nodes"]] == [unrelated]
+    assert client.get("/api/v1/jobs/999/lineage").status_code == 404
