@@ -18,7 +18,7 @@ from server.settings import Settings, UnsafeBindError
 def _settings(args: argparse.Namespace) -> Settings:
     overrides = {
         key: getattr(args, key)
-        for key in ("data_dir", "database_url", "host", "port", "api_token", "workers")
+        for key in ("data_dir", "database_url", "host", "port", "api_token", "workers", "viser_port")
         if getattr(args, key, None) is not None
     }
     return Settings(**overrides)
@@ -41,8 +41,31 @@ def _db(settings: Settings) -> Any:
 def cmd_serve(args: argparse.Namespace) -> int:
     from server.supervisor import serve
 
-    serve(_settings(args))
+    if args.no_viser:
+        args.viser_port = 0
+    settings = _settings(args)
+    viser = None
+    if settings.viser_port:
+        from server.db.engine import Database
+        from server.startup import prepare
+        from server.viser_app.process import ViserProcess
+
+        settings.check_bind()
+        prepare(settings, Database.from_url(settings.resolved_database_url))  # migrated before the app starts
+        viser = ViserProcess(settings)
+        viser.start()
+    try:
+        serve(settings)
+    finally:
+        if viser is not None:
+            viser.stop()
     return 0
+
+
+def cmd_viser(args: argparse.Namespace) -> int:
+    from server.viser_app.process import run_viser_app
+
+    return run_viser_app(_settings(args))
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
@@ -267,6 +290,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="port (VMC_PORT, default 8000)")
     p.add_argument("--token", dest="api_token", help="bearer token for mutating routes (VMC_API_TOKEN)")
     p.add_argument("--workers", type=int, help="local worker processes (VMC_WORKERS, default 1)")
+    p.add_argument("--viser-port", type=int, help="port of the viser teleop app (VMC_VISER_PORT, default 8001)")
+    p.add_argument("--no-viser", action="store_true", help="do not start the viser teleop app")
+
+    p = add("viser", cmd_viser, "run only the viser teleop and recording app (`vmc serve` starts it too)")
+    p.add_argument("--host", help="bind address (VMC_HOST, default 127.0.0.1)")
+    p.add_argument("--viser-port", type=int, help="port (VMC_VISER_PORT, default 8001)")
+    p.add_argument("--token", dest="api_token", help="access token clients must give (VMC_API_TOKEN)")
 
     p = add("worker", cmd_worker, "run queued jobs until stopped (SIGTERM releases the running job)")
     p.add_argument("--once", action="store_true", help="run at most one job, then exit")
@@ -361,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
 
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
-    p.add_argument("name", choices=["queue", "sim", "descriptors", "policy"], help="benchmark name")
+    p.add_argument("name", choices=["queue", "sim", "descriptors", "policy", "teleop"], help="benchmark name")
     p.add_argument("--jobs", type=int, default=500, help="jobs per run (queue)")
     p.add_argument("--task", default="push_box", help="task to simulate (sim)")
     p.add_argument("--episodes", type=int, default=2, help="expert episodes per mode (sim)")
@@ -369,6 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-steps", type=int, default=200, help="dd_2d training steps (policy)")
     p.add_argument("--resnet-steps", type=int, default=10, help="e2e_resnet34 training steps (policy)")
     p.add_argument("--control-steps", type=int, default=50, help="closed-loop steps timed (policy)")
+    p.add_argument("--teleop-steps", type=int, default=60, help="loop steps timed per resolution (teleop)")
     return parser
 
 

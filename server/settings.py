@@ -41,6 +41,15 @@ class Settings(BaseSettings):
     worker_heartbeat_seconds: float = Field(default=5.0, gt=0)
     worker_poll_seconds: float = Field(default=1.0, gt=0, description="Idle wait between claim attempts.")
     max_body_bytes: int = Field(default=1_048_576, gt=0, description="Larger request bodies get 413.")
+    viser_port: int = Field(
+        default=8001, ge=0, le=65535, description="Port of the viser teleop app `vmc serve` starts; 0 = none."
+    )
+    teleop_hold_after_s: float = Field(
+        default=0.5, gt=0, le=10, description="The arm holds still this long after the controller's last command."
+    )
+    teleop_resolution: tuple[int, int] = Field(
+        default=(160, 120), description="(width, height) of both cameras in the teleop app (cpu preset's size)."
+    )
 
     @model_validator(mode="after")
     def _check_safe(self) -> Settings:
@@ -50,6 +59,10 @@ class Settings(BaseSettings):
                 f"(got {self.worker_heartbeat_seconds} >= {self.worker_lease_seconds}), "
                 "or leases expire between heartbeats"
             )
+        if self.viser_port and self.viser_port == self.port:
+            raise ValueError(f"VMC_VISER_PORT must differ from VMC_PORT (both {self.port})")
+        if not all(16 <= n <= 4096 for n in self.teleop_resolution):
+            raise ValueError(f"VMC_TELEOP_RESOLUTION must be two sizes in 16..4096, got {self.teleop_resolution}")
         if self.api_token is not None and not self.api_token.strip():
             raise ValueError("VMC_API_TOKEN is set but empty; unset it or give a real token")
         return self

@@ -1,0 +1,499 @@
+"""Real-time teleoperation: a StationSim stepped at the control rate toward the operator's target, through the clamps.
+
+Threads: GUI callbacks (viser's pool) call the command methods, which only change the operator's target under a
+lock or queue work for the loop; the loop thread alone touches the simulation (`tick`). Safety:
+
+- every setpoint goes through `StationSim.command_setpoint`, the clamps policies use (workspace box, 2 cm and
+  4 degrees per step, gripper stroke); the target itself stays inside the workspace and within `MAX_LEAD_M` of
+  the setpoint, so a burst of key presses cannot store up a long move;
+- one client controls at a time (`take_control`); commands from others are refused;
+- when the controller disconnects, or sends nothing for `hold_after_s`, the arm holds still where it is.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+
+from server.viser_app.drake_geometry import body_poses
+from server.viser_app.recording import RecordingState, TaskChoice, TeleopRecorder
+from sim.disturbances import Push
+from sim.objects import object_dimensions
+from sim.recorder import step_frame
+from sim.scenario import CPU_RESOLUTION, Scenario
+from sim.simulation import Observation, StationSim
+from sim.task_runtime import ObjectConfig, configurations, judge
+
+log = logging.getLogger("vmc.teleop")
+
+MAX_LEAD_M = 0.10  # the target never runs further than this ahead of the setpoint
+DEFAULT_PUSH_N = 3.0  # push strength for tasks without disturbances of their own
+PUSH_DURATION_S = 0.1
+IDLE_POLL_S = 0.1
+
+
+@dataclass
+class Snapshot:
+    """What the loop publishes after each step: enough to draw the scene and the readouts."""
+
+    task: str
+    time_s: float
+    X_WE: np.ndarray  # (4, 4) measured hand pose
+    X_WE_target: np.ndarray  # (4, 4) operator's target
+    target_version: int  # bumped when the target moves for another reason than the source's own gizmo
+    target_source: int | None  # client whose gizmo set the target last (its gizmo is not moved back)
+    gripper_width_m: float
+    gripper_target_m: float
+    body_poses: dict[str, np.ndarray]
+    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8
+    holding: bool
+    clamped: bool
+    controller_id: int | None
+    object_config: ObjectConfig
+    recording: RecordingState
+    recording_episode_id: int | None
+    recorded_frames: int
+    messages: list[str] = field(default_factory=list)
+    command_times: list[float] = field(default_factory=list)  # perf_counter of commands this step applied
+    geometry_version: int = 0  # bumped when the task (and so the drawn station) changes
+
+
+def teleop_scenario(task: TaskChoice, resolution: tuple[int, int] = CPU_RESOLUTION) -> Scenario:
+    """The scenario the teleop app simulates for `task`: both cameras at `resolution`."""
+    return Scenario(task=task.config, render=True).with_resolution(*resolution)
+
+
+class TeleopSession:
+    """The operator's target and the simulation it drives; `tick` is one control step."""
+
+    def __init__(
+        self,
+        tasks: dict[str, TaskChoice],
+        task: str,
+        *,
+        recorder: TeleopRecorder | None = None,
+        hold_after_s: float = 0.5,
+        resolution: tuple[int, int] = CPU_RESOLUTION,
+        clock: Callable[[], float] = time.monotonic,
+        seed: int = 0,
+    ) -> None:
+        if task not in tasks:
+            raise ValueError(f"unknown task {task!r}; known: {', '.join(tasks)}")
+        self.tasks = tasks
+        self.recorder = recorder
+        self.hold_after_s = hold_after_s
+        self.resolution = resolution
+        self._clock = clock
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self._pending: list[Callable[[], str | None]] = []
+        self._command_times: list[float] = []
+        self.controller_id: int | None = None
+        self._last_command_s = -np.inf
+        self._holding = True
+        self._target_version = 0
+        self._target_source: int | None = None
+        self._geometry_version = 0
+        self._pushes: list[Push] = []
+        self._push_next: Push | None = None
+        self._recording_config_seed: tuple[ObjectConfig, int | None] | None = None
+        self.task = tasks[task]
+        self.sim = StationSim(teleop_scenario(self.task, resolution))
+        self.object_config = ObjectConfig(0.0, 0.0, 0.0)
+        self.config_seed: int | None = None
+        self._obs = self._reset_sim(self._sample_config())
+
+    # -- commands (any thread) -------------------------------------------------------------------------------
+    def take_control(self, client_id: int) -> None:
+        """Make `client_id` the one client whose commands move the arm."""
+        with self._lock:
+            if self.controller_id != client_id:
+                self.controller_id = client_id
+                self._last_command_s = -np.inf  # holds until the new controller sends something
+
+    def release(self, client_id: int) -> None:
+        """Forget `client_id` (it disconnected); if it was the controller, the arm holds still."""
+        with self._lock:
+            if self.controller_id == client_id:
+                self.controller_id = None
+
+    def is_controller(self, client_id: int) -> bool:
+        with self._lock:
+            return self.controller_id == client_id
+
+    def _accepts(self, client_id: int) -> bool:
+        return self.controller_id is not None and client_id == self.controller_id
+
+    def _commanded(self) -> None:
+        self._last_command_s = self._clock()
+        self._command_times.append(time.perf_counter())
+
+    def jog(self, client_id: int, dp_W: tuple[float, float, float] = (0.0, 0.0, 0.0), dyaw_deg: float = 0.0) -> bool:
+        """Move the target by `dp_W` (world frame, metres) and turn it by `dyaw_deg` about world z."""
+        with self._lock:
+            if not self._accepts(client_id):
+                return False
+            R = RotationMatrix.MakeZRotation(np.deg2rad(dyaw_deg)) @ self._target.rotation()
+            self._set_target(RigidTransform(R, self._target.translation() + np.asarray(dp_W, float)), None)
+            return True
+
+    def set_target(self, client_id: int, X_WE_target: RigidTransform) -> bool:
+        """Set the target pose directly (the gizmo)."""
+        with self._lock:
+            if not self._accepts(client_id):
+                return False
+            self._set_target(X_WE_target, client_id)
+            return True
+
+    def set_gripper(self, client_id: int, width_m: float) -> bool:
+        """Set the gripper's target width (clamped to its stroke when applied)."""
+        with self._lock:
+            if not self._accepts(client_id):
+                return False
+            self._width_target = float(width_m)
+            self._commanded()
+            return True
+
+    def nudge_gripper(self, client_id: int, dwidth_m: float) -> bool:
+        with self._lock:
+            if not self._accepts(client_id):
+                return False
+            limits = self.sim.scenario.controller
+            self._width_target = float(
+                np.clip(self._width_target + dwidth_m, limits.gripper_min_width_m, limits.gripper_max_width_m)
+            )
+            self._commanded()
+            return True
+
+    def _set_target(self, X: RigidTransform, source: int | None) -> None:
+        limits = self.sim.scenario.controller
+        p = np.clip(X.translation(), limits.workspace_min_W, limits.workspace_max_W)
+        lead = p - self._X_cmd.translation()
+        if np.linalg.norm(lead) > MAX_LEAD_M:
+            p = self._X_cmd.translation() + lead * (MAX_LEAD_M / np.linalg.norm(lead))
+        self._target = RigidTransform(X.rotation(), p)
+        if source is None or not np.allclose(p, X.translation()):
+            source = None  # moved for another reason than the gizmo: every gizmo follows
+        self._target_source = source
+        self._target_version += 1
+        self._commanded()
+
+    def _queue(self, client_id: int, action: Callable[[], str | None]) -> bool:
+        with self._lock:
+            if not self._accepts(client_id):
+                return False
+            self._pending.append(action)
+            self._commanded()
+            return True
+
+    def reset(self, client_id: int, config: ObjectConfig | None = None) -> bool:
+        """Reset the arm home and the object to `config` (None: sampled from the task's train distribution)."""
+        return self._queue(client_id, lambda: self._do_reset(config))
+
+    def select_task(self, client_id: int, name: str) -> bool:
+        """Switch to another task (rebuilds the station); an unsaved recording is discarded."""
+        if name not in self.tasks:
+            return False
+        return self._queue(client_id, lambda: self._do_select_task(name))
+
+    def push(self, client_id: int) -> bool:
+        """Push the object once, in a random horizontal direction, at the task's disturbance strength."""
+        return self._queue(client_id, self._do_push)
+
+    def start_recording(self, client_id: int) -> bool:
+        """Reset to the current configuration and record every step from there."""
+        return self._queue(client_id, self._do_start_recording)
+
+    def rerecord(self, client_id: int) -> bool:
+        """Discard the unsaved recording, reset to the same configuration, record again."""
+        return self._queue(client_id, self._do_rerecord)
+
+    def stop_recording(self, client_id: int) -> bool:
+        return self._queue(client_id, self._do_stop)
+
+    def save_recording(self, client_id: int, success: bool) -> bool:
+        """Save the recording with the operator's success label (it appears in the API at once)."""
+        return self._queue(client_id, lambda: self._do_save(success))
+
+    def discard_recording(self, client_id: int) -> bool:
+        return self._queue(client_id, self._do_discard)
+
+    # -- the loop's work -------------------------------------------------------------------------------------
+    def _sample_config(self) -> ObjectConfig:
+        self.config_seed = int(self._rng.integers(0, 2**31 - 1))
+        return configurations(self.task.config, "train", self.config_seed, 1)[0]
+
+    def _reset_sim(self, config: ObjectConfig) -> Observation:
+        self.sim.reset(config)
+        self.object_config = config
+        X = self.sim.hand_pose()
+        with self._lock:
+            self._X_cmd = X
+            self._target = X
+            self._width_target = self.sim.width_cmd
+            self._target_source = None
+            self._target_version += 1
+            self._holding = True
+        self._pushes = []
+        self._X_hold, self._width_hold = X, self.sim.width_cmd
+        return self.sim.observe(render=True)
+
+    def _do_reset(self, config: ObjectConfig | None) -> str:
+        self._discard_unsaved()
+        if config is None:
+            config = self._sample_config()
+        else:
+            self.config_seed = None
+        self._obs = self._reset_sim(config)
+        return f"reset to x {config.x:+.3f} m, y {config.y:+.3f} m, yaw {config.yaw_deg:+.1f} deg"
+
+    def _do_select_task(self, name: str) -> str:
+        self._discard_unsaved()
+        self.sim.close()
+        self.task = self.tasks[name]
+        self.sim = StationSim(teleop_scenario(self.task, self.resolution))
+        self._geometry_version += 1
+        self._obs = self._reset_sim(self._sample_config())
+        return f"task {name}"
+
+    def _do_push(self) -> str:
+        disturbances = self.task.config.disturbances
+        force = disturbances.max_force_n if disturbances.max_force_n > 0 else DEFAULT_PUSH_N
+        angle = float(self._rng.uniform(0.0, 2.0 * np.pi))
+        self._push_next = Push(
+            float(self._obs.time_s),
+            min(PUSH_DURATION_S, self.sim.control_dt),
+            force * np.array([np.cos(angle), np.sin(angle), 0.0]),
+        )
+        return f"push {force:.1f} N towards {np.rad2deg(angle):.0f} deg"
+
+    def _discard_unsaved(self) -> None:
+        if self.recorder is not None and self.recorder.state is not RecordingState.idle:
+            self.recorder.discard()
+
+    def _do_start_recording(self) -> str:
+        if self.recorder is None:
+            return "recording is not available here"
+        if self.recorder.state is not RecordingState.idle:
+            return "save or discard the current recording first"
+        self._obs = self._reset_sim(self.object_config)
+        episode_id = self.recorder.start(self.task, self.sim, self.object_config, self.config_seed)
+        return f"recording episode {episode_id}"
+
+    def _do_rerecord(self) -> str:
+        self._discard_unsaved()
+        return self._do_start_recording()
+
+    def _do_stop(self) -> str | None:
+        if self.recorder is None or self.recorder.state is not RecordingState.recording:
+            return None
+        self.recorder.stop()
+        return f"stopped after {self.recorder.frame_count} frames: save or discard"
+
+    def _do_save(self, success: bool) -> str:
+        if self.recorder is None or self.recorder.state is RecordingState.idle:
+            return "nothing to save"
+        if self.recorder.frame_count == 0:
+            return "no frames yet"
+        obs = self._obs
+        task = self.task.config
+        outcome = judge(task, self.sim.scenario.object_nominal_W, obs.X_WE, obs.X_WO, object_dimensions(task.object)[2])
+        saved = self.recorder.save(
+            success,
+            {
+                "task_success": outcome.success,
+                "translation_error_m": outcome.translation_error_m,
+                "rotation_error_deg": outcome.rotation_error_deg,
+                "pushes": [{"start_s": p.start_s, "force_W": p.force_W.tolist()} for p in self._pushes],
+            },
+        )
+        label = "success" if success else "failure"
+        return f"saved episode {saved.episode_id} ({saved.frame_count} frames, {label})"
+
+    def _do_discard(self) -> str:
+        if self.recorder is None or self.recorder.state is RecordingState.idle:
+            return "nothing to discard"
+        episode_id = self.recorder.episode_id
+        self.recorder.discard()
+        return f"discarded episode {episode_id}"
+
+    def tick(self) -> Snapshot:
+        """One control step: apply queued work, command the (clamped) setpoint, simulate, render, record."""
+        with self._lock:
+            pending, self._pending = self._pending, []
+        messages = []
+        for action in pending:
+            try:
+                message = action()
+            except Exception as exc:  # an error in one command must not stop the loop
+                log.exception("teleop command failed")
+                message = f"error: {exc}"
+            if message:
+                messages.append(message)
+        with self._lock:
+            now = self._clock()
+            fresh = self.controller_id is not None and now - self._last_command_s <= self.hold_after_s
+            if not fresh and not self._holding:
+                # Stale or no controller: stop where the hand is now, and bring the target (and gizmos) there.
+                self._X_hold, self._width_hold = self.sim.hand_pose(), self.sim.gripper_width()
+                self._target, self._width_target = self._X_hold, self._width_hold
+                self._target_source = None
+                self._target_version += 1
+            self._holding = not fresh
+            X_goal, width_goal = (
+                (self._X_hold, self._width_hold) if self._holding else (self._target, self._width_target)
+            )
+            command_times, self._command_times = self._command_times, []
+        clamped = self.sim.command_setpoint(X_goal, width_goal)
+        with self._lock:
+            self._X_cmd = self.sim.X_WE_cmd
+        obs = self._obs
+        if self.recorder is not None and self.recorder.state is RecordingState.recording:
+            frame = step_frame(obs, self.sim.X_WE_cmd, self.sim.width_cmd, self.sim.cameras, self.task.config.object)
+            self.recorder.append(frame, obs.time_s)
+        self._advance()
+        self._obs = self.sim.observe(render=True)
+        return self._snapshot(clamped, messages, command_times)
+
+    def _advance(self) -> None:
+        push, self._push_next = self._push_next, None
+        if push is None:
+            self.sim.advance()
+            return
+        self._pushes.append(push)
+        self.sim.set_object_wrench(push.wrench_W())
+        self.sim.advance(push.duration_s)
+        self.sim.set_object_wrench(np.zeros(6))
+        rest = self.sim.control_dt - push.duration_s
+        if rest > 1e-9:
+            self.sim.advance(rest)
+
+    def _snapshot(self, clamped: bool, messages: list[str], command_times: list[float]) -> Snapshot:
+        obs = self._obs
+        recorder = self.recorder
+        with self._lock:
+            target, version, source = self._target, self._target_version, self._target_source
+            width_target, holding, controller = self._width_target, self._holding, self.controller_id
+        return Snapshot(
+            task=self.task.name,
+            time_s=obs.time_s,
+            X_WE=np.asarray(obs.X_WE.GetAsMatrix4(), float),
+            X_WE_target=np.asarray(target.GetAsMatrix4(), float),
+            target_version=version,
+            target_source=source,
+            gripper_width_m=obs.gripper_width_m,
+            gripper_target_m=width_target,
+            body_poses=body_poses(self.sim),
+            images={name: frame.rgb for name, frame in obs.cameras.items()},
+            holding=holding,
+            clamped=clamped,
+            controller_id=controller,
+            object_config=self.object_config,
+            recording=recorder.state if recorder is not None else RecordingState.idle,
+            recording_episode_id=recorder.episode_id if recorder is not None else None,
+            recorded_frames=recorder.frame_count if recorder is not None else 0,
+            messages=messages,
+            command_times=command_times,
+            geometry_version=self._geometry_version,
+        )
+
+    def close(self) -> None:
+        """Stop simulating. An unsaved recording stays a partial episode, which the next start recovers."""
+        self.sim.close()
+
+
+class TeleopLoop:
+    """Runs `session.tick` at the control rate in a thread and hands each snapshot to `publish`.
+
+    The session is built in the loop's thread too: the renderer's OpenGL context belongs to the thread that
+    created it, so the station must be built where it is stepped and rendered.
+    """
+
+    def __init__(
+        self,
+        make_session: Callable[[], TeleopSession],
+        active: Callable[[], bool] = lambda: True,
+    ) -> None:
+        """`active`: whether to simulate now (with nobody watching and nothing recording, the loop idles)."""
+        self._make_session = make_session
+        self.publish: Callable[[Snapshot], None] = lambda _snapshot: None
+        self.active = active
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._session: TeleopSession | None = None
+        self.step_s: deque[float] = deque(maxlen=200)  # wall time of tick + publish
+        self.latency_s: deque[float] = deque(maxlen=200)  # command received -> its step published
+        self.error: BaseException | None = None
+
+    @property
+    def session(self) -> TeleopSession:
+        if self._session is None:
+            raise RuntimeError("start() the loop first")
+        return self._session
+
+    def start(self) -> TeleopSession:
+        """Build the session in the loop thread and start stepping it (publishing once `publish` is set)."""
+        self._thread = threading.Thread(target=self._run, name="teleop-loop", daemon=True)
+        self._thread.start()
+        self._ready.wait()
+        if self.error is not None:
+            raise RuntimeError("the teleop session could not be built") from self.error
+        return self.session
+
+    def _run(self) -> None:
+        try:
+            self._session = self._make_session()
+        except BaseException as exc:
+            self.error = exc
+            self._ready.set()
+            raise
+        self._ready.set()
+        try:
+            next_at = time.monotonic()
+            while not self._stop.is_set():
+                if not self.active():
+                    self._stop.wait(IDLE_POLL_S)
+                    next_at = time.monotonic()
+                    continue
+                started = time.perf_counter()
+                snapshot = self.session.tick()
+                self.publish(snapshot)
+                done = time.perf_counter()
+                self.step_s.append(done - started)
+                self.latency_s.extend(done - t for t in snapshot.command_times)
+                next_at += self.session.sim.control_dt
+                delay = next_at - time.monotonic()
+                if delay < 0:  # behind real time: do not try to catch up with a burst
+                    next_at = time.monotonic()
+                    delay = 0.0
+                self._stop.wait(delay)
+        except BaseException as exc:
+            self.error = exc
+            log.exception("the teleop loop stopped")
+            raise
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+        if self._session is not None:
+            self._session.close()
+
+    def stats(self) -> dict[str, Any]:
+        """Step rate capacity and latency over the last steps."""
+        steps = list(self.step_s)
+        latency = list(self.latency_s)
+        return {
+            "steps": len(steps),
+            "ms_per_step": round(1000 * float(np.mean(steps)), 1) if steps else None,
+            "latency_ms_median": round(1000 * float(np.median(latency)), 1) if latency else None,
+        }
