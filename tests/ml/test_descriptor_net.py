@@ -136,6 +136,7 @@ def test_inference_copy_gives_the_same_descriptors_and_leaves_the_original_train
     net = DenseDescriptorNet(DescriptorNetConfig(backbone=backbone, descriptor_dim=3))
     for module in net.modules():  # BatchNorm statistics unlike the identity, as after training
         if isinstance(module, torch.nn.BatchNorm2d):
+            assert module.running_mean is not None and module.running_var is not None
             module.running_mean.uniform_(-0.2, 0.2)
             module.running_var.uniform_(0.5, 1.5)
             module.weight.data.uniform_(0.5, 1.5)
