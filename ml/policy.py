@@ -32,6 +32,7 @@ from sim.station import CameraSpec
 FORMAT = "vmc-policy"
 FORMAT_VERSION = 1
 NORMALIZED = ("o_robot", "z", "action")
+CONSTANT_STD = 1e-6
 
 
 class PolicyFileError(ValueError):
@@ -47,13 +48,14 @@ class Normalization:
     @classmethod
     def fit(cls, **arrays: np.ndarray) -> Normalization:
         """Statistics of (N, k) arrays. A constant input column gets std 1 (it becomes 0); a constant action
-        column gets a tiny std, so the network's output barely moves it off the demonstrated value."""
+        column gets a tiny std, so the network's output barely moves it off the demonstrated value. "Constant"
+        means a std below 1e-6: float32 rounding (an object that never moved) must not be blown up to unit scale."""
         stats = {}
         for name, a in arrays.items():
             a = np.asarray(a, np.float64).reshape(len(a), -1)
             std = a.std(axis=0)
             constant = 1e-4 if name == "action" else 1.0
-            stats[name] = (a.mean(axis=0), np.where(std < 1e-8, constant, std))
+            stats[name] = (a.mean(axis=0), np.where(std < CONSTANT_STD, constant, std))
         return cls(stats)
 
     def tensors(self, name: str, like: Tensor) -> tuple[Tensor, Tensor]:
