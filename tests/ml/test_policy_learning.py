@@ -290,7 +290,7 @@ def test_a_frozen_encoder_is_run_once_per_frame_not_every_step(reach_episodes: l
 def test_normalization_treats_float_rounding_as_constant() -> None:
     from ml.policy import Normalization
 
-    still = np.full((50, 2), 0.3172, np.float32) + np.float32(1e-7) * np.arange(50, dtype=np.float32)[:, None] % 2
-    norm = Normalization.fit(z=still.astype(np.float64), o_robot=np.zeros((50, 1)), action=np.zeros((50, 1)))
+    still = 0.3172 + 3e-8 * (np.arange(100)[:, None] % 2) * np.ones((1, 2))  # one float32 ulp of jitter
+    norm = Normalization.fit(z=still, o_robot=np.zeros((100, 1)), action=np.zeros((100, 1)))
     moved = torch.tensor([[0.32, 0.32]], dtype=torch.float64)
-    assert torch.all(norm.apply("z", moved).abs() < 1.0)  # not (0.0028 / 1e-7)
+    assert torch.all(norm.apply("z", moved).abs() < 1.0)  # not 0.0028 / 1.5e-8
