@@ -269,7 +269,13 @@ def cmd_experiment_compare(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from server.bench import run_bench
 
-    result = run_bench(args.name, _settings(args), args)
+    if args.name == "teleop":
+        from server.bench.teleop import bench_teleop
+
+        task = args.task if args.task else "push_box"
+        result = bench_teleop(task=task, steps=args.teleop_steps)
+    else:
+        result = run_bench(args.name, _settings(args), args)
     print(json.dumps(result))
     return 0
 
@@ -393,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
     p.add_argument("name", choices=["queue", "sim", "descriptors", "policy", "teleop"], help="benchmark name")
     p.add_argument("--jobs", type=int, default=500, help="jobs per run (queue)")
-    p.add_argument("--task", default="push_box", help="task to simulate (sim)")
+    p.add_argument("--task", default="push_box", help="task to simulate (sim, teleop)")
     p.add_argument("--episodes", type=int, default=2, help="expert episodes per mode (sim)")
     p.add_argument("--steps", type=int, default=10, help="training steps of each kind (descriptors)")
     p.add_argument("--policy-steps", type=int, default=200, help="dd_2d training steps (policy)")

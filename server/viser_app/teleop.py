@@ -430,6 +430,7 @@ class TeleopLoop:
         self._ready = threading.Event()
         self._thread: threading.Thread | None = None
         self._session: TeleopSession | None = None
+        self.realtime = True  # False: step as fast as possible (`vmc bench teleop` measures the loop's capacity)
         self.step_s: deque[float] = deque(maxlen=200)  # wall time of tick + publish
         self.latency_s: deque[float] = deque(maxlen=200)  # command received -> its step published
         self.error: BaseException | None = None
@@ -472,7 +473,7 @@ class TeleopLoop:
                 self.latency_s.extend(done - t for t in snapshot.command_times)
                 next_at += self.session.sim.control_dt
                 delay = next_at - time.monotonic()
-                if delay < 0:  # behind real time: do not try to catch up with a burst
+                if delay < 0 or not self.realtime:  # behind real time: do not try to catch up with a burst
                     next_at = time.monotonic()
                     delay = 0.0
                 self._stop.wait(delay)
