@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import viser
-from PIL import Image, ImageDraw
+from PIL import Image
 
 from server.db.engine import Database
 from server.errors import ServiceError
@@ -26,7 +26,7 @@ from server.schemas.heatmaps import HeatmapRequest, HeatmapResponse, HeatmapSour
 from server.services.heatmaps import HeatmapService, service_for
 from server.services.inspection_catalog import EpisodeChoice, ModelChoice, descriptor_models, episodes_with_images
 from server.viser_app.descriptor_pick_tool import DescriptorPickPanel
-from server.viser_app.image_board import ImageBoard, pixel_to_W, point_cloud_W
+from server.viser_app.image_board import ImageBoard, pixel_point_W, pixel_to_W, point_cloud_W
 from sim.episode_store import EpisodeReader
 
 log = logging.getLogger("vmc.viser.explorer")
@@ -34,6 +34,9 @@ log = logging.getLogger("vmc.viser.explorer")
 ROOT = "/explorer"
 ORIGIN_W = np.array([0.0, 5.0, 0.0])  # this tool's region of the world: the teleop station stands at the origin
 BOARD_OFFSET = np.array([-0.6, -0.45, 1.35])  # top-left corner of the image board, from ORIGIN_W
+# The point cloud (world coordinates) is drawn shifted so that the table stands left of the board, at its height.
+CLOUD_OFFSET = np.array([-1.15, -1.2, 0.75])
+CLOUD_WIDTH_M = 1.4  # room the cloud takes left of the board
 NONE = "none"
 SOURCE_TILE = "source"
 DEFAULT_SIGMA = 0.5  # the heatmap service's default kernel width
@@ -97,20 +100,6 @@ def decode_png(data_b64: str) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(base64.b64decode(data_b64))).convert("RGB"))
 
 
-def marked(rgb: np.ndarray, uv: tuple[int, int] | None) -> np.ndarray:
-    """A copy of the image with a small cross at uv (the clicked pixel)."""
-    if uv is None:
-        return rgb
-    picture = Image.fromarray(np.ascontiguousarray(rgb[..., :3]))
-    draw = ImageDraw.Draw(picture)
-    r = max(3, min(picture.size) // 30)
-    u, v = uv
-    for colour, width in (((0, 0, 0), 3), ((255, 255, 255), 1)):
-        draw.line((u - r, v, u + r, v), fill=colour, width=width)
-        draw.line((u, v - r, u, v + r), fill=colour, width=width)
-    return np.asarray(picture)
-
-
 class ExplorerView:
     """One client's explorer: its controls, its board and point cloud, and what it last showed."""
 
@@ -124,6 +113,7 @@ class ExplorerView:
         self.board = ImageBoard(client, f"{ROOT}/board", origin)
         self._cloud: viser.PointCloudHandle | None = None
         self._markers: dict[str, viser.IcosphereHandle] = {}
+        self._pixel_marker: viser.IcosphereHandle | None = None
         gui = client.gui
         with tab:
             gui.add_markdown(
@@ -154,7 +144,11 @@ class ExplorerView:
             self.picker = DescriptorPickPanel(gui, self)
         self._wire()
         self.reload_lists()
-        self.board.look(cols=3, rows=2)
+        self.look_at_all()
+
+    def look_at_all(self) -> None:
+        """Point this client's camera at the point cloud and the whole board."""
+        self.board.look(cols=2 + len(self.state.extra_targets), rows=2, left_m=CLOUD_WIDTH_M)
 
     # -- wiring ----------------------------------------------------------------------------------------------
     def _wire(self) -> None:
@@ -179,7 +173,7 @@ class ExplorerView:
         self.show_pixel.on_click(guarded(lambda: self.click(int(self.u.value), int(self.v.value))))  # type: ignore[arg-type]
         self.add_target.on_click(guarded(self._add_target))  # type: ignore[arg-type]
         self.clear_targets.on_click(guarded(self._clear_targets))  # type: ignore[arg-type]
-        self.look.on_click(guarded(lambda: self.board.look(cols=2 + len(self.state.extra_targets), rows=2)))  # type: ignore[arg-type]
+        self.look.on_click(guarded(self.look_at_all))  # type: ignore[arg-type]
         self.refresh.on_click(guarded(self.reload_lists))  # type: ignore[arg-type]
 
     # -- choices ---------------------------------------------------------------------------------------------
@@ -260,6 +254,8 @@ class ExplorerView:
                 reader, choice, index, cam, f[f"{p}/rgb"][..., :3], f[f"{p}/depth_mm"], f[f"{p}/K"], f[f"{p}/X_WC"]
             )
             st.last_pixel = None
+            if self._pixel_marker is not None:
+                self._pixel_marker.visible = False
             h, w = st.source.rgb.shape[:2]
             self.u.max, self.v.max = w - 1, h - 1
             self.board.clear()
@@ -269,11 +265,11 @@ class ExplorerView:
             self._draw_cloud(reader, index)
 
     def source_image(self) -> np.ndarray:
-        """The source image with the picked descriptor-set points and the clicked pixel drawn on it."""
+        """The source image with the picked descriptor-set points drawn on it (the clicked pixel is a marker node,
+        so that a click does not re-send the source image)."""
         src = self.state.source
         assert src is not None
-        rgb = self.picker.decorate(src.rgb, src.episode.episode_id, src.frame, src.camera)
-        return marked(rgb, self.state.last_pixel)
+        return self.picker.decorate(src.rgb, src.episode.episode_id, src.frame, src.camera)
 
     def redraw_source(self) -> None:
         with self._lock:
@@ -298,7 +294,11 @@ class ExplorerView:
             self._cloud = None
         if points:
             self._cloud = self.client.scene.add_point_cloud(
-                f"{ROOT}/cloud", np.concatenate(points), np.concatenate(colours), point_size=0.004, position=ORIGIN_W
+                f"{ROOT}/cloud",
+                np.concatenate(points),
+                np.concatenate(colours),
+                point_size=0.004,
+                position=ORIGIN_W + CLOUD_OFFSET,
             )
 
     def _add_target(self) -> None:
@@ -391,7 +391,7 @@ class ExplorerView:
     def _draw(self, result: ClickResult) -> None:
         src = self.state.source
         assert src is not None
-        self.board.show(SOURCE_TILE, self.source_image(), 0, 0)
+        self._draw_pixel_marker(result.u, result.v)
         wanted = {SOURCE_TILE}
         for row, (name, response) in enumerate(result.responses.items()):
             for col, (target, answer) in enumerate(zip(result.targets, response.targets, strict=True), start=1):
@@ -399,10 +399,21 @@ class ExplorerView:
                 wanted.add(key)
                 assert answer.overlay_png_base64 is not None
                 caption = f"{name}: {target.text()} best ({answer.best_u}, {answer.best_v})"
-                self.board.show(key, decode_png(answer.overlay_png_base64), col, row, caption)
+                self.board.show(key, decode_png(answer.overlay_png_base64), col, row, caption, format="jpeg")
         self.board.clear(keep=tuple(wanted))
         self._draw_markers(result)
         self.readout.content = self.readout_text(result)
+
+    def _draw_pixel_marker(self, u: int, v: int) -> None:
+        p_W = pixel_point_W(self.board.pose(SOURCE_TILE), self.board.size(SOURCE_TILE), (u, v))
+        p_W = p_W + np.array([0.004, 0.0, 0.0])  # just in front of the board, towards the viewer
+        if self._pixel_marker is None:
+            self._pixel_marker = self.client.scene.add_icosphere(
+                f"{ROOT}/clicked_pixel", radius=0.004, color=(255, 255, 255), position=tuple(p_W)
+            )
+        else:
+            self._pixel_marker.position = tuple(p_W)
+            self._pixel_marker.visible = True
 
     def _draw_markers(self, result: ClickResult) -> None:
         points: dict[str, tuple[np.ndarray, tuple[int, int, int]]] = {}
@@ -420,10 +431,10 @@ class ExplorerView:
             self._markers.pop(key).remove()
         for key, (p_W, colour) in points.items():
             if key in self._markers:
-                self._markers[key].position = tuple(ORIGIN_W + p_W)
+                self._markers[key].position = tuple(ORIGIN_W + CLOUD_OFFSET + p_W)
             else:
                 self._markers[key] = self.client.scene.add_icosphere(
-                    f"{ROOT}/marker_{key}", radius=0.008, color=colour, position=tuple(ORIGIN_W + p_W)
+                    f"{ROOT}/marker_{key}", radius=0.008, color=colour, position=tuple(ORIGIN_W + CLOUD_OFFSET + p_W)
                 )
 
     def readout_text(self, result: ClickResult) -> str:

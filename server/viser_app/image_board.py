@@ -11,6 +11,7 @@ origin, so that tools sharing one client's scene do not overlap.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import viser
@@ -120,7 +121,15 @@ class ImageBoard:
         self.origin_W = np.asarray(origin_W, float)
         self._tiles: dict[str, _Tile] = {}
 
-    def show(self, key: str, image: np.ndarray, col: int, row: int, caption: str | None = None) -> viser.ImageHandle:
+    def show(
+        self,
+        key: str,
+        image: np.ndarray,
+        col: int,
+        row: int,
+        caption: str | None = None,
+        format: Literal["png", "jpeg"] = "png",
+    ) -> viser.ImageHandle:
         """Draw `image` (H, W, 3) uint8 at (col, row); an existing tile of the same size only gets new pixels.
 
         `caption` replaces the tile's caption; None keeps the one it has.
@@ -139,7 +148,8 @@ class ImageBoard:
                 image,
                 render_width=TILE_WIDTH_M,
                 render_height=TILE_WIDTH_M * h / w,
-                format="png",
+                format=format,
+                jpeg_quality=90 if format == "jpeg" else None,
                 wxyz=wxyz,
                 position=xyz,
                 cast_shadow=False,
@@ -201,11 +211,13 @@ class ImageBoard:
         for key in [k for k in self._tiles if k not in keep]:
             self.remove(key)
 
-    def look(self, cols: int, rows: int) -> None:
-        """Point the client's camera at the middle of a cols x rows board, from far enough to see all of it."""
-        width = cols * (TILE_WIDTH_M + TILE_GAP_M)
+    def look(self, cols: int, rows: int, left_m: float = 0.0) -> None:
+        """Point the client's camera at the middle of a cols x rows board (and `left_m` more to its left), from far
+        enough to see all of it."""
+        width = cols * (TILE_WIDTH_M + TILE_GAP_M) + left_m
         height = rows * (TILE_WIDTH_M * 0.75 + TILE_GAP_M + 0.04)
-        centre = self.origin_W + R_WB @ np.array([width / 2, height / 2, 0.0])
+        # aim a little right of the middle: the control panel covers the right of the canvas
+        centre = self.origin_W + R_WB @ np.array([0.6 * width - left_m, height / 2, 0.0])
         distance = max(0.9, 1.05 * max(width / 1.3, height) / (2 * np.tan(np.deg2rad(25))))
         self.client.camera.up_direction = (0.0, 0.0, 1.0)
         self.client.camera.position = tuple(centre + np.array([distance, 0.0, 0.0]))

@@ -9,9 +9,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
 from typing import Any
 
 import msgspec
@@ -21,17 +19,11 @@ import viser
 import websockets.sync.client
 from sqlalchemy import select
 
-from ml.descriptor_config import DescriptorTrainingConfig
-from ml.descriptor_model import DescriptorModel, save_descriptor_model
-from ml.descriptor_net import DenseDescriptorNet
-from server.db.engine import Database
+from server.bench.heatmap_click import ExplorerWorld, explorer_world, register_untrained_model
 from server.db.models import Artifact, Job, JobStatus
 from server.schemas.jobs import JobCreate
 from server.services import jobs
-from server.services.demos import GenerateDemosConfig, generate_demos
 from server.services.descriptor_sets import load_descriptor_set
-from server.settings import Settings
-from server.startup import prepare
 from server.viser_app.app import ViserApp
 from server.viser_app.explorer_tool import SOURCE_TILE, ExplorerTool, ExplorerView
 from server.viser_app.image_board import pixel_point_W
@@ -40,60 +32,10 @@ from tests.conftest import worker_env
 from tests.server.test_serve import free_port
 
 
-@dataclass
-class World:
-    settings: Settings
-    db: Database
-    episode_ids: list[int]
-    model_artifact_id: int
-    model_job_id: int
-
-
-def untrained_model(db: Database, data_dir: Path, episode_ids: list[int]) -> tuple[int, int]:
-    """An untrained descriptor network saved and registered as a succeeded train_descriptors job's artifact."""
-    config = DescriptorTrainingConfig(
-        image_size=(160, 120), backbone="resnet18", output_stride=8, pretrained="none", steps=1
-    )
-    with db.write() as s:
-        job = jobs.submit(s, JobCreate(kind="train_descriptors", config={"task": "reach_tr", "steps": 1}))
-        job.status = JobStatus.succeeded
-        job_id = job.id
-    path = data_dir.resolve() / "jobs" / str(job_id) / "descriptor_model.pt"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_descriptor_model(DescriptorModel(DenseDescriptorNet(config.network()), config.resolve()), path)
-    with db.write() as s:  # as ctx.add_artifact does for the train_descriptors job
-        artifact = Artifact(
-            job_id=job_id,
-            kind="descriptor_model",
-            path=str(path.relative_to(data_dir.resolve())),
-            size_bytes=path.stat().st_size,
-            meta={
-                "config": config.model_dump(mode="json"),
-                "train_episode_ids": episode_ids,
-                "held_out_episode_ids": [],
-            },
-        )
-        s.add(artifact)
-        s.flush()
-        return artifact.id, job_id
-
-
-def make_world(root: Path) -> World:
-    """Two expert episodes at 160x120 and an untrained descriptor model, in a fresh data folder."""
-    settings = Settings(data_dir=root / "data", database_url=f"sqlite:///{root / 'vmc.db'}")
-    db = Database.from_url(settings.resolved_database_url)
-    prepare(settings, db)
-    demos = GenerateDemosConfig(
-        task="reach_tr", episodes=2, resolution=(160, 120), seed=3, hold_after_done_s=0.5, parallel_render=False
-    )
-    episode_ids = [int(i) for i in generate_demos(db, settings.data_dir, demos, "test")["episode_ids"]]
-    artifact_id, job_id = untrained_model(db, settings.data_dir, episode_ids)
-    return World(settings, db, episode_ids, artifact_id, job_id)
-
-
 @pytest.fixture(scope="module")
-def world(tmp_path_factory: pytest.TempPathFactory) -> World:
-    return make_world(tmp_path_factory.mktemp("explorer"))
+def world(tmp_path_factory: pytest.TempPathFactory) -> ExplorerWorld:
+    """Two expert episodes at 160x120 and an untrained descriptor model registered as a job's artifact."""
+    return explorer_world(tmp_path_factory.mktemp("explorer"))
 
 
 class SocketClient:
@@ -167,7 +109,7 @@ def wait_for(check: Callable[[], bool], what: str, timeout_s: float = 60.0) -> N
 
 
 @pytest.fixture
-def app(world: World) -> Iterator[ViserApp]:
+def app(world: ExplorerWorld) -> Iterator[ViserApp]:
     viser_app = ViserApp(world.settings, inspection_tools(world.settings, world.db), port=free_port())
     yield viser_app
     viser_app.close()
@@ -194,7 +136,7 @@ def click_pixel(client: SocketClient, view: ExplorerView, u: int, v: int) -> Non
     client.click_node(f"/explorer/board/{SOURCE_TILE}", view.client.client_id, eye, direction)
 
 
-def test_a_click_on_the_source_image_shows_heatmaps_and_best_matches(app: ViserApp, world: World) -> None:
+def test_a_click_on_the_source_image_shows_heatmaps_and_best_matches(app: ViserApp, world: ExplorerWorld) -> None:
     client, view = connect(app)
     try:
         first, second = world.episode_ids
@@ -236,8 +178,8 @@ def test_a_click_on_the_source_image_shows_heatmaps_and_best_matches(app: ViserA
         client.close()
 
 
-def test_two_checkpoints_side_by_side(app: ViserApp, world: World) -> None:
-    other_id, _ = untrained_model(world.db, world.settings.data_dir, world.episode_ids)
+def test_two_checkpoints_side_by_side(app: ViserApp, world: ExplorerWorld) -> None:
+    other_id, _ = register_untrained_model(world.db, world.settings.data_dir, world.episode_ids)
     client, view = connect(app)
     try:
         view.reload_lists()
@@ -254,7 +196,7 @@ def test_two_checkpoints_side_by_side(app: ViserApp, world: World) -> None:
         client.close()
 
 
-def test_a_second_click_on_the_same_images_comes_from_the_cache(app: ViserApp, world: World) -> None:
+def test_a_second_click_on_the_same_images_comes_from_the_cache(app: ViserApp, world: ExplorerWorld) -> None:
     client, view = connect(app)
     try:
         view.choose(world.episode_ids[0], frame=2, camera="right")
@@ -278,7 +220,7 @@ def picked(view: ExplorerView, count: int) -> bool:
     return len(view.picker.points) == count
 
 
-def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, world: World) -> None:
+def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, world: ExplorerWorld) -> None:
     client, view = connect(app)
     try:
         label = next(m.label for m in view.state.models if m.artifact_id == world.model_artifact_id)
@@ -339,7 +281,7 @@ def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, wo
     np.testing.assert_allclose(result["descriptor_set"], saved["descriptors"], rtol=1e-6)
 
 
-def test_a_pick_from_another_image_is_refused_until_the_set_is_cleared(app: ViserApp, world: World) -> None:
+def test_a_pick_from_another_image_is_refused_until_the_set_is_cleared(app: ViserApp, world: ExplorerWorld) -> None:
     client, view = connect(app)
     try:
         view.choose(world.episode_ids[0], frame=0, camera="left")
