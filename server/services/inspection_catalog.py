@@ -46,8 +46,8 @@ def descriptor_models(db: Database) -> list[ModelChoice]:
     return out
 
 
-def episodes_with_images(db: Database, limit: int = 500) -> list[EpisodeChoice]:
-    """Complete (or recovered) episodes with frames, newest first; whether they hold images is the reader's call."""
+def recorded_episodes(db: Database, limit: int = 500) -> list[EpisodeChoice]:
+    """Complete (or recovered) episodes with frames, newest first (with or without camera images)."""
     out: list[EpisodeChoice] = []
     with db.read() as s:
         rows = s.execute(

@@ -24,7 +24,7 @@ from server.db.engine import Database
 from server.errors import ServiceError
 from server.schemas.heatmaps import HeatmapRequest, HeatmapResponse, HeatmapSource, HeatmapTarget
 from server.services.heatmaps import HeatmapService, service_for
-from server.services.inspection_catalog import EpisodeChoice, ModelChoice, descriptor_models, episodes_with_images
+from server.services.inspection_catalog import EpisodeChoice, ModelChoice, descriptor_models, recorded_episodes
 from server.viser_app.descriptor_pick_tool import DescriptorPickPanel
 from server.viser_app.image_board import ImageBoard, pixel_point_W, pixel_to_W, point_cloud_W
 from sim.episode_store import EpisodeReader
@@ -182,7 +182,7 @@ class ExplorerView:
         with self._lock:
             st = self.state
             st.models = descriptor_models(self.tool.db)
-            st.episodes = episodes_with_images(self.tool.db)
+            st.episodes = recorded_episodes(self.tool.db)
             labels = tuple(m.label for m in st.models) or (NONE,)
             keep_a = self.model_a.value if self.model_a.value in labels else labels[0]
             self.model_a.options = labels

@@ -13,6 +13,7 @@ from server.viser_app.app import Tool
 def inspection_tools(settings: Settings, db: Database | None = None) -> list[Tool]:
     """The explorer and replay tools on the database and data folder of `settings` (or on `db`)."""
     from server.viser_app.explorer_tool import ExplorerTool
+    from server.viser_app.replay_tool import ReplayTool
 
     database = db if db is not None else Database.from_url(settings.resolved_database_url)
-    return [ExplorerTool(database, settings.data_dir)]
+    return [ExplorerTool(database, settings.data_dir), ReplayTool(database, settings.data_dir)]
