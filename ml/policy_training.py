@@ -18,8 +18,9 @@ from ml.behavior_cloning import bc_loss
 from ml.descriptor_cache import cached_descriptors, episode_descriptors
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet
-from ml.descriptor_set import sample_descriptor_set
+from ml.descriptor_set import farthest_point_pixels
 from ml.descriptor_training import TrainingHooks
+from ml.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
 from ml.policy import Normalization, PolicyModel, file_sha256, save_policy
 from ml.policy_builders import make_net, make_representation
 from ml.policy_config import PolicyTrainingConfig
@@ -52,9 +53,11 @@ class _Parts:
     net: nn.Module
 
 
-def _reference_descriptor_set(des: np.ndarray, episode: PolicyEpisode, config: PolicyTrainingConfig) -> torch.Tensor:
+def _reference_descriptor_set(
+    des: np.ndarray, episode: PolicyEpisode, config: PolicyTrainingConfig
+) -> tuple[torch.Tensor, np.ndarray]:
     """P descriptors spread over the object in `des` (D, h, w), the descriptor image of the first frame of the
-    first training episode (masked by that frame's label)."""
+    first training episode (masked by that frame's label), and their pixels in the recorded image (P, 2)."""
     reader = EpisodeReader(episode.path)
     cam = episode.camera.name
     label = reader.frame(0, [f"ground_truth/cameras/{cam}/label"])[f"ground_truth/cameras/{cam}/label"]
@@ -67,7 +70,19 @@ def _reference_descriptor_set(des: np.ndarray, episode: PolicyEpisode, config: P
     if not coarse_mask.any():
         raise ValueError(f"the object is not visible in the reference frame of {episode.path} (camera {cam})")
     generator = torch.Generator().manual_seed(config.seed)
-    return sample_descriptor_set(reference, coarse_mask, config.keypoints, generator)
+    uv = farthest_point_pixels(coarse_mask, config.keypoints, generator)
+    descriptors = reference[:, uv[:, 1], uv[:, 0]].t().contiguous()
+    return descriptors, map_to_image(uv.numpy(), (h, w), (int(mask.shape[0]), int(mask.shape[1])))
+
+
+def _keypoint_tracking(
+    cfg: PolicyTrainingConfig, data: PolicyDataset, reference: PolicyEpisode, uv: np.ndarray, d_set: torch.Tensor
+) -> dict[str, float]:
+    """Tracking error of the sampled descriptor set's keypoints on `data` (see ml.keypoint_tracking)."""
+    points = reference_points(reference.path, reference.camera.name, uv)
+    errors = [tracking_errors_px(e.path, e.des, d_set, cfg.eta, points) for e in data.episodes if e.des is not None]
+    rgb_key = f"cameras/{points.camera}/rgb"
+    return tracking_summary(errors, int(EpisodeReader(reference.path).frame(0, [rgb_key])[rgb_key].shape[1]))
 
 
 def _z(representation: nn.Module, features: dict[str, Tensor]) -> Tensor:
@@ -208,6 +223,7 @@ def train_policy(
     hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
 
     d_set = None
+    tracking: dict[str, float] | None = None
     if cfg.uses_descriptors and cfg.descriptor_mode != "pretrained_channels":
         if descriptor_set is not None:
             d_set = torch.as_tensor(descriptor_set, dtype=torch.float32)
@@ -220,7 +236,14 @@ def train_policy(
             else:  # dense: the network's own descriptor image of the reference frame
                 assert first.rgb is not None and descriptor_net is not None
                 reference = episode_descriptors(descriptor_net, first.rgb[:1], cfg.descriptor_resolution)[0]
-            d_set = _reference_descriptor_set(reference, first, cfg)
+            d_set, reference_uv = _reference_descriptor_set(reference, first, cfg)
+            check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
+            if first.des is not None and cfg.representation == "dd_2d":
+                tracking = _keypoint_tracking(cfg, check, first, reference_uv, d_set)
+                hooks.log(
+                    f"descriptor-set keypoints vs ground truth on {len(check.episodes)} episode(s): "
+                    f"median {tracking['median_px']:.1f} px, 90 % {tracking['p90_px']:.1f} px"
+                )
     encoder = None
     if cfg.representation == "ae":
         encoder = _pretrain_autoencoder(cfg, train, resume, hooks)
@@ -322,6 +345,7 @@ def train_policy(
         "held_out_loss": held_out_loss,
         "steps_per_second": (cfg.steps - start) / elapsed if elapsed > 0 else None,
         "descriptor_set": None if d_set is None else d_set.tolist(),
+        "keypoint_tracking": tracking,
     }
 
 

@@ -1,0 +1,81 @@
+"""How well a descriptor set's keypoints follow the object, measured with the simulator's ground truth.
+
+Each descriptor d_i was sampled at a pixel of a reference frame. Back-projected through that frame's depth and
+expressed in the object's frame, the pixel is a point on the object; projected with the object's pose at any other
+frame it gives where keypoint i should be. The tracking error is the pixel distance between that and the spatial
+expectation of the correspondence kernel. It says, before any policy is trained, whether DD keypoints can resolve
+the object as finely as the task needs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ml.keypoints import spatial_expectation_2d
+from sim.episode_store import EpisodeReader
+from sim.object_points import project
+
+
+def map_to_image(uv: np.ndarray, map_hw: tuple[int, int], image_hw: tuple[int, int]) -> np.ndarray:
+    """Pixel coordinates (..., 2) on an (h, w) map -> pixel coordinates of an (H, W) image (centres aligned)."""
+    scale = np.array([image_hw[1] / map_hw[1], image_hw[0] / map_hw[0]])
+    return (np.asarray(uv, np.float64) + 0.5) * scale - 0.5
+
+
+@dataclass
+class ReferencePoints:
+    """The object points under a descriptor set's reference pixels, in the object frame."""
+
+    points_O: np.ndarray  # (P, 3)
+    camera: str
+
+
+def reference_points(path: Path, camera: str, uv_image: np.ndarray, frame: int = 0) -> ReferencePoints:
+    """Object-frame points of pixels `uv_image` (P, 2; recorded image pixels) of `frame` of episode `path`."""
+    reader = EpisodeReader(path)
+    depth_key = f"cameras/{camera}/depth_mm"
+    depth = reader.frame(frame, [depth_key])[depth_key].astype(np.float64) / 1000.0
+    geometry = reader.camera_geometry(camera, frame)
+    px = np.clip(np.round(uv_image).astype(int), 0, [depth.shape[1] - 1, depth.shape[0] - 1])
+    z = depth[px[:, 1], px[:, 0]]
+    K = geometry.K
+    p_C = np.stack([(uv_image[:, 0] - K[0, 2]) * z / K[0, 0], (uv_image[:, 1] - K[1, 2]) * z / K[1, 1], z], 1)
+    p_W = (geometry.X_WC @ np.c_[p_C, np.ones(len(p_C))].T).T
+    X_WO = reader.array("ground_truth/X_WO")[frame].astype(np.float64)
+    return ReferencePoints(points_O=(np.linalg.inv(X_WO) @ p_W.T).T[:, :3], camera=camera)
+
+
+def tracking_errors_px(
+    path: Path, des: np.ndarray, descriptors: torch.Tensor, eta: float, reference: ReferencePoints
+) -> np.ndarray:
+    """(T, P) distances in recorded image pixels between each DD keypoint and where its object point is."""
+    reader = EpisodeReader(path)
+    rgb_key = f"cameras/{reference.camera}/rgb"
+    image_hw = tuple(reader.frame(0, [rgb_key])[rgb_key].shape[:2])
+    X_WO = reader.array("ground_truth/X_WO").astype(np.float64)
+    with torch.no_grad():
+        keypoints = spatial_expectation_2d(torch.from_numpy(np.asarray(des, np.float32)), descriptors.float(), eta)
+    keypoints_px = map_to_image(keypoints.numpy(), (int(des.shape[-2]), int(des.shape[-1])), image_hw)
+    errors = np.empty(keypoints_px.shape[:2])
+    for t in range(len(des)):
+        geometry = reader.camera_geometry(reference.camera, t)
+        points_W = (X_WO[t] @ np.c_[reference.points_O, np.ones(len(reference.points_O))].T).T[:, :3]
+        errors[t] = np.linalg.norm(keypoints_px[t] - project(points_W, geometry.K, geometry.X_WC), axis=1)
+    return errors
+
+
+def tracking_summary(errors: Sequence[np.ndarray], image_width: int) -> dict[str, float]:
+    """Median and 90th percentile of the errors (pixels and fraction of the image width)."""
+    flat = np.concatenate([np.asarray(e).reshape(-1) for e in errors])
+    median, p90 = float(np.median(flat)), float(np.percentile(flat, 90))
+    return {
+        "median_px": median,
+        "p90_px": p90,
+        "median_over_width": median / image_width,
+        "keypoints_measured": float(flat.size),
+    }
