@@ -26,6 +26,7 @@ def start_serve(tmp_path: Path) -> tuple[subprocess.Popen[bytes], str]:
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("VMC_")}
     env.update({"VMC_WORKER_POLL_SECONDS": "0.1", "VMC_WORKER_HEARTBEAT_SECONDS": "0.5"})
+    env["VMC_VISER_PORT"] = str(free_port())  # never the default port a user's own `vmc serve` may hold
     proc = subprocess.Popen(
         [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--workers", "1"],
         cwd=tmp_path,
