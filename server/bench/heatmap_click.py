@@ -160,6 +160,8 @@ def heatmap_click_latency(page: Page, app: ViserApp, clicks: int = 8, timeout_s:
     unless the service already has it), the others hit the caches."""
     view = explorer_view(app)
     page.evaluate(WATCH)
+    view.look_at_all()  # as the "look at the images" button does
+    time.sleep(0.5)
     wait_for_view_settled(view)
     src = view.state.source
     if src is None:

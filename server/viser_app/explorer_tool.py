@@ -143,8 +143,7 @@ class ExplorerView:
             self.readout = gui.add_markdown("no pixel clicked yet")
             self.picker = DescriptorPickPanel(gui, self)
         self._wire()
-        self.reload_lists()
-        self.look_at_all()
+        self.reload_lists()  # the camera stays where it is (teleop's view) until "look at the images"
 
     def look_at_all(self) -> None:
         """Point this client's camera at the point cloud and the whole board."""

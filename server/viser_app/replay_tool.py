@@ -170,7 +170,7 @@ class ReplayView:
             self.look = gui.add_button("look at the replay")
             self.refresh = gui.add_button("refresh episodes")
             self.readout = gui.add_markdown("choose an episode")
-        self.episode.on_update(lambda _e: self._guard(self.load))
+        self.episode.on_update(lambda _e: self._guard(self.open))
         self.time.on_update(lambda _e: self._guard(lambda: self.show(int(self.time.value))))
         self.play.on_click(lambda _e: self._guard(self.toggle_play))
         self.look.on_click(lambda _e: self._guard(self.look_at))
@@ -197,7 +197,12 @@ class ReplayView:
     def choose(self, episode_id: int) -> None:
         """Open episode `episode_id` (what the dropdown does)."""
         set_value(self.episode, next(e.label for e in self.episodes if e.episode_id == episode_id))
+        self.open()
+
+    def open(self) -> None:
+        """Load the chosen episode and bring the camera to it (a user's choice; attaching moves no camera)."""
         self.load()
+        self.look_at()
 
     def load(self) -> None:
         with self._lock:
@@ -216,7 +221,6 @@ class ReplayView:
             self.time.max = max(1, self.recording.frame_count - 1)
             set_value(self.time, 0)
             self.show(0)
-            self.look_at()
 
     def _draw_station(self, geometry: list[BodyGeometry]) -> None:
         for node in [*self._nodes, *self._frames.values()]:

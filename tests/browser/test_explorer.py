@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -48,6 +49,8 @@ def test_click_a_pixel_and_see_the_heatmap_with_its_best_match(
     page.goto(f"http://127.0.0.1:{app.port}/")
     page.get_by_text("no pixel clicked yet").wait_for(timeout=60_000)
     view = explorer_view(app)
+    page.get_by_role("button", name="look at the images", exact=True).click()
+    time.sleep(0.5)
     wait_for_view_settled(view)
     screenshot(page, screenshot_dir, "explorer_before_click")
     assert page.get_by_text("best match (").count() == 0
