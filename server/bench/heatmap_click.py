@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from playwright.sync_api import Page
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
 from server.db.engine import Database
 from server.settings import Settings
@@ -173,8 +174,16 @@ def heatmap_click_latency(page: Page, app: ViserApp, clicks: int = 8, timeout_s:
     for _ in range(clicks):
         seq = view.state.seq + 1
         u, v = int(rng.integers(w // 8, w - w // 8)), int(rng.integers(h // 8, h - h // 8))
-        click_source_pixel(page, view, u, v)
-        page.wait_for_function(f"() => window.__vmcClicks.shown['{seq}'] !== undefined", timeout=timeout_s * 1000)
+        for attempt in range(4):  # a click before the board reached the browser hits nothing: click again
+            click_source_pixel(page, view, u, v)
+            try:
+                page.wait_for_function(
+                    f"() => window.__vmcClicks.shown['{seq}'] !== undefined", timeout=timeout_s * 1000 / 4
+                )
+                break
+            except PlaywrightTimeoutError:
+                if attempt == 3:
+                    raise
         down, shown = page.evaluate(f"() => [window.__vmcClicks.downs.at(-1), window.__vmcClicks.shown['{seq}']]")
         times_ms.append(float(shown) - float(down))
         assert view.state.last is not None
@@ -211,7 +220,7 @@ def run(clicks: int = 8) -> dict[str, Any]:
                 browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
                 page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
                 page.goto(f"http://127.0.0.1:{app.port}/")
-                explorer_view(app)
+                page.get_by_text("no pixel clicked yet").wait_for(timeout=120_000)
                 result = heatmap_click_latency(page, app, clicks=clicks)
                 browser.close()
         finally:

@@ -143,7 +143,8 @@ class ExplorerView:
             self.readout = gui.add_markdown("no pixel clicked yet")
             self.picker = DescriptorPickPanel(gui, self)
         self._wire()
-        self.reload_lists()  # the camera stays where it is (teleop's view) until "look at the images"
+        with self._lock:  # callbacks (a browser's echoes) wait until the lists and the source are shown
+            self.reload_lists()  # the camera stays where it is (teleop's view) until "look at the images"
 
     def look_at_all(self) -> None:
         """Point this client's camera at the point cloud and the whole board."""
@@ -152,7 +153,9 @@ class ExplorerView:
     # -- wiring ----------------------------------------------------------------------------------------------
     def _wire(self) -> None:
         def guarded(fn: object) -> object:
-            def run(_event: object) -> None:
+            def run(event: object) -> None:
+                if getattr(event, "client_id", 0) is None:
+                    return  # viser also calls on_update when the server sets a value: only users' changes count
                 try:
                     fn()  # type: ignore[operator]
                 except ServiceError as exc:
@@ -165,9 +168,9 @@ class ExplorerView:
 
         self.model_a.on_update(guarded(self.requery))  # type: ignore[arg-type]
         self.model_b.on_update(guarded(self.requery))  # type: ignore[arg-type]
-        self.episode.on_update(guarded(self.load_source))  # type: ignore[arg-type]
-        self.frame.on_update(guarded(self.load_source))  # type: ignore[arg-type]
-        self.camera.on_update(guarded(self.load_source))  # type: ignore[arg-type]
+        self.episode.on_update(guarded(self.source_changed))  # type: ignore[arg-type]
+        self.frame.on_update(guarded(self.source_changed))  # type: ignore[arg-type]
+        self.camera.on_update(guarded(self.source_changed))  # type: ignore[arg-type]
         self.sigma.on_update(guarded(self.requery))  # type: ignore[arg-type]
         self.show_pixel.on_click(guarded(lambda: self.click(int(self.u.value), int(self.v.value))))  # type: ignore[arg-type]
         self.add_target.on_click(guarded(self._add_target))  # type: ignore[arg-type]
@@ -219,6 +222,20 @@ class ExplorerView:
             choice = next(e for e in self.state.episodes if e.episode_id == episode_id)
             set_value(self.episode, choice.label)
             self.load_source(frame=frame, camera=camera)
+
+    def source_changed(self) -> None:
+        """The user chose another episode, frame or camera (a browser's echo of the same choice changes nothing)."""
+        with self._lock:
+            if self._episode(self.episode.value) is None:
+                return
+            src = self.state.source
+            same = src is not None and (src.episode.label, src.frame, src.camera) == (
+                self.episode.value,
+                int(self.frame.value),
+                self.camera.value,
+            )
+            if not same:
+                self.load_source()
 
     def load_source(self, frame: int | None = None, camera: str | None = None) -> None:
         """Show the chosen episode's frame and camera as the source image; forget the last click."""

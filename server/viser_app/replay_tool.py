@@ -170,16 +170,20 @@ class ReplayView:
             self.look = gui.add_button("look at the replay")
             self.refresh = gui.add_button("refresh episodes")
             self.readout = gui.add_markdown("choose an episode")
-        self.episode.on_update(lambda _e: self._guard(self.open))
-        self.time.on_update(lambda _e: self._guard(lambda: self.show(int(self.time.value))))
+        self.episode.on_update(lambda e: self._guard(self.open, e))
+        self.time.on_update(lambda e: self._guard(lambda: self.show(int(self.time.value)), e))
+        self.speed.on_update(lambda e: self._guard(lambda: None, e))
         self.play.on_click(lambda _e: self._guard(self.toggle_play))
         self.look.on_click(lambda _e: self._guard(self.look_at))
         self.refresh.on_click(lambda _e: self._guard(self.reload))
         self._player = threading.Thread(target=self._play_loop, name=f"replay-{client.client_id}", daemon=True)
         self._player.start()
-        self.reload()
+        with self._lock:  # callbacks (a browser's echoes) wait until the first episode is on screen
+            self.reload()
 
-    def _guard(self, fn: Any) -> None:
+    def _guard(self, fn: Any, event: Any = None) -> None:
+        if event is not None and getattr(event, "client_id", 0) is None:
+            return  # viser also calls on_update when the server sets a value: only users' changes count
         try:
             fn()
         except Exception as exc:  # a broken episode must not take the tab down
@@ -200,9 +204,16 @@ class ReplayView:
         self.open()
 
     def open(self) -> None:
-        """Load the chosen episode and bring the camera to it (a user's choice; attaching moves no camera)."""
-        self.load()
-        self.look_at()
+        """Load the chosen episode and bring the camera to it (a user's choice; attaching moves no camera).
+
+        A browser echoes a dropdown's value back when its options change: the episode on screen is not reloaded.
+        """
+        with self._lock:
+            choice = next((e for e in self.episodes if e.label == self.episode.value), None)
+            if choice is None or (self.recording is not None and self.recording.episode.label == choice.label):
+                return
+            self.load()
+            self.look_at()
 
     def load(self) -> None:
         with self._lock:
