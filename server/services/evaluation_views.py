@@ -8,42 +8,23 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from server.db.models import Episode, Evaluation, Rollout, Task
+from server.db.models import Evaluation, Task
 from server.errors import NotFoundError
 from server.services import evaluations
+from server.services.policy_evaluations import success_map_points
 
 
 def success_map(session: Session, evaluation_id: int) -> dict[str, Any]:
     """The success map of an evaluation in the format of `ml.success_map.success_map_data`, each point with its
     rollout id, episode id (the recording, if any) and termination."""
     from ml.success_map import success_map_data, wilson_interval
-    from sim.task_runtime import outcome_score
     from sim.tasks import TaskConfig
 
     evaluation = evaluations.get(session, evaluation_id)
     task = session.get(Task, evaluation.task_id)
     if task is None:
         raise NotFoundError("task", evaluation.task_id)
-    task_config = TaskConfig.model_validate(task.config)
-    rows = list(session.scalars(select(Rollout).where(Rollout.evaluation_id == evaluation_id).order_by(Rollout.index)))
-    rollouts = [
-        {
-            "index": r.index,
-            "x": r.object_x,
-            "y": r.object_y,
-            "yaw_deg": r.object_yaw_deg,
-            "success": r.success,
-            "score": outcome_score(task_config, r.translation_error_m or 0.0, r.rotation_error_deg or 0.0),
-            "translation_error_m": r.translation_error_m,
-            "rotation_error_deg": r.rotation_error_deg,
-        }
-        for r in rows
-    ]
-    train_ids = [int(i) for i in evaluation.config.get("train_episode_ids", [])]
-    train = list(session.scalars(select(Episode).where(Episode.id.in_(train_ids)))) if train_ids else []
-    train_configs = [
-        {"x": e.object_x or 0.0, "y": e.object_y or 0.0, "yaw_deg": e.object_yaw_deg or 0.0} for e in train
-    ]
+    rows, rollouts, train_configs = success_map_points(session, evaluation, TaskConfig.model_validate(task.config))
     data = success_map_data(task.name, rollouts, train_configs)
     for point, row in zip(data["points"], rows, strict=True):
         point.update(rollout_id=row.id, episode_id=row.episode_id, termination=row.termination)

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus, Evaluation, Rollout
@@ -20,6 +21,7 @@ if TYPE_CHECKING:
     from ml.rollouts import RolloutRecord
     from server.queue.context import JobContext
     from sim.task_runtime import ObjectConfig
+    from sim.tasks import TaskConfig
 
 
 def create_evaluation(
@@ -125,24 +127,17 @@ def store_rollout(db: Database, data_dir: Path, plan: ShardPlan, record: Rollout
         return rollout.id
 
 
-def summarize(ctx: JobContext, evaluation_id: int) -> dict[str, Any]:
-    """Success count and rate with a 95 % Wilson interval, and the success map (JSON + PNG artifacts)."""
-    from ml.success_map import success_map_data, success_map_png, wilson_interval
-    from sim.atomic_io import atomic_write_bytes
-    from sim.scenario import scenario_for_task
+def success_map_points(
+    session: Session, evaluation: Evaluation, task: TaskConfig
+) -> tuple[list[Rollout], list[dict[str, Any]], list[dict[str, Any]]]:
+    """An evaluation's rollout rows, their success-map points and the training configurations (the inputs of
+    `ml.success_map.success_map_data`)."""
     from sim.task_runtime import outcome_score
 
-    with ctx.db.read() as s:
-        evaluation = s.get(Evaluation, evaluation_id)
-        if evaluation is None:
-            raise InvalidInputError("config.evaluation_id", f"no evaluation with id {evaluation_id}")
-        cfg = dict(evaluation.config)
-        rows = list(s.scalars(select(Rollout).where(Rollout.evaluation_id == evaluation_id).order_by(Rollout.index)))
-        train_ids = [int(i) for i in cfg.get("train_episode_ids", [])]
-        train = list(s.scalars(select(Episode).where(Episode.id.in_(train_ids)))) if train_ids else []
-        method = evaluation.method
-    task = scenario_for_task(str(cfg["task"]), render=False).task
-    rollouts = [
+    rows = list(session.scalars(select(Rollout).where(Rollout.evaluation_id == evaluation.id).order_by(Rollout.index)))
+    train_ids = [int(i) for i in evaluation.config.get("train_episode_ids", [])]
+    train = list(session.scalars(select(Episode).where(Episode.id.in_(train_ids)))) if train_ids else []
+    points = [
         {
             "index": r.index,
             "x": r.object_x,
@@ -152,20 +147,36 @@ def summarize(ctx: JobContext, evaluation_id: int) -> dict[str, Any]:
             "score": outcome_score(task, r.translation_error_m or 0.0, r.rotation_error_deg or 0.0),
             "translation_error_m": r.translation_error_m,
             "rotation_error_deg": r.rotation_error_deg,
-            "rollout_id": r.id,
-            "episode_id": r.episode_id,
         }
         for r in rows
     ]
     train_configs = [
         {"x": e.object_x or 0.0, "y": e.object_y or 0.0, "yaw_deg": e.object_yaw_deg or 0.0} for e in train
     ]
+    return rows, points, train_configs
+
+
+def summarize(ctx: JobContext, evaluation_id: int) -> dict[str, Any]:
+    """Success count and rate with a 95 % Wilson interval, and the success map (JSON + PNG artifacts)."""
+    from ml.success_map import success_map_data, success_map_png, wilson_interval
+    from sim.atomic_io import atomic_write_bytes
+    from sim.scenario import scenario_for_task
+
+    with ctx.db.read() as s:
+        evaluation = s.get(Evaluation, evaluation_id)
+        if evaluation is None:
+            raise InvalidInputError("config.evaluation_id", f"no evaluation with id {evaluation_id}")
+        cfg = dict(evaluation.config)
+        method = evaluation.method
+        task = scenario_for_task(str(cfg["task"]), render=False).task
+        rows, rollouts, train_configs = success_map_points(s, evaluation, task)
+        s.expunge_all()
     successes = sum(r.success for r in rows)
     low, high = wilson_interval(successes, len(rows))
     data = success_map_data(str(cfg["task"]), rollouts, train_configs)
     data.update({"evaluation_id": evaluation_id, "method": method, "ci95": [low, high]})
-    for point, rollout in zip(data["points"], rollouts, strict=True):
-        point["rollout_id"], point["episode_id"] = rollout["rollout_id"], rollout["episode_id"]
+    for point, row in zip(data["points"], rows, strict=True):
+        point["rollout_id"], point["episode_id"] = row.id, row.episode_id
     ctx.job_dir.mkdir(parents=True, exist_ok=True)
     json_path = ctx.job_dir / "success_map.json"
     atomic_write_bytes(json_path, json.dumps(data).encode())

@@ -66,6 +66,7 @@ def run_viser_app(settings: Settings) -> int:
     from server.db.engine import Database
     from server.startup import prepare
     from server.viser_app.app import ViserApp
+    from server.viser_app.inspection import inspection_tools
     from server.viser_app.recording import TeleopRecorder, load_tasks
     from server.viser_app.teleop import TeleopSession
     from server.viser_app.teleop_tool import TeleopTool
@@ -87,12 +88,12 @@ def run_viser_app(settings: Settings) -> int:
             resolution=settings.teleop_resolution,
         )
     )
-    app = ViserApp(settings, [tool], port=port)
+    app = ViserApp(settings, [tool, *inspection_tools(settings, db)], port=port)
     if app.port != port:
         app.close()
         raise ViserPortBusyError(f"viser bound port {app.port} instead of {port}")
     gate = "token required" if settings.api_token else "no token"
-    print(f"viser teleop app on http://{settings.host}:{app.port}/ ({gate})", flush=True)
+    print(f"viser app (teleop, correspondence, replay) on http://{settings.host}:{app.port}/ ({gate})", flush=True)
 
     stop = threading.Event()
     parent = int(os.environ.get(PARENT_ENV, "0"))
