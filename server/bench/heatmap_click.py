@@ -26,14 +26,13 @@ import numpy as np
 from playwright.sync_api import Page
 from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
+from server.bench.browser import CHROMIUM, CHROMIUM_ARGS
 from server.db.engine import Database
 from server.settings import Settings
 from server.viser_app.app import ViserApp
 from server.viser_app.explorer_tool import SOURCE_TILE, ExplorerTool, ExplorerView
 from server.viser_app.image_board import pixel_point_W, screen_fraction
 
-CHROMIUM = os.environ.get("VMC_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking", "--no-first-run"]
 WATCH = """() => {
   if (window.__vmcClicks) return;
   const state = {downs: [], shown: {}};

@@ -8,7 +8,8 @@ connected, so every step's two camera images and body poses are really encoded a
 - `command_to_render_ms`: in real time, from a jog command reaching the server to the step that applied it being
   published (server clock), and `click_to_readout_ms`: from a click on "+x" in the browser to the hand readout
   changing there (includes Playwright's click overhead: an upper bound).
-- `heatmap_click_ms`: null until the correspondence explorer exists (it adds its own figure here).
+- `heatmap_click_ms`: the correspondence explorer's click latency measured in the browser
+  (`server/bench/heatmap_click.py`): first click and the median of cached clicks, pointer-down to readout.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from server.bench.browser import CHROMIUM, CHROMIUM_ARGS
 from server.settings import Settings
 from server.viser_app.app import ViserApp
 from server.viser_app.recording import TaskChoice
@@ -31,8 +33,6 @@ from server.viser_app.teleop_tool import TeleopTool
 from sim.scenario import CPU_RESOLUTION
 from sim.tasks import paper_tasks
 
-CHROMIUM = os.environ.get("VMC_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking", "--no-first-run"]
 HAND_X = re.compile(r"hand x (-?\d+\.\d+)")
 READOUT_CHANGED = """(x0) => {
   const m = document.body.innerText.match(/hand x (-?\\d+\\.\\d+)/);
@@ -129,6 +129,11 @@ def bench_teleop(task: str = "push_box", steps: int = 60, clicks: int = 6) -> di
             stack.callback(browser.close)
             page = browser.new_page(viewport={"width": 1280, "height": 900})
         modes = [_mode(task, res, steps, clicks, page) for res in (CPU_RESOLUTION, (640, 480))]
+    heatmap = None
+    if Path(CHROMIUM).is_file():
+        from server.bench.heatmap_click import run as heatmap_click_run
+
+        heatmap = heatmap_click_run(clicks=max(clicks, 4))
     cpu = modes[0]
     return {
         "bench": "teleop",
@@ -143,6 +148,7 @@ def bench_teleop(task: str = "push_box", steps: int = 60, clicks: int = 6) -> di
         "loop_rate_hz_cpu_preset": cpu["loop_rate_hz"],
         "loop_rate_hz_640x480": modes[1]["loop_rate_hz"],
         "target_20hz_at_cpu_preset_met": cpu["loop_rate_hz"] >= 20.0,
-        "heatmap_click_ms": None,  # the correspondence explorer adds its browser-measured figure here
+        "heatmap_click_ms": heatmap,  # pointer-down to the readout, in the browser (correspondence explorer)
+        "heatmap_cached_click_150ms_met": None if heatmap is None else heatmap["cached_click_ms_median"] <= 150.0,
         "notes": "browser: headless Chromium, software WebGL" if page is not None else "no Chromium: no client",
     }

@@ -18,17 +18,9 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, Page, sync_playwright
 
+from server.bench.browser import CHROMIUM, CHROMIUM_ARGS
 from tests.server.test_serve import free_port
 
-CHROMIUM = os.environ.get("VMC_CHROMIUM", "/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--headless",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--no-first-run",
-]
 REPO = Path(__file__).resolve().parents[2]
 
 
