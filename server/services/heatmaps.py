@@ -22,6 +22,7 @@ from server.errors import InvalidInputError
 from server.schemas.heatmaps import HeatmapRequest, HeatmapResponse, ImageRef, TargetResult
 
 MEMORY_CACHE_IMAGES = 256
+MEMORY_CACHE_FRAMES = 64  # recorded frames (rgb, depth, camera); reading them from the store is half a cached click
 MODELS_KEPT = 2
 
 
@@ -42,6 +43,7 @@ class HeatmapService:
         self.cache_dir = self.data_dir / "cache" / "descriptors"
         self._models: OrderedDict[int, Any] = OrderedDict()
         self._images: OrderedDict[tuple[int, int, int, str], Any] = OrderedDict()
+        self._frames: OrderedDict[tuple[Path, int, str], _Frame] = OrderedDict()
         self._lock = threading.Lock()
         self.stats = {"memory_hits": 0, "disk_hits": 0, "computed": 0}
 
@@ -81,6 +83,11 @@ class HeatmapService:
         from sim.episode_store import EpisodeReader
 
         path = self._episode_path(ref.episode_id, field)
+        key = (path, ref.frame, ref.camera)
+        with self._lock:
+            if key in self._frames:
+                self._frames.move_to_end(key)
+                return self._frames[key]
         try:
             reader = EpisodeReader(path)
         except (FileNotFoundError, ValueError) as exc:
@@ -91,7 +98,13 @@ class HeatmapService:
             raise InvalidInputError(f"{field}.frame", f"frame {ref.frame} outside 0..{len(reader) - 1}")
         p = f"cameras/{ref.camera}"
         f = reader.frame(ref.frame, [f"{p}/rgb", f"{p}/depth_mm", f"{p}/K", f"{p}/X_WC"])
-        return _Frame(f[f"{p}/rgb"], f[f"{p}/depth_mm"], np.asarray(f[f"{p}/K"]), np.asarray(f[f"{p}/X_WC"]))
+        frame = _Frame(f[f"{p}/rgb"], f[f"{p}/depth_mm"], np.asarray(f[f"{p}/K"]), np.asarray(f[f"{p}/X_WC"]))
+        if reader.attrs.get("complete"):  # a recording still being written may change; a complete one never does
+            with self._lock:
+                self._frames[key] = frame
+                while len(self._frames) > MEMORY_CACHE_FRAMES:
+                    self._frames.popitem(last=False)
+        return frame
 
     def descriptor_image(self, artifact_id: int, ref: ImageRef, field: str = "source") -> tuple[Any, _Frame]:
         """The descriptor image (D, h, w) of `ref` at the model's size, from the caches when possible."""
