@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -32,6 +32,7 @@ from sim.station import CameraSpec
 FORMAT = "vmc-policy"
 FORMAT_VERSION = 1
 NORMALIZED = ("o_robot", "z", "action")
+Precision = Literal["float32", "bfloat16"]
 CONSTANT_STD = 1e-6
 
 
@@ -197,8 +198,11 @@ class Policy:
 
     done = False  # a policy never declares itself done; the rollout runs to the task's time limit
 
-    def __init__(self, model: PolicyModel) -> None:
+    def __init__(self, model: PolicyModel, precision: Precision = "float32") -> None:
+        if precision not in ("float32", "bfloat16"):
+            raise ValueError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
         self.model = model
+        self.precision = precision
         self.uses_images = bool(getattr(model.representation, "uses_images", True))
         needs = set(getattr(model.representation, "needs", ()))
         if model.descriptor_net is not None:
@@ -237,7 +241,10 @@ class Policy:
             batch[RGB] = torch.from_numpy(frame.rgb).permute(2, 0, 1)[None].float() / 255.0
             batch[DEPTH] = torch.from_numpy(frame.depth_mm.astype(np.float32) / 1000.0)[None]
         if self.model.descriptor_net is not None:
-            batch[DES] = describe(self.model.descriptor_net, batch[RGB], self.model.config.descriptor_resolution)
+            # bfloat16 only for the network; the keypoints' distances (|f|^2 - 2 f.d + |d|^2) need float32.
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+                des = describe(self.model.descriptor_net, batch[RGB], self.model.config.descriptor_resolution)
+            batch[DES] = des.float()
         return batch
 
     @torch.inference_mode()
@@ -266,6 +273,7 @@ def _interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransfo
     return RigidTransform(R, (1 - s) * a.translation() + s * b.translation())
 
 
-def load_policy(path: Path, device: str = "cpu") -> Policy:
-    """The runtime policy of a policy file."""
-    return Policy(load_policy_model(path, device))
+def load_policy(path: Path, device: str = "cpu", precision: Precision = "float32") -> Policy:
+    """The runtime policy of a policy file; `precision="bfloat16"` runs a frozen descriptor network in bfloat16
+    (about twice as fast on CPUs with AMX or AVX-512 BF16; DD keypoints move by a fraction of a pixel)."""
+    return Policy(load_policy_model(path, device), precision)

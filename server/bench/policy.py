@@ -5,6 +5,8 @@
   paper reports 1-2 orders of magnitude between the two.
 - Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset's resolution: render the
   policy camera, describe the image, compute the keypoints, pick the action, simulate 0.1 s. Target >= 10 Hz.
+  Measured twice: the descriptor network in float32 (the default) and in bfloat16 (`load_policy(...,
+  precision="bfloat16")`, the keypoints still in float32).
 
 The descriptor network is untrained (speed does not depend on its weights); demonstrations are recorded fresh.
 """
@@ -14,13 +16,16 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from server.bench.descriptors import _episodes
 from server.settings import Settings
 from sim.scenario import CPU_RESOLUTION
+
+if TYPE_CHECKING:
+    from ml.policy import Precision
 
 
 def _descriptor_model(path: Path) -> Path:
@@ -49,13 +54,13 @@ def _train(rep: str, steps: int, paths: list[Path], out: Path, descriptors: Path
     }
 
 
-def _control_rate(policy_path: Path, steps: int) -> dict[str, Any]:
+def _control_rate(policy_path: Path, steps: int, precision: Precision = "float32") -> dict[str, Any]:
     from ml.policy import load_policy
     from ml.rollouts import rollout_scenario
     from sim.simulation import StationSim
     from sim.task_runtime import ObjectConfig
 
-    policy = load_policy(policy_path)
+    policy = load_policy(policy_path, precision=precision)
     sim = StationSim(rollout_scenario(policy, "reach_tr"))
     obs = sim.reset(ObjectConfig(0.0, 0.0, 10.0))
     decide = 0.0
@@ -70,6 +75,7 @@ def _control_rate(policy_path: Path, steps: int) -> dict[str, Any]:
     wall = time.perf_counter() - started
     sim.close()
     return {
+        "precision": precision,
         "resolution": f"{policy.model.camera.width}x{policy.model.camera.height}",
         "steps": steps,
         "control_rate_hz": round(steps / wall, 2),
@@ -88,7 +94,9 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         descriptors = _descriptor_model(root / "descriptor_model.pt")
         dd = _train("dd_2d", steps, paths, root / "dd", descriptors)
         e2e = _train("e2e_resnet34", resnet_steps, paths, root / "e2e", None)
-        control = _control_rate(Path(dd.pop("model_path")), control_steps)
+        dd_path = Path(dd.pop("model_path"))
+        control = _control_rate(dd_path, control_steps)
+        control_bf16 = _control_rate(dd_path, control_steps, "bfloat16")
         e2e.pop("model_path")
     return {
         "bench": "policy",
@@ -102,4 +110,5 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
             "speedup": round(dd["steps_per_second"] / e2e["steps_per_second"], 1),
         },
         "control": control,
+        "control_bfloat16_descriptor_net": control_bf16,
     }
