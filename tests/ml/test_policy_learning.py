@@ -307,10 +307,11 @@ def test_the_descriptor_network_can_run_in_bfloat16_in_the_loop(
     sim = StationSim(scenario_for_task("reach_tr").with_resolution(160, 120))
     sim.reset(ObjectConfig(0.0, 0.0, 0.0))
     obs = sim.observe(render=True)
-    keypoints = {}
+    keypoints: dict[str, np.ndarray] = {}
     for precision in ("float32", "bfloat16"):
         policy = load_policy(path, precision=precision)
         assert np.all(np.isfinite(policy.select_action(obs)))
+        assert policy.last_keypoints is not None
         keypoints[precision] = policy.last_keypoints
     # [-1, 1] over 160 pixels: 0.05 is 4 pixels
     np.testing.assert_allclose(keypoints["bfloat16"], keypoints["float32"], atol=0.05)
