@@ -70,7 +70,7 @@ def cmd_eval(settings: Settings, db: Database, config: dict[str, Any]) -> int:
     job_id = _submit(db, "evaluate", config)
     jobs = _bar(settings, db, [job_id], shards - 1)
     summary = _evaluation_summary(jobs)
-    failed = [f"job {j.id} ({j.kind}): {j.error}" for j in jobs.values() if j.status != "succeeded"]
+    failed = [f"job {j.id} ({j.kind}): {j.error or j.status}" for j in jobs.values() if j.status != "succeeded"]
     print(json.dumps({"job": job_id, "summary": summary, "failed": failed}, default=str))
     return 0 if summary is not None and not failed else 1
 
@@ -147,7 +147,7 @@ def compare_table(db: Database, task: str, evaluations: list[Any], jobs: dict[in
             "ci95": None,
             "rollouts": 0,
             "errors": [
-                f"job {j.id} ({j.kind}): {j.error}"
+                f"job {j.id} ({j.kind}): {j.error or j.status}"  # a cancelled job has no error text
                 for j in (jobs.get(policy_job), result)
                 if j is not None and j.status != "succeeded"
             ],
