@@ -33,6 +33,7 @@ class ReferencePoints:
 
     points_O: np.ndarray  # (P, 3)
     camera: str
+    image_hw: tuple[int, int]  # the recorded image's size, in which the errors are measured
 
 
 def reference_points(path: Path, camera: str, uv_image: np.ndarray, frame: int = 0) -> ReferencePoints:
@@ -47,7 +48,8 @@ def reference_points(path: Path, camera: str, uv_image: np.ndarray, frame: int =
     p_C = np.stack([(uv_image[:, 0] - K[0, 2]) * z / K[0, 0], (uv_image[:, 1] - K[1, 2]) * z / K[1, 1], z], 1)
     p_W = (geometry.X_WC @ np.c_[p_C, np.ones(len(p_C))].T).T
     X_WO = reader.array("ground_truth/X_WO")[frame].astype(np.float64)
-    return ReferencePoints(points_O=(np.linalg.inv(X_WO) @ p_W.T).T[:, :3], camera=camera)
+    image_hw = (int(depth.shape[0]), int(depth.shape[1]))
+    return ReferencePoints(points_O=(np.linalg.inv(X_WO) @ p_W.T).T[:, :3], camera=camera, image_hw=image_hw)
 
 
 def tracking_errors_px(
@@ -55,12 +57,10 @@ def tracking_errors_px(
 ) -> np.ndarray:
     """(T, P) distances in recorded image pixels between each DD keypoint and where its object point is."""
     reader = EpisodeReader(path)
-    rgb_key = f"cameras/{reference.camera}/rgb"
-    image_hw = tuple(reader.frame(0, [rgb_key])[rgb_key].shape[:2])
     X_WO = reader.array("ground_truth/X_WO").astype(np.float64)
     with torch.no_grad():
         keypoints = spatial_expectation_2d(torch.from_numpy(np.asarray(des, np.float32)), descriptors.float(), eta)
-    keypoints_px = map_to_image(keypoints.numpy(), (int(des.shape[-2]), int(des.shape[-1])), image_hw)
+    keypoints_px = map_to_image(keypoints.numpy(), (int(des.shape[-2]), int(des.shape[-1])), reference.image_hw)
     errors = np.empty(keypoints_px.shape[:2])
     for t in range(len(des)):
         geometry = reader.camera_geometry(reference.camera, t)

@@ -81,8 +81,7 @@ def _keypoint_tracking(
     """Tracking error of the sampled descriptor set's keypoints on `data` (see ml.keypoint_tracking)."""
     points = reference_points(reference.path, reference.camera.name, uv)
     errors = [tracking_errors_px(e.path, e.des, d_set, cfg.eta, points) for e in data.episodes if e.des is not None]
-    rgb_key = f"cameras/{points.camera}/rgb"
-    return tracking_summary(errors, int(EpisodeReader(reference.path).frame(0, [rgb_key])[rgb_key].shape[1]))
+    return tracking_summary(errors, points.image_hw[1])
 
 
 def _z(representation: nn.Module, features: dict[str, Tensor]) -> Tensor:
@@ -237,8 +236,8 @@ def train_policy(
                 assert first.rgb is not None and descriptor_net is not None
                 reference = episode_descriptors(descriptor_net, first.rgb[:1], cfg.descriptor_resolution)[0]
             d_set, reference_uv = _reference_descriptor_set(reference, first, cfg)
-            check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
             if first.des is not None and cfg.representation == "dd_2d":
+                check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
                 tracking = _keypoint_tracking(cfg, check, first, reference_uv, d_set)
                 hooks.log(
                     f"descriptor-set keypoints vs ground truth on {len(check.episodes)} episode(s): "
