@@ -177,3 +177,22 @@ def test_the_drawn_station_has_the_arm_the_gripper_the_table_and_the_object(sess
     assert all(g.body in poses for g in geometry)
     box = next(g for g in geometry if g.body.startswith("sugar_box"))
     assert isinstance(box.mesh.visual, trimesh.visual.TextureVisuals)  # the textured box, as the cameras see it
+
+
+def test_the_gripper_follows_its_slider_and_keys(session: TeleopSession, clock: Clock) -> None:
+    session.take_control(1)
+    start = session.sim.gripper_width()
+    assert session.set_gripper(1, 0.10)  # the slider
+    for _ in range(10):
+        snapshot = session.tick()
+        clock.now += 0.1
+        session.nudge_gripper(1, 0.0)  # keeps commanding, as a held key does
+    opened = snapshot.gripper_width_m
+    assert opened > start + 0.02, (start, opened)
+    for _ in range(10):
+        assert session.nudge_gripper(1, -0.01)  # the "close" key
+        snapshot = session.tick()
+        clock.now += 0.1
+    assert snapshot.gripper_target_m < 0.10 - 0.05
+    assert snapshot.gripper_width_m < opened - 0.02
+    assert not session.set_gripper(2, 0.0)  # a watcher cannot move it
