@@ -212,8 +212,11 @@ def app_service_hits(view: ExplorerView) -> int:
     return view.service.stats["memory_hits"]
 
 
-def clicked(view: ExplorerView, seq: int) -> bool:
-    return view.state.last is not None and view.state.last.seq == seq
+def clicked(view: ExplorerView, u: int, v: int) -> bool:
+    """The view shows the heatmaps of pixel (u, v). Not a click count: the model change's own redraw, handled in
+    viser's thread pool, may land after the click and draw it a second time."""
+    last = view.state.last
+    return last is not None and (last.u, last.v) == (u, v)
 
 
 def picked(view: ExplorerView, count: int) -> bool:
@@ -229,7 +232,7 @@ def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, wo
         view.choose(world.episode_ids[0], frame=0, camera="left")
         for count, (u, v) in enumerate(((70, 80), (90, 75), (60, 90)), start=1):
             click_pixel(client, view, u, v)
-            wait_for(partial(clicked, view, count), "the click")
+            wait_for(partial(clicked, view, u, v), "the click")
             client.press(view.picker.add)
             wait_for(partial(picked, view, count), "the point added")
         assert view.picker.status.content.startswith("3 points: (70, 80), (90, 75), (60, 90)")
