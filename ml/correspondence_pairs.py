@@ -51,6 +51,7 @@ class CorrespondencePairs:
         augment: bool,
         photometric_max_diff: float | None,
         static_scene_pairs: bool = False,
+        crop_size: tuple[int, int] | None = None,
     ) -> None:
         if not episode_paths:
             raise ValueError("no episodes to train on")
@@ -61,6 +62,9 @@ class CorrespondencePairs:
         self.augment = AugmentConfig() if augment else None
         self.photometric_max_diff = photometric_max_diff
         self.static_scene_pairs = static_scene_pairs
+        if crop_size is not None and (crop_size[0] > size[0] or crop_size[1] > size[1]):
+            raise ValueError(f"crop_size {crop_size} is larger than the training image size {size}")
+        self.crop_size = crop_size
         self.views: list[list[dict[str, _View]]] = []  # episode -> frame -> camera -> view
         for path in episode_paths:
             reader = open_episode(path)
@@ -112,6 +116,8 @@ class CorrespondencePairs:
             uv_b, in_b = warp_points(uv_b, M_b, (w, h))
             keep = in_a & in_b
             uv_a, uv_b = np.round(uv_a[keep]).astype(np.int64), np.round(uv_b[keep]).astype(np.int64)
+        if self.crop_size is not None and len(uv_a):
+            image_a, image_b, mask_b, uv_a, uv_b = self._crop(rng, image_a, image_b, mask_b, uv_a, uv_b)
         if len(uv_a) == 0:
             return None
         if len(uv_a) > self.matches_per_pair:
@@ -126,3 +132,47 @@ class CorrespondencePairs:
             generator=generator,
         )
         return TrainingPair(image_a, image_b, ua, ub, masked, background)
+
+    def _crop(
+        self,
+        rng: np.random.Generator,
+        image_a: torch.Tensor,
+        image_b: torch.Tensor,
+        mask_b: torch.Tensor,
+        uv_a: np.ndarray,
+        uv_b: np.ndarray,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
+        """Cut each view to a `crop_size` window around its matches; keep the matches inside both windows."""
+        assert self.crop_size is not None
+        origin_a = _window(uv_a, self.crop_size, image_a.shape[-2:], rng)
+        origin_b = _window(uv_b, self.crop_size, image_b.shape[-2:], rng)
+        uv_a, uv_b = uv_a - origin_a, uv_b - origin_b
+        cw, ch = self.crop_size
+        keep = _inside(uv_a, cw, ch) & _inside(uv_b, cw, ch)
+        (ua, va), (ub, vb) = origin_a, origin_b
+        return (
+            image_a[:, va : va + ch, ua : ua + cw],
+            image_b[:, vb : vb + ch, ub : ub + cw],
+            mask_b[vb : vb + ch, ub : ub + cw],
+            uv_a[keep],
+            uv_b[keep],
+        )
+
+
+def _window(
+    uv: np.ndarray, crop_wh: tuple[int, int], image_hw: tuple[int, ...], rng: np.random.Generator
+) -> np.ndarray:
+    """The top-left pixel (u, v) of a random crop_wh window inside the image that holds as much of the points'
+    bounding box as fits (the box sits anywhere in the window)."""
+    size = np.array(crop_wh)
+    limit = np.array([image_hw[1], image_hw[0]]) - size  # largest origin
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    # Origins that keep the box inside: hi - size + 1 <= origin <= lo; a box wider than the window is centred.
+    first, last = hi - size + 1, lo
+    centre = (lo + hi) // 2 - size // 2
+    origin = [int(rng.integers(a, b + 1)) if a <= b else int(c) for a, b, c in zip(first, last, centre, strict=True)]
+    return np.clip(np.array(origin), 0, limit).astype(np.int64)
+
+
+def _inside(uv: np.ndarray, w: int, h: int) -> np.ndarray:
+    return (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)

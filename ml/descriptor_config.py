@@ -64,6 +64,11 @@ class DescriptorTrainingConfig(BaseModel):
     augment: bool = True
     photometric_max_diff: float | None = Field(default=60.0, gt=0, description="Drop matches whose colours differ.")
     static_scene_pairs: bool = Field(default=False, description="Also pair one camera's frames over time.")
+    crop_size: tuple[int, int] | None = Field(
+        default=None,
+        description="(width, height) window around the matches that each training view is cut to: the network "
+        "learns at image_size's scale for the cost of the smaller window (it sees whole images after training).",
+    )
     checkpoint_every: int = Field(default=250, ge=1)
     eval_pixels_per_pair: int = Field(default=100, ge=1)
     eval_pairs: int = Field(default=20, ge=1)

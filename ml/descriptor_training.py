@@ -62,6 +62,7 @@ def make_pairs(config: DescriptorTrainingConfig, paths: list[Path]) -> Correspon
         augment=config.augment,
         photometric_max_diff=config.photometric_max_diff,
         static_scene_pairs=config.static_scene_pairs,
+        crop_size=config.crop_size,
     )
 
 

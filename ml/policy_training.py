@@ -244,6 +244,7 @@ def train_policy(
                     f"median {tracking['median_px']:.1f} px, 90 % {tracking['p90_px']:.1f} px"
                 )
     encoder = None
+    pretrain_steps = cfg.ae_pretrain_steps if cfg.representation == "ae" else 0  # counted in the progress
     if cfg.representation == "ae":
         encoder = _pretrain_autoencoder(cfg, train, resume, hooks)
     representation = make_representation(cfg, train.camera, descriptor_net, d_set, encoder)
@@ -308,7 +309,7 @@ def train_policy(
         schedule.step()
         losses.append(float(loss.detach()))
         last = step + 1 == cfg.steps
-        metrics: dict[str, float] = {"progress": (step + 1) / cfg.steps}
+        metrics: dict[str, float] = {"progress": (pretrain_steps + step + 1) / (pretrain_steps + cfg.steps)}
         if (step + 1) % LOG_EVERY == 0 or last:
             metrics["loss"] = float(np.mean(losses[-LOG_EVERY:]))
             metrics["lr"] = float(schedule.get_last_lr()[0])
@@ -371,7 +372,8 @@ def _pretrain_autoencoder(
 
     def on_step(step: int, loss: float) -> None:
         if (step + 1) % LOG_EVERY == 0:
-            hooks.on_metrics(step, {"ae_loss": loss, "progress": 0.0})
+            total = cfg.ae_pretrain_steps + (cfg.steps or 0)
+            hooks.on_metrics(step, {"ae_loss": loss, "progress": (step + 1) / total})
 
     auto = pretrain_autoencoder(
         images, masks, cfg.ae_pretrain_steps, seed=cfg.seed, feature_points=cfg.keypoints, on_step=on_step

@@ -21,9 +21,11 @@ class ConflictError(ServiceError):
 
 
 class InvalidInputError(ServiceError):
-    """The request is well-formed but its content is wrong; `field` names where (HTTP 422)."""
+    """The request is well-formed but its content is wrong; `field` names where (HTTP 422), in the request's
+    `location`: "body" or "query" (as FastAPI's own validation errors say)."""
 
-    def __init__(self, field: str, message: str) -> None:
+    def __init__(self, field: str, message: str, location: str = "body") -> None:
         super().__init__(f"{field}: {message}")
         self.field = field
         self.message = message
+        self.location = location

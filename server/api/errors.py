@@ -23,7 +23,7 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(InvalidInputError)
     async def invalid(_request: Request, exc: InvalidInputError) -> JSONResponse:
-        loc = ["body", *exc.field.split(".")]
+        loc = [exc.location, *exc.field.split(".")]
         detail = [{"loc": loc, "msg": exc.message, "type": "value_error"}]
         return JSONResponse({"detail": detail}, status_code=422)
 

@@ -31,8 +31,11 @@ def _descriptor_model(cfg: PolicyTrainingConfig, ctx: JobContext) -> tuple[int |
         return artifact.id, path
 
 
-def _descriptor_set(cfg: PolicyTrainingConfig, ctx: JobContext) -> list[list[float]] | None:
-    """A picked descriptor set: a JSON artifact {"descriptors": [[...], ...]}."""
+def _descriptor_set(
+    cfg: PolicyTrainingConfig, ctx: JobContext, model_artifact_id: int | None
+) -> list[list[float]] | None:
+    """A picked descriptor set: a JSON artifact {"descriptors": [[...], ...]}, picked with the policy's model
+    (descriptors mean nothing in another model's space)."""
     if cfg.descriptor_set_artifact_id is None:
         return None
     field = "config.descriptor_set_artifact_id"
@@ -48,6 +51,13 @@ def _descriptor_set(cfg: PolicyTrainingConfig, ctx: JobContext) -> list[list[flo
         raise InvalidInputError(field, f"{artifact.path} is not a descriptor set: {e}") from None
     if not isinstance(descriptors, list) or not descriptors:
         raise InvalidInputError(field, f"{artifact.path} holds no descriptors")
+    picked_with = (artifact.meta or {}).get("model_artifact_id")
+    if picked_with is not None and model_artifact_id is not None and picked_with != model_artifact_id:
+        raise InvalidInputError(
+            field,
+            f"the set was picked with descriptor model artifact {picked_with}, but the policy uses artifact "
+            f"{model_artifact_id}: name that model's job as descriptor_job_id, or pick a set with this model",
+        )
     return [[float(v) for v in row] for row in descriptors]
 
 
@@ -61,7 +71,7 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> dict[str, Any]:
     cfg = config.resolve()
     train, held_out = split_demonstrations(ctx, cfg)
     descriptor_artifact_id, descriptor_path = _descriptor_model(cfg, ctx)
-    picked = _descriptor_set(cfg, ctx)
+    picked = _descriptor_set(cfg, ctx, descriptor_artifact_id)
     ctx.log(f"training {cfg.method} on episodes {[i for i, _ in train]}, held out {[i for i, _ in held_out]}")
     hooks = job_hooks(ctx, cfg.steps or 0, 0.98)
     result = train_policy(

@@ -36,6 +36,8 @@ def job_hooks(ctx: JobContext, steps: int, share: float) -> TrainingHooks:
     def on_metrics(step: int, metrics: dict[str, float]) -> None:
         if "loss" in metrics:
             ctx.progress(share * metrics["progress"], f"step {step + 1}/{steps}, loss {metrics['loss']:.4f}")
+        elif "ae_loss" in metrics:  # the AE baseline's pre-training, before the policy's steps
+            ctx.progress(share * metrics["progress"], f"autoencoder step {step + 1}, loss {metrics['ae_loss']:.4f}")
         for name, value in metrics.items():
             if name != "progress":
                 ctx.metric(step, name, value)

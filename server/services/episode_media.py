@@ -55,7 +55,7 @@ def _has(reader: EpisodeReader, key: str) -> bool:
 def _camera(reader: EpisodeReader, camera: str) -> str:
     if camera not in reader.camera_names() or not _has(reader, f"cameras/{camera}/rgb"):
         known = ", ".join(reader.camera_names()) or "none"
-        raise InvalidInputError("camera", f"the episode has no images of camera {camera!r} (cameras: {known})")
+        raise InvalidInputError("camera", f"the episode has no images of camera {camera!r} (cameras: {known})", "query")
     return camera
 
 
@@ -63,7 +63,7 @@ def frame_png(reader: EpisodeReader, camera: str, frame: int, width: int | None 
     """PNG of `camera`'s RGB image at `frame` (negative counts from the end), scaled down to `width` if given."""
     key = f"cameras/{_camera(reader, camera)}/rgb"
     if not -reader.frame_count <= frame < reader.frame_count:
-        raise InvalidInputError("frame", f"frame {frame} is outside the episode's {reader.frame_count} frames")
+        raise InvalidInputError("frame", f"frame {frame} is outside the episode's {reader.frame_count} frames", "query")
     rgb = reader.frame(frame, [key])[key]  # (H, W, 3) uint8
     image = Image.fromarray(np.ascontiguousarray(rgb[..., :3]).astype(np.uint8))
     if width is not None and width < image.width:

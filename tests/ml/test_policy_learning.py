@@ -317,3 +317,17 @@ def test_the_descriptor_network_can_run_in_bfloat16_in_the_loop(
     np.testing.assert_allclose(keypoints["bfloat16"], keypoints["float32"], atol=0.05)
     with pytest.raises(ValueError, match="precision"):
         load_policy(path, precision="float16")  # type: ignore[arg-type]
+
+
+def test_the_autoencoder_baseline_reports_progress_through_its_pre_training(
+    reach_episodes: list[Path], tmp_path: Path
+) -> None:
+    progress: list[tuple[str, float]] = []
+    hooks = TrainingHooks(
+        on_metrics=lambda _step, m: progress.append(("ae" if "ae_loss" in m else "policy", m["progress"]))
+    )
+    config = PolicyTrainingConfig(representation="ae", steps=50, batch_size=2, ae_pretrain_steps=50)
+    train_policy(config, reach_episodes[:1], [], tmp_path, hooks=hooks)
+    values = [p for _, p in progress]
+    assert progress[0][0] == "ae" and 0 < progress[0][1] <= 0.5  # the pre-training moves the bar
+    assert values == sorted(values) and values[-1] == pytest.approx(1.0)

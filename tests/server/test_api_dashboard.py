@@ -111,7 +111,9 @@ def test_episode_image_and_thumbnail(client: TestClient, settings: Settings) -> 
 
     bad_camera = client.get(f"/api/v1/episodes/{episode_id}/image", params={"camera": "right"})
     assert bad_camera.status_code == 422 and "cameras: left" in bad_camera.text
-    assert client.get(f"/api/v1/episodes/{episode_id}/image", params={"frame": 3}).status_code == 422
+    assert bad_camera.json()["detail"][0]["loc"] == ["query", "camera"]
+    bad_frame = client.get(f"/api/v1/episodes/{episode_id}/image", params={"frame": 3})
+    assert bad_frame.status_code == 422 and bad_frame.json()["detail"][0]["loc"] == ["query", "frame"]
     assert client.get(f"/api/v1/episodes/{episode_id}/image", params={"width": 2}).status_code == 422
     assert client.get("/api/v1/episodes/999/image").status_code == 404
     no_store = client.post("/api/v1/episodes", json={"task_id": _task_id(client), "source": "teleop"}).json()

@@ -265,15 +265,21 @@ def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, wo
         "steps": 3,
         "batch_size": 8,
     }
+    # ... and a job that names another descriptor model with the same set fails, saying why
+    _, other_job_id = register_untrained_model(world.db, world.settings.data_dir, world.episode_ids)
     with world.db.write() as s:
         job_id = jobs.submit(s, JobCreate(kind="train_policy", config=config)).id
-    subprocess.run(
-        [sys.executable, "-m", "server.cli", "worker", "--once"],
-        env=worker_env(world.settings),
-        check=True,
-        timeout=600,
-        stdout=subprocess.DEVNULL,
-    )
+        mismatch_id = jobs.submit(
+            s, JobCreate(kind="train_policy", config={**config, "descriptor_job_id": other_job_id})
+        ).id
+    for _ in range(2):
+        subprocess.run(
+            [sys.executable, "-m", "server.cli", "worker", "--once"],
+            env=worker_env(world.settings),
+            check=True,
+            timeout=600,
+            stdout=subprocess.DEVNULL,
+        )
     with world.db.read() as s:
         job = s.get(Job, job_id)
         assert job is not None
@@ -281,6 +287,9 @@ def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, wo
         result = dict(job.result or {})
         policy = s.scalars(select(Artifact).where(Artifact.job_id == job_id, Artifact.kind == "policy")).one()
         assert policy.meta["descriptor_set_artifact_id"] == artifact_id
+        mismatch = s.get(Job, mismatch_id)
+        assert mismatch is not None and mismatch.status == JobStatus.failed
+        assert f"picked with descriptor model artifact {world.model_artifact_id}" in (mismatch.error or "")
     np.testing.assert_allclose(result["descriptor_set"], saved["descriptors"], rtol=1e-6)
 
 
