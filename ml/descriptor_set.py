@@ -3,7 +3,24 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
+
+
+def erode_keeping(mask: Tensor, cells: int, at_least: int) -> Tensor:
+    """`mask` (H, W) without its `cells`-wide border, eroding less where that would leave under `at_least` pixels.
+
+    On a coarse descriptor map a border cell mixes the object with what is around it, and its descriptor matches
+    neither well: the descriptor set is sampled inside.
+    """
+    eroded = mask.bool()
+    for _ in range(cells):
+        # a pixel stays when its whole 3x3 neighbourhood is in the mask (outside the image counts as in)
+        inner = -F.max_pool2d(-eroded[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0.5
+        if int(inner.sum()) < at_least:
+            break
+        eroded = inner
+    return eroded
 
 
 def farthest_point_pixels(mask: Tensor, count: int, generator: torch.Generator | None = None) -> Tensor:

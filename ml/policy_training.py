@@ -18,7 +18,7 @@ from ml.behavior_cloning import bc_loss
 from ml.descriptor_cache import cached_descriptors, episode_descriptors
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet
-from ml.descriptor_set import farthest_point_pixels
+from ml.descriptor_set import erode_keeping, farthest_point_pixels
 from ml.descriptor_training import TrainingHooks
 from ml.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
 from ml.policy import Normalization, PolicyModel, file_sha256, save_policy
@@ -69,6 +69,7 @@ def _reference_descriptor_set(
     coarse_mask = mask[rows[:, None], cols[None, :]]
     if not coarse_mask.any():
         raise ValueError(f"the object is not visible in the reference frame of {episode.path} (camera {cam})")
+    coarse_mask = erode_keeping(coarse_mask, config.reference_erosion, config.keypoints)
     generator = torch.Generator().manual_seed(config.seed)
     uv = farthest_point_pixels(coarse_mask, config.keypoints, generator)
     descriptors = reference[:, uv[:, 1], uv[:, 0]].t().contiguous()

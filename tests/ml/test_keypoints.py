@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from ml.descriptor_set import farthest_point_pixels, sample_descriptor_set
+from ml.descriptor_set import erode_keeping, farthest_point_pixels, sample_descriptor_set
 from ml.keypoints import (
     back_project,
     channel_spatial_expectation_2d,
@@ -172,3 +172,17 @@ def test_descriptor_set_comes_from_spread_out_masked_pixels() -> None:
     assert sample_descriptor_set(des, tiny, count=16).shape == (3, D)
     with pytest.raises(ValueError, match="no pixels"):
         sample_descriptor_set(des, torch.zeros(H, W, dtype=torch.bool))
+
+
+def test_the_reference_mask_loses_its_border_but_keeps_enough_pixels() -> None:
+    mask = torch.zeros(12, 16, dtype=torch.bool)
+    mask[2:10, 3:13] = True  # 8 x 10
+    inner = erode_keeping(mask, 1, at_least=16)
+    expected = torch.zeros_like(mask)
+    expected[3:9, 4:12] = True
+    assert torch.equal(inner, expected)
+    assert torch.equal(erode_keeping(mask, 2, at_least=16), erode_keeping(inner, 1, at_least=16))
+    # a second erosion would leave 4 x 6 = 24 < 30 pixels: it stops after the first
+    assert torch.equal(erode_keeping(mask, 3, at_least=30), inner)
+    assert torch.equal(erode_keeping(mask, 1, at_least=100), mask)
+    assert torch.equal(erode_keeping(mask, 0, at_least=1), mask)
