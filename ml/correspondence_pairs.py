@@ -64,7 +64,7 @@ class CorrespondencePairs:
         self.static_scene_pairs = static_scene_pairs
         if crop_size is not None and (crop_size[0] > size[0] or crop_size[1] > size[1]):
             raise ValueError(f"crop_size {crop_size} is larger than the training image size {size}")
-        self.crop_size = crop_size
+        self.crop_size = None if crop_size is None or tuple(crop_size) == tuple(size) else crop_size
         self.views: list[list[dict[str, _View]]] = []  # episode -> frame -> camera -> view
         for path in episode_paths:
             reader = open_episode(path)

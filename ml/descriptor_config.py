@@ -5,7 +5,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, cast
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -13,12 +13,15 @@ if TYPE_CHECKING:  # the network module imports torch; job registration must not
     from ml.descriptor_net import DescriptorNetConfig
 
 PRESETS: dict[str, dict[str, object]] = {
-    # A 2-core CPU, no GPU: small images, a few thousand steps (about 35 minutes on the CI machine). 1500 steps
-    # reach 6 % of the diagonal on other episodes (reach_tr), 3000 steps 2.5 %: the acceptance gate is 5 %.
+    # A 2-core CPU, no GPU: 320 x 240 images, trained on 160 x 120 windows around the matches (about 30 minutes
+    # on the CI machine for 3000 steps). At 320 x 240 the sugar box spans about 6 x 4 cells of the stride-8 map,
+    # enough for DD keypoints to resolve its yaw; 160 x 120 (3 x 2 cells) was not. On reach_tr, other episodes:
+    # median best-match error 0.56 % of the diagonal (160 x 120 whole images with ResNet-34: 2.5 %).
     "cpu": {
-        "image_size": (160, 120),
+        "image_size": (320, 240),
+        "crop_size": (160, 120),
         "steps": 3000,
-        "backbone": "resnet34",
+        "backbone": "resnet18",
         "output_stride": 8,
         "matches_per_pair": 1000,
         "lr_decay_every": 250,
@@ -31,6 +34,7 @@ PRESETS: dict[str, dict[str, object]] = {
         "output_stride": 8,
         "matches_per_pair": 5000,
         "lr_decay_every": 250,
+        "crop_size": (640, 480),  # whole images
     },
 }
 
@@ -67,7 +71,8 @@ class DescriptorTrainingConfig(BaseModel):
     crop_size: tuple[int, int] | None = Field(
         default=None,
         description="(width, height) window around the matches that each training view is cut to: the network "
-        "learns at image_size's scale for the cost of the smaller window (it sees whole images after training).",
+        "learns at image_size's scale for the cost of the smaller window (it sees whole images after training). "
+        "Give image_size itself for whole images.",
     )
     checkpoint_every: int = Field(default=250, ge=1)
     eval_pixels_per_pair: int = Field(default=100, ge=1)
@@ -78,6 +83,10 @@ class DescriptorTrainingConfig(BaseModel):
         """A copy with every preset-dependent field filled in."""
         preset = PRESETS[self.preset]
         filled = {k: preset[k] for k in preset if getattr(self, k) is None}
+        if "crop_size" in filled:  # the preset's window, never larger than the images asked for
+            size = cast(tuple[int, int], filled.get("image_size", self.image_size))
+            crop = cast(tuple[int, int], filled["crop_size"])
+            filled["crop_size"] = (min(size[0], crop[0]), min(size[1], crop[1]))
         return self.model_copy(update=filled)
 
     def network(self) -> DescriptorNetConfig:

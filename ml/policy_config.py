@@ -68,11 +68,13 @@ class PolicyTrainingConfig(BaseModel):
         default=None, ge=1, description="A picked descriptor set (default: sampled from a reference frame)."
     )
     descriptor_resolution: Literal["image", "coarse"] = Field(
-        default="image", description="Keypoints on the descriptor map upsampled to the image, or on the stride-8 map."
+        default="coarse",
+        description="Keypoints on the stride-8 descriptor map (as the paper's code), or on that map upsampled to the "
+        "image (the same information, 64 times the pixels).",
     )
     keypoints: int = Field(default=16, ge=1, le=256, description="P, the number of descriptors / feature points.")
     reference_erosion: int = Field(
-        default=1, ge=0, le=16, description="Border cells of the reference mask left out when sampling descriptors."
+        default=0, ge=0, le=16, description="Border cells of the reference mask left out when sampling descriptors."
     )
     eta: float = Field(default=0.02, gt=0, description="Kernel width of the correspondence softmax.")
     camera: str | None = Field(default=None, description="The policy's camera (default: the first).")

@@ -88,7 +88,7 @@ def _methods(args: argparse.Namespace) -> list[dict[str, Any]]:
 def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Namespace) -> int:
     """Demonstrations -> descriptors -> one policy per method -> evaluations, as dependent jobs; then the table."""
     from ml.policy_config import DESCRIPTOR_REPRESENTATIONS
-    from sim.scenario import CPU_RESOLUTION
+    from sim.scenario import POLICY_RESOLUTION
 
     variants = _methods(args)
     common = {"task": args.task, "preset": args.preset, "policy": args.policy, "seed": args.seed}
@@ -98,7 +98,7 @@ def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Name
     if demos_job is None:
         demos_cfg: dict[str, Any] = {"task": args.task, "episodes": args.demos, "split": "train", "seed": args.seed}
         if args.preset == "cpu":
-            demos_cfg["resolution"] = list(CPU_RESOLUTION)  # the cpu presets' image size
+            demos_cfg["resolution"] = list(POLICY_RESOLUTION)  # the cpu presets' image size
         demos_job = _submit(db, "generate_demos", demos_cfg)
     descriptor_job = args.descriptor_job
     needs_descriptors = any(v["representation"] in DESCRIPTOR_REPRESENTATIONS for v in variants)

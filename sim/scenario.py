@@ -17,7 +17,8 @@ from sim.tasks import TaskConfig, paper_tasks
 Vec3 = tuple[float, float, float]
 
 D415_FOCAL_PX_AT_640 = 615.0  # RealSense D415 colour stream at 640 x 480, roughly
-CPU_RESOLUTION = (160, 120)  # camera size of the CPU presets (fast runs on a laptop or CI machine)
+CPU_RESOLUTION = (160, 120)  # camera size of fast runs on a laptop or CI machine (teleop, sim benchmarks)
+POLICY_RESOLUTION = (320, 240)  # camera size of the cpu presets' descriptors and visuomotor policies
 
 
 class _Config(BaseModel):

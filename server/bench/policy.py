@@ -3,8 +3,9 @@
 - Training: steps per second of the policy training loop (batch 16, MLP) for dd_2d with descriptor images
   computed once and cached, against e2e_resnet34, which runs the ResNet-34 forward and backward every step. The
   paper reports 1-2 orders of magnitude between the two.
-- Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset's resolution: render the
-  policy camera, describe the image, compute the keypoints, pick the action, simulate 0.1 s. Target >= 10 Hz.
+- Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset's resolution (320x240,
+  ResNet-18): render the policy camera, describe the image, compute the keypoints, pick the action, simulate
+  0.1 s. Target >= 10 Hz. Also, in the same run, at the preset's former 160x120 with ResNet-34.
   Measured twice: the descriptor network in float32 (the default) and in bfloat16 (`load_policy(...,
   precision="bfloat16")`, the keypoints still in float32).
 
@@ -22,18 +23,18 @@ import torch
 
 from server.bench.descriptors import _episodes
 from server.settings import Settings
-from sim.scenario import CPU_RESOLUTION
+from sim.scenario import CPU_RESOLUTION, POLICY_RESOLUTION
 
 if TYPE_CHECKING:
     from ml.policy import Precision
 
 
-def _descriptor_model(path: Path) -> Path:
+def _descriptor_model(path: Path, **overrides: Any) -> Path:
     from ml.descriptor_config import DescriptorTrainingConfig
     from ml.descriptor_model import DescriptorModel, save_descriptor_model
     from ml.descriptor_net import DenseDescriptorNet
 
-    config = DescriptorTrainingConfig(image_size=CPU_RESOLUTION).resolve()
+    config = DescriptorTrainingConfig(**overrides).resolve()  # the cpu preset's network unless overridden
     torch.manual_seed(0)
     return save_descriptor_model(DescriptorModel(DenseDescriptorNet(config.network()), config), path)
 
@@ -90,7 +91,7 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
     with tempfile.TemporaryDirectory(prefix="vmc-bench-policy-") as tmp:
         root = Path(tmp)
         settings = Settings(data_dir=root / "data", database_url=f"sqlite:///{root / 'bench.db'}")
-        paths = [p for _, p in _episodes(settings, 4, CPU_RESOLUTION)]
+        paths = [p for _, p in _episodes(settings, 4, POLICY_RESOLUTION)]
         descriptors = _descriptor_model(root / "descriptor_model.pt")
         dd = _train("dd_2d", steps, paths, root / "dd", descriptors)
         e2e = _train("e2e_resnet34", resnet_steps, paths, root / "e2e", None)
@@ -98,6 +99,11 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         control = _control_rate(dd_path, control_steps)
         control_bf16 = _control_rate(dd_path, control_steps, "bfloat16")
         e2e.pop("model_path")
+        # The cpu preset before it moved to 320x240: 160x120 whole images, ResNet-34 (same run, for the ratio).
+        small = [p for _, p in _episodes(settings, 2, CPU_RESOLUTION)]
+        old_net = _descriptor_model(root / "descriptor_model_160.pt", image_size=CPU_RESOLUTION, backbone="resnet34")
+        dd_160 = _train("dd_2d", 20, small, root / "dd160", old_net)
+        control_160 = _control_rate(Path(dd_160["model_path"]), control_steps)
     return {
         "bench": "policy",
         "command": (
@@ -111,4 +117,6 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         },
         "control": control,
         "control_bfloat16_descriptor_net": control_bf16,
+        "control_160x120_resnet34": control_160,
+        "control_rate_ratio_320_to_160": round(control["control_rate_hz"] / control_160["control_rate_hz"], 2),
     }

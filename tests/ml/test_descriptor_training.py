@@ -101,3 +101,11 @@ def test_loading_something_else_is_a_clear_error(tmp_path: Path) -> None:
     torch.save({"weights": 1}, tmp_path / "other.pt")
     with pytest.raises(DescriptorModelError, match="not a descriptor model"):
         load_descriptor_model(tmp_path / "other.pt")
+
+
+def test_the_presets_window_never_exceeds_the_images_asked_for() -> None:
+    cpu = DescriptorTrainingConfig().resolve()
+    assert cpu.image_size == (320, 240) and cpu.crop_size == (160, 120)
+    assert DescriptorTrainingConfig(image_size=(120, 90)).resolve().crop_size == (120, 90)
+    assert DescriptorTrainingConfig(crop_size=(200, 100)).resolve().crop_size == (200, 100)
+    assert DescriptorTrainingConfig(preset="paper").resolve().crop_size == (640, 480)
