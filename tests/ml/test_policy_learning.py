@@ -201,8 +201,8 @@ def descriptor_model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     [
         ("gt_3d", {}),
         ("dd_2d", {"descriptor_mode": "fixed"}),
-        ("dd_3d", {}),
-        ("dd_2d", {"descriptor_mode": "dense", "descriptor_resolution": "coarse"}),
+        ("dd_3d", {"descriptor_resolution": "image"}),  # 160x120: the stride-8 map has only 13 cells on the box
+        ("dd_2d", {"descriptor_mode": "dense"}),
         ("dd_2d", {"descriptor_mode": "pretrained_channels"}),
         ("e2e", {}),
         ("ae", {"ae_masked": True, "ae_pretrain_steps": 2}),
