@@ -247,7 +247,7 @@ def train_policy(
     encoder = None
     pretrain_steps = cfg.ae_pretrain_steps if cfg.representation == "ae" else 0  # counted in the progress
     if cfg.representation == "ae":
-        encoder = _pretrain_autoencoder(cfg, train, resume, hooks)
+        encoder = _pretrain_autoencoder(cfg, train, resume, hooks, pretrain_steps + cfg.steps)
     representation = make_representation(cfg, train.camera, descriptor_net, d_set, encoder)
     if resume is not None:
         representation.load_state_dict(resume["representation"])
@@ -358,9 +358,14 @@ def _object_of(path: Path) -> str:
 
 
 def _pretrain_autoencoder(
-    cfg: PolicyTrainingConfig, train: PolicyDataset, resume: dict[str, Any] | None, hooks: TrainingHooks
+    cfg: PolicyTrainingConfig,
+    train: PolicyDataset,
+    resume: dict[str, Any] | None,
+    hooks: TrainingHooks,
+    total_steps: int,
 ) -> Any:
-    """The AE baseline's encoder: pre-trained on the training images (masked reconstruction when asked)."""
+    """The AE baseline's encoder: pre-trained on the training images (masked reconstruction when asked);
+    `total_steps` (pre-training and policy) is what its progress counts against."""
     from ml.spatial_softmax_net import SpatialSoftmaxEncoder, pretrain_autoencoder
 
     if resume is not None and resume.get("encoder") is not None:
@@ -373,8 +378,7 @@ def _pretrain_autoencoder(
 
     def on_step(step: int, loss: float) -> None:
         if (step + 1) % LOG_EVERY == 0:
-            total = cfg.ae_pretrain_steps + (cfg.steps or 0)
-            hooks.on_metrics(step, {"ae_loss": loss, "progress": (step + 1) / total})
+            hooks.on_metrics(step, {"ae_loss": loss, "progress": (step + 1) / total_steps})
 
     auto = pretrain_autoencoder(
         images, masks, cfg.ae_pretrain_steps, seed=cfg.seed, feature_points=cfg.keypoints, on_step=on_step

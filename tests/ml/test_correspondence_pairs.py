@@ -23,12 +23,10 @@ def _origin_of(window: torch.Tensor, image: torch.Tensor) -> np.ndarray:
     return np.array(hits[0])
 
 
-def test_cropped_pairs_are_windows_of_the_views_and_their_matches_still_correspond(
-    reach_episodes: list[Path], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    crop = (96, 72)
-    pairs = CorrespondencePairs(
-        reach_episodes,
+def _pairs(paths: list[Path], crop: tuple[int, int]) -> CorrespondencePairs:
+    """Un-augmented 160x120 pairs cut to `crop` windows."""
+    return CorrespondencePairs(
+        paths,
         (160, 120),
         matches_per_pair=200,
         non_matches_per_match=5,
@@ -37,6 +35,13 @@ def test_cropped_pairs_are_windows_of_the_views_and_their_matches_still_correspo
         photometric_max_diff=None,
         crop_size=crop,
     )
+
+
+def test_cropped_pairs_are_windows_of_the_views_and_their_matches_still_correspond(
+    reach_episodes: list[Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    crop = (96, 72)
+    pairs = _pairs(reach_episodes, crop)
     rng, generator = np.random.default_rng(3), torch.Generator().manual_seed(3)
     a, b = (pairs.views[-1][10][c] for c in pairs.cameras)  # the hand is close above the box: matches on both
     monkeypatch.setattr(pairs, "_pick", lambda _rng: (a, b))
@@ -63,13 +68,4 @@ def test_cropped_pairs_are_windows_of_the_views_and_their_matches_still_correspo
 
 def test_a_window_larger_than_the_images_is_refused(reach_episodes: list[Path]) -> None:
     with pytest.raises(ValueError, match="crop_size"):
-        CorrespondencePairs(
-            reach_episodes[:1],
-            (160, 120),
-            matches_per_pair=10,
-            non_matches_per_match=1,
-            fraction_on_mask=0.5,
-            augment=False,
-            photometric_max_diff=None,
-            crop_size=(200, 100),
-        )
+        _pairs(reach_episodes[:1], (200, 100))
