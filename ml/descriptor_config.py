@@ -23,6 +23,7 @@ PRESETS: dict[str, dict[str, object]] = {
         "steps": 3000,
         "backbone": "resnet18",
         "output_stride": 8,
+        "stride8": "dilated",
         "matches_per_pair": 1000,
         "lr_decay_every": 250,
     },
@@ -32,6 +33,7 @@ PRESETS: dict[str, dict[str, object]] = {
         "steps": 3500,
         "backbone": "resnet34",
         "output_stride": 8,
+        "stride8": "dilated",
         "matches_per_pair": 5000,
         "lr_decay_every": 250,
         "crop_size": (640, 480),  # whole images
@@ -55,6 +57,11 @@ class DescriptorTrainingConfig(BaseModel):
     steps: int | None = Field(default=None, ge=1, le=10_000_000)
     backbone: Literal["resnet34", "resnet18"] | None = None
     output_stride: Literal[8, 32] | None = None
+    stride8: Literal["dilated", "skip"] | None = Field(
+        default=None,
+        description="How the stride-8 map is made: dilated layer3/layer4 (Dense Object Nets) or strided stages "
+        "joined by skip connections (about a quarter of the cost).",
+    )
     descriptor_dim: int = Field(default=3, ge=1, le=256)
     pretrained: Literal["auto", "imagenet", "none"] = "auto"
     lr: float = Field(default=1e-4, gt=0)
@@ -98,6 +105,7 @@ class DescriptorTrainingConfig(BaseModel):
             backbone=r.backbone or "resnet34",
             descriptor_dim=r.descriptor_dim,
             output_stride=r.output_stride or 8,
+            stride8=r.stride8 or "dilated",
             pretrained=r.pretrained,
         )
 

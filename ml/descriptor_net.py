@@ -1,7 +1,13 @@
 """Dense descriptor network f_dense: RGB image -> D-dimensional descriptor image [PDC: Resnet34_8s].
 
-A torchvision ResNet without its pooling and classifier, dilated so that layer3 and layer4 keep the stride-8
-resolution of layer2, a 1x1 convolution to D channels, and bilinear upsampling back to the input size.
+A torchvision ResNet without its pooling and classifier, a 1x1 convolution to D channels, and bilinear upsampling
+back to the input size. The stride-8 map comes one of two ways (`stride8`):
+
+- "dilated" [PDC]: layer3 and layer4 are dilated so that they keep layer2's stride-8 resolution. layer4 then
+  runs on 16 times the positions it was built for: most of the network's cost.
+- "skip" (FCN / feature-pyramid style): layer3 and layer4 keep their strides (16, 32); their outputs are projected,
+  upsampled and added to layer2's (stride 8), then smoothed by one 3x3 convolution. The same backbone at about a
+  fifth of the cost.
 
 ImageNet weights are used only when torchvision's weight file is already in the local torch hub cache; nothing is
 ever downloaded.
@@ -42,6 +48,9 @@ class DescriptorNetConfig(BaseModel):
     backbone: Literal["resnet34", "resnet18"] = "resnet34"
     descriptor_dim: int = Field(default=3, ge=1, le=1024)
     output_stride: Literal[8, 32] = 8
+    # How a stride-8 map is made (ignored at stride 32): dilated layer3/layer4 [PDC], or strided stages joined
+    # by a top-down path with skip connections (cheaper; see the module docstring).
+    stride8: Literal["dilated", "skip"] = "dilated"
     # "auto": ImageNet weights if torchvision's file is in the local hub cache, else random init.
     # "imagenet": the cached file is required. "none": random init.
     pretrained: Literal["auto", "imagenet", "none"] = "auto"
@@ -73,6 +82,34 @@ def _dilate_layer(layer: nn.Sequential, dilation: int) -> None:
                 module.padding = (d, d)
 
 
+def _out_channels(layer: nn.Sequential) -> int:
+    """Channels a ResNet stage puts out (its last block's input width, for basic and bottleneck blocks alike)."""
+    conv1 = layer[-1].conv1
+    assert isinstance(conv1, nn.Conv2d)
+    return conv1.in_channels
+
+
+class SkipHead(nn.Module):
+    """Top-down path: layer4 (stride 32) and layer3 (stride 16) projected, upsampled and added to layer2 (stride 8).
+
+    Each stage gets a 1x1 projection to `width` channels; the sum is smoothed by a 3x3 convolution with BatchNorm
+    and ReLU (feature-pyramid style).
+    """
+
+    def __init__(self, in_channels: tuple[int, int, int], width: int) -> None:
+        super().__init__()
+        self.lateral2, self.lateral3, self.lateral4 = (nn.Conv2d(c, width, kernel_size=1) for c in in_channels)
+        self.smooth = nn.Conv2d(width, width, kernel_size=3, padding=1, bias=False)
+        self.bn = nn.BatchNorm2d(width)
+        self.relu = nn.ReLU(inplace=True)
+
+    def forward(self, c2: Tensor, c3: Tensor, c4: Tensor) -> Tensor:
+        x = self.lateral4(c4)
+        x = self.lateral3(c3) + F.interpolate(x, size=c3.shape[-2:], mode="bilinear", align_corners=False)
+        x = self.lateral2(c2) + F.interpolate(x, size=c2.shape[-2:], mode="bilinear", align_corners=False)
+        return self.relu(self.bn(self.smooth(x)))
+
+
 class DenseDescriptorNet(nn.Module):
     """Fully convolutional ResNet producing a descriptor image of the input's size.
 
@@ -90,15 +127,21 @@ class DenseDescriptorNet(nn.Module):
         resnet = _BUILDERS[self.config.backbone](weights=None)
         self.initialized_from, self.weights_path = self._maybe_load_imagenet(resnet)
 
-        if self.config.output_stride == 8:
+        self.skip: SkipHead | None = None
+        head_channels = resnet.fc.in_features
+        if self.config.output_stride == 8 and self.config.stride8 == "dilated":
             _dilate_layer(resnet.layer3, dilation=2)
             _dilate_layer(resnet.layer4, dilation=4)
+        elif self.config.output_stride == 8:
+            c2, c3, c4 = (_out_channels(layer) for layer in (resnet.layer2, resnet.layer3, resnet.layer4))
+            self.skip = SkipHead((c2, c3, c4), width=c2)
+            head_channels = c2
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
         self.layer1 = resnet.layer1
         self.layer2 = resnet.layer2
         self.layer3 = resnet.layer3
         self.layer4 = resnet.layer4
-        self.head = nn.Conv2d(resnet.fc.in_features, self.config.descriptor_dim, kernel_size=1)
+        self.head = nn.Conv2d(head_channels, self.config.descriptor_dim, kernel_size=1)
 
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -142,10 +185,10 @@ class DenseDescriptorNet(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         x = self.stem(x)
         x = self.layer1(x)
-        x = self.layer2(x)
-        x = self.layer3(x)
-        x = self.layer4(x)
-        des = self.head(x).contiguous()
+        c2 = self.layer2(x)
+        c3 = self.layer3(c2)
+        c4 = self.layer4(c3)
+        des = self.head(c4 if self.skip is None else self.skip(c2, c3, c4)).contiguous()
         return F.normalize(des, dim=1) if self.config.normalize else des
 
     def upsample(self, coarse: Tensor, size: tuple[int, int]) -> Tensor:
@@ -180,5 +223,7 @@ def inference_net(net: DenseDescriptorNet) -> DenseDescriptorNet:
             _fuse_pairs(block, [(f"conv{i}", f"bn{i}") for i in (1, 2, 3) if hasattr(block, f"bn{i}")])
             if block.downsample is not None:
                 _fuse_pairs(block.downsample, [("0", "1")])
+    if fused.skip is not None:
+        _fuse_pairs(fused.skip, [("smooth", "bn")])
     fused.channels_last = True
     return fused.to(memory_format=torch.channels_last)

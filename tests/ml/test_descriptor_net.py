@@ -14,6 +14,7 @@ from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig, imagenet_
 
 H, W = 96, 128
 Backbone = Literal["resnet34", "resnet18"]
+Stride8 = Literal["dilated", "skip"]
 
 
 @pytest.fixture(autouse=True)
@@ -31,11 +32,19 @@ def private_hub(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
 
 
 @pytest.mark.parametrize(
-    ("backbone", "stride", "size"),
-    [("resnet34", 8, (H, W)), ("resnet34", 32, (H, W)), ("resnet18", 8, (48, 64)), ("resnet18", 32, (64, 96))],
+    ("backbone", "stride", "size", "stride8"),
+    [
+        ("resnet34", 8, (H, W), "dilated"),
+        ("resnet34", 8, (H, W), "skip"),
+        ("resnet34", 32, (H, W), "dilated"),
+        ("resnet18", 8, (48, 64), "dilated"),
+        ("resnet18", 8, (48, 64), "skip"),
+        ("resnet18", 32, (64, 96), "dilated"),
+    ],
 )
-def test_output_shapes(backbone: Backbone, stride: Literal[8, 32], size: tuple[int, int]) -> None:
-    net = DenseDescriptorNet(DescriptorNetConfig(backbone=backbone, output_stride=stride, descriptor_dim=5)).eval()
+def test_output_shapes(backbone: Backbone, stride: Literal[8, 32], size: tuple[int, int], stride8: Stride8) -> None:
+    config = DescriptorNetConfig(backbone=backbone, output_stride=stride, descriptor_dim=5, stride8=stride8)
+    net = DenseDescriptorNet(config).eval()
     h, w = size
     image = torch.rand(1, 3, h, w)
     with torch.no_grad():
@@ -47,8 +56,9 @@ def test_output_shapes(backbone: Backbone, stride: Literal[8, 32], size: tuple[i
     assert net.initialized_from == "random"
 
 
-def test_stride_8_keeps_odd_sizes_close() -> None:
-    net = DenseDescriptorNet(DescriptorNetConfig(backbone="resnet18")).eval()
+@pytest.mark.parametrize("stride8", ["dilated", "skip"])
+def test_stride_8_keeps_odd_sizes_close(stride8: Stride8) -> None:
+    net = DenseDescriptorNet(DescriptorNetConfig(backbone="resnet18", stride8=stride8)).eval()
     with torch.no_grad():
         coarse = net.forward_coarse(torch.rand(1, 3, 60, 84))
         des = net(torch.rand(1, 3, 60, 84))
@@ -56,12 +66,16 @@ def test_stride_8_keeps_odd_sizes_close() -> None:
     assert des.shape[-2:] == (60, 84)
 
 
-def test_gradients_reach_every_stage() -> None:
-    net = DenseDescriptorNet(DescriptorNetConfig(backbone="resnet18", descriptor_dim=3))
+@pytest.mark.parametrize("stride8", ["dilated", "skip"])
+def test_gradients_reach_every_stage(stride8: Stride8) -> None:
+    net = DenseDescriptorNet(DescriptorNetConfig(backbone="resnet18", descriptor_dim=3, stride8=stride8))
     image = torch.rand(1, 3, 48, 48, requires_grad=True)
     des = net(image)
     (des[:, :, 10:20, 30:40] ** 2).sum().backward()
     weights = [net.stem[0].weight, net.layer1[0].conv1.weight, net.layer3[0].conv1.weight, net.layer4[1].conv2.weight]
+    if net.skip is not None:
+        skip = net.skip
+        weights += [skip.lateral2.weight, skip.lateral3.weight, skip.lateral4.weight, skip.smooth.weight]
     for weight in [*weights, net.head.weight]:
         assert isinstance(weight, torch.Tensor) and weight.grad is not None and weight.grad.abs().sum() > 0
     assert image.grad is not None and torch.isfinite(image.grad).all()
@@ -130,10 +144,24 @@ def test_dilated_stages_keep_the_pretrained_parameter_shapes() -> None:
     assert ours == theirs
 
 
-@pytest.mark.parametrize("backbone", ["resnet34", "resnet18"])
-def test_inference_copy_gives_the_same_descriptors_and_leaves_the_original_trainable(backbone: Backbone) -> None:
+def test_skip_connections_keep_the_strided_backbone() -> None:
+    net = DenseDescriptorNet(DescriptorNetConfig(backbone="resnet18", stride8="skip"))
+    conv = net.layer4[0].conv1
+    assert isinstance(conv, torch.nn.Conv2d) and conv.stride == (2, 2) and conv.dilation == (1, 1)
+    plain = torchvision.models.resnet18(weights=None)
+    ours = [tuple(t.shape) for name, t in net.state_dict().items() if not name.startswith(("head.", "skip."))]
+    theirs = [tuple(t.shape) for name, t in plain.state_dict().items() if not name.startswith("fc.")]
+    assert ours == theirs  # ImageNet weights still fit
+
+
+@pytest.mark.parametrize(
+    ("backbone", "stride8"), [("resnet34", "dilated"), ("resnet18", "dilated"), ("resnet18", "skip")]
+)
+def test_inference_copy_gives_the_same_descriptors_and_leaves_the_original_trainable(
+    backbone: Backbone, stride8: Stride8
+) -> None:
     torch.manual_seed(0)
-    net = DenseDescriptorNet(DescriptorNetConfig(backbone=backbone, descriptor_dim=3))
+    net = DenseDescriptorNet(DescriptorNetConfig(backbone=backbone, descriptor_dim=3, stride8=stride8))
     for module in net.modules():  # BatchNorm statistics unlike the identity, as after training
         if isinstance(module, torch.nn.BatchNorm2d):
             assert module.running_mean is not None and module.running_var is not None
