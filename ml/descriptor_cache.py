@@ -2,7 +2,8 @@
 
 With a frozen descriptor network (fixed descriptor set or descriptor-set optimization) a policy step never needs
 the ResNet: the descriptor images are computed here once and stored as .npy files beside the data, either the
-network's stride-8 map (`coarse`) or that map upsampled to the image (`image`, float16 to halve the memory).
+network's stride-8 map (`coarse`), that map upsampled twice (`coarse_x2`, stride 4), or upsampled to the image
+(`image`, float16 to halve the memory).
 """
 
 from __future__ import annotations
@@ -20,20 +21,24 @@ BATCH = 16
 
 
 def describe(net: DenseDescriptorNet, images: torch.Tensor, resolution: str) -> torch.Tensor:
-    """Descriptor images of (B, 3, H, W) images in [0, 1] at `resolution`: "coarse" (stride s) or "image"."""
+    """Descriptor images of (B, 3, H, W) images in [0, 1] at `resolution`: "coarse" (stride s), "coarse_x2"
+    (the coarse map bilinearly upsampled to twice its size) or "image"."""
     if resolution == "coarse":
         return net.forward_coarse(images)
+    if resolution == "coarse_x2":
+        coarse = net.forward_coarse(images)
+        return net.upsample(coarse, (2 * int(coarse.shape[-2]), 2 * int(coarse.shape[-1])))
     if resolution == "image":
         return net(images)
-    raise ValueError(f"descriptor resolution must be 'coarse' or 'image', got {resolution!r}")
+    raise ValueError(f"descriptor resolution must be 'coarse', 'coarse_x2' or 'image', got {resolution!r}")
 
 
 @torch.no_grad()
 def episode_descriptors(net: DenseDescriptorNet, rgb: np.ndarray, resolution: str = "coarse") -> np.ndarray:
-    """(T, H, W, 3) uint8 -> (T, D, h, w) descriptor images (float32 coarse, float16 at image size)."""
+    """(T, H, W, 3) uint8 -> (T, D, h, w) descriptor images (float32, float16 at image size)."""
     net.eval()
     out = []
-    dtype = np.float32 if resolution == "coarse" else np.float16
+    dtype = np.float16 if resolution == "image" else np.float32
     for start in range(0, len(rgb), BATCH):
         images = torch.from_numpy(rgb[start : start + BATCH]).permute(0, 3, 1, 2).float() / 255.0
         out.append(describe(net, images, resolution).cpu().numpy().astype(dtype))

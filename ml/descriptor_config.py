@@ -13,17 +13,19 @@ if TYPE_CHECKING:  # the network module imports torch; job registration must not
     from ml.descriptor_net import DescriptorNetConfig
 
 PRESETS: dict[str, dict[str, object]] = {
-    # A 2-core CPU, no GPU: 320 x 240 images, trained on 160 x 120 windows around the matches (about 30 minutes
+    # A 2-core CPU, no GPU: 320 x 240 images, trained on 160 x 120 windows around the matches (about 12 minutes
     # on the CI machine for 3000 steps). At 320 x 240 the sugar box spans about 6 x 4 cells of the stride-8 map,
-    # enough for DD keypoints to resolve its yaw; 160 x 120 (3 x 2 cells) was not. On reach_tr, other episodes:
-    # median best-match error 0.56 % of the diagonal (160 x 120 whole images with ResNet-34: 2.5 %).
+    # enough for DD keypoints to resolve its yaw; 160 x 120 (3 x 2 cells) was not. The skip head makes the map at
+    # about a quarter of the dilated network's cost (dd_2d closed loop 15.8 Hz against 8.9 Hz); D = 16 gave
+    # dd_2d 64 % on reach_tr against 52 % with D = 3 (README, Measured).
     "cpu": {
         "image_size": (320, 240),
         "crop_size": (160, 120),
         "steps": 3000,
         "backbone": "resnet18",
         "output_stride": 8,
-        "stride8": "dilated",
+        "stride8": "skip",
+        "descriptor_dim": 16,
         "matches_per_pair": 1000,
         "lr_decay_every": 250,
     },
@@ -34,6 +36,7 @@ PRESETS: dict[str, dict[str, object]] = {
         "backbone": "resnet34",
         "output_stride": 8,
         "stride8": "dilated",
+        "descriptor_dim": 3,
         "matches_per_pair": 5000,
         "lr_decay_every": 250,
         "crop_size": (640, 480),  # whole images
@@ -62,7 +65,7 @@ class DescriptorTrainingConfig(BaseModel):
         description="How the stride-8 map is made: dilated layer3/layer4 (Dense Object Nets) or strided stages "
         "joined by skip connections (about a quarter of the cost).",
     )
-    descriptor_dim: int = Field(default=3, ge=1, le=256)
+    descriptor_dim: int | None = Field(default=None, ge=1, le=256, description="D, the descriptor dimension.")
     pretrained: Literal["auto", "imagenet", "none"] = "auto"
     lr: float = Field(default=1e-4, gt=0)
     weight_decay: float = Field(default=1e-4, ge=0)
@@ -103,7 +106,7 @@ class DescriptorTrainingConfig(BaseModel):
         r = self.resolve()
         return DescriptorNetConfig(
             backbone=r.backbone or "resnet34",
-            descriptor_dim=r.descriptor_dim,
+            descriptor_dim=r.descriptor_dim or 3,
             output_stride=r.output_stride or 8,
             stride8=r.stride8 or "dilated",
             pretrained=r.pretrained,

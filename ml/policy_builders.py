@@ -52,6 +52,8 @@ def make_representation(
             if descriptor_set is None:
                 raise ValueError(f"{rep} needs a descriptor set")
             init["descriptor_set_shape"] = list(descriptor_set.shape)
+            if config.eta is None:
+                raise ValueError("eta is unset: resolve the config first")
             module = DescriptorKeypoints(
                 descriptor_set,
                 config.eta,

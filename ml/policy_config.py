@@ -25,14 +25,17 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "cpu": {
         "mlp": {"steps": 20_000, "lr": 1e-3, "lr_decay_every": 5000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 3000, "lr": 2e-3, "lr_decay_every": 1000, "lr_decay": 0.75, "batch_size": 8},
-        "common": {"action_scale": (100.0, 10.0, 100.0)},
+        # The kernel spans a few stride-8 cells and the mask's border cells (object mixed with table) are left
+        # out: with the cpu descriptors (skip head, D = 16), dd_2d 64 % on reach_tr against 33 % at eta 0.02 with
+        # no erosion (README, Measured).
+        "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.2, "reference_erosion": 1},
     },
     # PAPER.md: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
     # 200k steps.
     "paper": {
         "mlp": {"steps": 75_000, "lr": 1e-4, "lr_decay_every": 10_000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 200_000, "lr": 2e-3, "lr_decay_every": 40_000, "lr_decay": 0.75, "batch_size": 8},
-        "common": {"action_scale": (1.0, 10.0, 1.0)},
+        "common": {"action_scale": (1.0, 10.0, 1.0), "eta": 0.02, "reference_erosion": 0},
     },
 }
 
@@ -67,16 +70,16 @@ class PolicyTrainingConfig(BaseModel):
     descriptor_set_artifact_id: int | None = Field(
         default=None, ge=1, description="A picked descriptor set (default: sampled from a reference frame)."
     )
-    descriptor_resolution: Literal["image", "coarse"] = Field(
+    descriptor_resolution: Literal["image", "coarse_x2", "coarse"] = Field(
         default="coarse",
-        description="Keypoints on the stride-8 descriptor map (as the paper's code), or on that map upsampled to the "
-        "image (the same information, 64 times the pixels).",
+        description="Keypoints on the stride-8 descriptor map (as the paper's code), on that map bilinearly "
+        "upsampled to twice its size (finer keypoints for 4 times the pixels), or upsampled to the image (64 times).",
     )
     keypoints: int = Field(default=16, ge=1, le=256, description="P, the number of descriptors / feature points.")
-    reference_erosion: int = Field(
-        default=0, ge=0, le=16, description="Border cells of the reference mask left out when sampling descriptors."
+    reference_erosion: int | None = Field(
+        default=None, ge=0, le=16, description="Border cells of the reference mask left out when sampling descriptors."
     )
-    eta: float = Field(default=0.02, gt=0, description="Kernel width of the correspondence softmax.")
+    eta: float | None = Field(default=None, gt=0, description="Kernel width of the correspondence softmax.")
     camera: str | None = Field(default=None, description="The policy's camera (default: the first).")
     image_size: tuple[int, int] | None = Field(
         default=None, description="(width, height) images are resized to for ae / e2e (default: as recorded)."

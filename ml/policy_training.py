@@ -69,6 +69,7 @@ def _reference_descriptor_set(
     coarse_mask = mask[rows[:, None], cols[None, :]]
     if not coarse_mask.any():
         raise ValueError(f"the object is not visible in the reference frame of {episode.path} (camera {cam})")
+    assert config.reference_erosion is not None, "a resolved config"
     coarse_mask = erode_keeping(coarse_mask, config.reference_erosion, config.keypoints)
     generator = torch.Generator().manual_seed(config.seed)
     uv = farthest_point_pixels(coarse_mask, config.keypoints, generator)
@@ -81,6 +82,7 @@ def _keypoint_tracking(
 ) -> dict[str, float]:
     """Tracking error of the sampled descriptor set's keypoints on `data` (see ml.keypoint_tracking)."""
     points = reference_points(reference.path, reference.camera.name, uv)
+    assert cfg.eta is not None, "a resolved config"
     errors = [tracking_errors_px(e.path, e.des, d_set, cfg.eta, points) for e in data.episodes if e.des is not None]
     return tracking_summary(errors, points.image_hw[1])
 

@@ -77,7 +77,7 @@ def _training(paths: list[Path], steps: int) -> dict[str, Any]:
         bare_s.append(t3 - t2)
     full, bare = statistics.median(full_s), statistics.median(bare_s)
     return {
-        "network": f"{cfg.backbone} stride {cfg.output_stride}, D={cfg.descriptor_dim}",
+        "network": f"{cfg.backbone} stride {cfg.output_stride} ({cfg.stride8}), D={cfg.descriptor_dim}",
         "image_size": list(cfg.size),
         "steps_each": steps,
         "pairs_per_second": round(1.0 / full, 3),

@@ -68,7 +68,7 @@ def test_training_lowers_the_loss_and_beats_the_untrained_network(four_episodes:
     model = load_descriptor_model(Path(result["model_path"]))
     assert model.config.steps == 300 and model.image_size == (80, 60)
     des = model.describe(torch.rand(3, 60, 80))
-    assert des.shape == (3, 60, 80)
+    assert des.shape == (16, 60, 80)  # the cpu preset: D = 16
 
 
 class Interrupt(Exception):

@@ -11,7 +11,7 @@ import torch
 from pydrake.math import RigidTransform
 
 from ml.behavior_cloning import actions_from_setpoints, bc_loss, perturb_hand, robot_observations
-from ml.descriptor_cache import cached_descriptors
+from ml.descriptor_cache import cached_descriptors, describe
 from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
 from ml.descriptor_training import TrainingHooks
 from ml.policy import Policy, PolicyFileError, load_policy, load_policy_model
@@ -112,6 +112,19 @@ def test_descriptor_images_are_computed_once_and_reused(reach_episodes: list[Pat
     np.testing.assert_array_equal(first, again)
 
 
+def test_descriptor_images_come_at_three_resolutions() -> None:
+    net = _small_net().eval()
+    images = torch.rand(2, 3, 48, 64)
+    with torch.no_grad():
+        coarse = describe(net, images, "coarse")
+        fine = describe(net, images, "coarse_x2")
+        full = describe(net, images, "image")
+    assert coarse.shape[-2:] == (6, 8) and fine.shape[-2:] == (12, 16) and full.shape[-2:] == (48, 64)
+    torch.testing.assert_close(fine, net.upsample(coarse, (12, 16)))  # the same map, interpolated
+    with pytest.raises(ValueError, match="coarse_x2"):
+        describe(net, images, "stride4")
+
+
 def _train(paths: list[Path], out: Path, **overrides: Any) -> dict[str, object]:
     config = PolicyTrainingConfig(representation="gt_2d", steps=30, eval_every=10, **overrides)
     return train_policy(config, paths[:1], paths[1:], out)
@@ -201,6 +214,7 @@ def descriptor_model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     [
         ("gt_3d", {}),
         ("dd_2d", {"descriptor_mode": "fixed"}),
+        ("dd_2d", {"descriptor_resolution": "coarse_x2", "reference_erosion": 1}),
         ("dd_3d", {"descriptor_resolution": "image"}),  # 160x120: the stride-8 map has only 13 cells on the box
         ("dd_2d", {"descriptor_mode": "dense"}),
         ("dd_2d", {"descriptor_mode": "pretrained_channels"}),
