@@ -32,7 +32,7 @@ def heatmap_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[T
         generate_demos(db, settings.data_dir, demos, "test")
         episodes = select_episodes(db, settings.data_dir, "reach_tr", "train")
         config = DescriptorTrainingConfig(
-            image_size=(40, 30), steps=3, backbone="resnet18", output_stride=32, pretrained="none"
+            image_size=(40, 30), steps=3, backbone="resnet18", output_stride=32, pretrained="none", descriptor_dim=3
         )
         out = settings.data_dir / "jobs" / "manual"
         result = train_descriptors(config, [p for _, p in episodes], [], out)

@@ -251,7 +251,7 @@ def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, wo
     assert saved["pixels"] == [[70, 80], [90, 75]] and saved["name"] == "two corners"
     assert saved["reference"] == {"episode_id": world.episode_ids[0], "frame": 0, "camera": "left"}
     assert saved["model_artifact_id"] == world.model_artifact_id
-    assert len(saved["descriptors"]) == 2 and len(saved["descriptors"][0]) == 3
+    assert len(saved["descriptors"]) == 2 and len(saved["descriptors"][0]) == 16  # the cpu preset's D
 
     # a real train_policy job, run by a real worker, takes the set as its fixed descriptors
     config = {

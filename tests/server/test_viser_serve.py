@@ -19,7 +19,10 @@ pytestmark = pytest.mark.slow
 
 def viser_child(serve_pid: int) -> int | None:
     for pid in children_of(serve_pid):
-        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except (FileNotFoundError, ProcessLookupError):  # the child exited after it was listed
+            continue
         if b"viser" in cmdline:
             return pid
     return None
