@@ -6,8 +6,8 @@ back to the input size. The stride-8 map comes one of two ways (`stride8`):
 - "dilated" [PDC]: layer3 and layer4 are dilated so that they keep layer2's stride-8 resolution. layer4 then
   runs on 16 times the positions it was built for: most of the network's cost.
 - "skip" (FCN / feature-pyramid style): layer3 and layer4 keep their strides (16, 32); their outputs are projected,
-  upsampled and added to layer2's (stride 8), then smoothed by one 3x3 convolution. The same backbone at about a
-  fifth of the cost.
+  upsampled and added to layer2's (stride 8), then smoothed by one 3x3 convolution. The same ResNet-18 at 320x240
+  in about a quarter of the time.
 
 ImageNet weights are used only when torchvision's weight file is already in the local torch hub cache; nothing is
 ever downloaded.
