@@ -26,8 +26,9 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
         "mlp": {"steps": 20_000, "lr": 1e-3, "lr_decay_every": 5000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 3000, "lr": 2e-3, "lr_decay_every": 1000, "lr_decay": 0.75, "batch_size": 8},
         # The kernel spans a few stride-8 cells and the mask's border cells (object mixed with table) are left
-        # out: with the cpu descriptors (skip head, D = 16), dd_2d 64 % on reach_tr against 33 % at eta 0.02 with
-        # no erosion (README, Measured).
+        # out. With the cpu descriptors (skip head) eta 0.02 is an argmax over cells: held-out loss 0.149 against
+        # 0.032 at eta 0.2 with erosion 1 (D = 3); dd_2d on reach_tr 44-68 % over three seeds (D = 16), where the
+        # dilated D = 3 descriptors at eta 0.02 and no erosion gave 30 % (README, Measured).
         "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.2, "reference_erosion": 1},
     },
     # PAPER.md: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,

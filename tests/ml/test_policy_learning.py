@@ -125,6 +125,15 @@ def test_descriptor_images_come_at_three_resolutions() -> None:
         describe(net, images, "stride4")
 
 
+def test_the_kernel_width_and_the_reference_erosion_come_from_the_preset() -> None:
+    cpu = PolicyTrainingConfig().resolve()
+    assert cpu.eta == 0.2 and cpu.reference_erosion == 1
+    paper = PolicyTrainingConfig(preset="paper").resolve()
+    assert paper.eta == 0.02 and paper.reference_erosion == 0
+    asked = PolicyTrainingConfig(eta=0.05, reference_erosion=0).resolve()
+    assert asked.eta == 0.05 and asked.reference_erosion == 0
+
+
 def _train(paths: list[Path], out: Path, **overrides: Any) -> dict[str, object]:
     config = PolicyTrainingConfig(representation="gt_2d", steps=30, eval_every=10, **overrides)
     return train_policy(config, paths[:1], paths[1:], out)
