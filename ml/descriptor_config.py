@@ -59,7 +59,9 @@ class DescriptorTrainingConfig(BaseModel):
     image_size: tuple[int, int] | None = Field(default=None, description="(width, height) the network sees.")
     steps: int | None = Field(default=None, ge=1, le=10_000_000)
     backbone: Literal["resnet34", "resnet18"] | None = None
-    output_stride: Literal[8, 32] | None = None
+    output_stride: Literal[4, 8, 32] | None = Field(
+        default=None, description="Stride of the descriptor map: 8 (the paper), 4 (finer; needs stride8 'skip') or 32."
+    )
     stride8: Literal["dilated", "skip"] | None = Field(
         default=None,
         description="How the stride-8 map is made: dilated layer3/layer4 (Dense Object Nets) or strided stages "

@@ -7,7 +7,7 @@ back to the input size. The stride-8 map comes one of two ways (`stride8`):
   runs on 16 times the positions it was built for: most of the network's cost.
 - "skip" (FCN / feature-pyramid style): layer3 and layer4 keep their strides (16, 32); their outputs are projected,
   upsampled and added to layer2's (stride 8), then smoothed by one 3x3 convolution. The same ResNet-18 at 320x240
-  in about a quarter of the time.
+  in about a quarter of the time. With an output stride of 4, layer1 (stride 4) joins the path too.
 
 ImageNet weights are used only when torchvision's weight file is already in the local torch hub cache; nothing is
 ever downloaded.
@@ -23,7 +23,7 @@ from urllib.parse import urlparse
 import torch
 import torch.nn.functional as F
 import torchvision
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
@@ -47,7 +47,8 @@ class DescriptorNetConfig(BaseModel):
 
     backbone: Literal["resnet34", "resnet18"] = "resnet34"
     descriptor_dim: int = Field(default=3, ge=1, le=1024)
-    output_stride: Literal[8, 32] = 8
+    # 4 needs stride8 "skip": layer1 joins the top-down path too.
+    output_stride: Literal[4, 8, 32] = 8
     # How a stride-8 map is made (ignored at stride 32): dilated layer3/layer4 [PDC], or strided stages joined
     # by a top-down path with skip connections (cheaper; see the module docstring).
     stride8: Literal["dilated", "skip"] = "dilated"
@@ -56,6 +57,12 @@ class DescriptorNetConfig(BaseModel):
     pretrained: Literal["auto", "imagenet", "none"] = "auto"
     # L2-normalize descriptors (PDC trains unnormalized descriptors).
     normalize: bool = False
+
+    @model_validator(mode="after")
+    def _check(self) -> DescriptorNetConfig:
+        if self.output_stride == 4 and self.stride8 != "skip":
+            raise ValueError("output_stride 4 is made by the skip head: set stride8 to 'skip'")
+        return self
 
 
 def imagenet_weights_path(backbone: Literal["resnet34", "resnet18"]) -> Path:
@@ -90,23 +97,39 @@ def _out_channels(layer: nn.Sequential) -> int:
 
 
 class SkipHead(nn.Module):
-    """Top-down path: layer4 (stride 32) and layer3 (stride 16) projected, upsampled and added to layer2 (stride 8).
+    """Top-down path: layer4 (stride 32) and layer3 (stride 16) projected, upsampled and added to layer2 (stride 8),
+    and for an output stride of 4 on to layer1 as well.
 
-    Each stage gets a 1x1 projection to `width` channels; the sum is smoothed by a 3x3 convolution with BatchNorm
-    and ReLU (feature-pyramid style).
+    Each stage gets a 1x1 projection to `width` channels (`lateral1` .. `lateral4`); the sum is smoothed by a 3x3
+    convolution with BatchNorm and ReLU (feature-pyramid style).
     """
 
-    def __init__(self, in_channels: tuple[int, int, int], width: int) -> None:
+    def __init__(self, in_channels: dict[int, int], width: int) -> None:
+        """`in_channels`: the channels of each stage joined, by layer number (1 to 4; 2 to 4 at stride 8)."""
         super().__init__()
-        self.lateral2, self.lateral3, self.lateral4 = (nn.Conv2d(c, width, kernel_size=1) for c in in_channels)
+        self.levels = sorted(in_channels, reverse=True)  # coarsest first
+        for level, channels in in_channels.items():
+            self.add_module(f"lateral{level}", nn.Conv2d(channels, width, kernel_size=1))
         self.smooth = nn.Conv2d(width, width, kernel_size=3, padding=1, bias=False)
         self.bn = nn.BatchNorm2d(width)
         self.relu = nn.ReLU(inplace=True)
 
-    def forward(self, c2: Tensor, c3: Tensor, c4: Tensor) -> Tensor:
-        x = self.lateral4(c4)
-        x = self.lateral3(c3) + F.interpolate(x, size=c3.shape[-2:], mode="bilinear", align_corners=False)
-        x = self.lateral2(c2) + F.interpolate(x, size=c2.shape[-2:], mode="bilinear", align_corners=False)
+    def lateral(self, level: int) -> nn.Conv2d:
+        """The 1x1 projection of stage `level`."""
+        conv = getattr(self, f"lateral{level}")
+        assert isinstance(conv, nn.Conv2d)
+        return conv
+
+    def forward(self, stages: dict[int, Tensor]) -> Tensor:
+        """`stages`: each joined stage's output, by layer number."""
+        x: Tensor | None = None
+        for level in self.levels:
+            lateral = self.lateral(level)(stages[level])
+            if x is not None:
+                x = lateral + F.interpolate(x, size=lateral.shape[-2:], mode="bilinear", align_corners=False)
+            else:
+                x = lateral
+        assert x is not None
         return self.relu(self.bn(self.smooth(x)))
 
 
@@ -132,10 +155,11 @@ class DenseDescriptorNet(nn.Module):
         if self.config.output_stride == 8 and self.config.stride8 == "dilated":
             _dilate_layer(resnet.layer3, dilation=2)
             _dilate_layer(resnet.layer4, dilation=4)
-        elif self.config.output_stride == 8:
-            c2, c3, c4 = (_out_channels(layer) for layer in (resnet.layer2, resnet.layer3, resnet.layer4))
-            self.skip = SkipHead((c2, c3, c4), width=c2)
-            head_channels = c2
+        elif self.config.output_stride in (4, 8):
+            layers = {1: resnet.layer1, 2: resnet.layer2, 3: resnet.layer3, 4: resnet.layer4}
+            joined = range(1 if self.config.output_stride == 4 else 2, 5)
+            self.skip = SkipHead({i: _out_channels(layers[i]) for i in joined}, width=_out_channels(resnet.layer2))
+            head_channels = _out_channels(resnet.layer2)
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
         self.layer1 = resnet.layer1
         self.layer2 = resnet.layer2
@@ -183,12 +207,11 @@ class DenseDescriptorNet(nn.Module):
         x = (image - self.mean) / self.std
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        x = self.stem(x)
-        x = self.layer1(x)
-        c2 = self.layer2(x)
+        c1 = self.layer1(self.stem(x))
+        c2 = self.layer2(c1)
         c3 = self.layer3(c2)
         c4 = self.layer4(c3)
-        des = self.head(c4 if self.skip is None else self.skip(c2, c3, c4)).contiguous()
+        des = self.head(c4 if self.skip is None else self.skip({1: c1, 2: c2, 3: c3, 4: c4})).contiguous()
         return F.normalize(des, dim=1) if self.config.normalize else des
 
     def upsample(self, coarse: Tensor, size: tuple[int, int]) -> Tensor:

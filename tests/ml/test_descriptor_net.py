@@ -39,10 +39,11 @@ def private_hub(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
         ("resnet34", 32, (H, W), "dilated"),
         ("resnet18", 8, (48, 64), "dilated"),
         ("resnet18", 8, (48, 64), "skip"),
+        ("resnet18", 4, (48, 64), "skip"),
         ("resnet18", 32, (64, 96), "dilated"),
     ],
 )
-def test_output_shapes(backbone: Backbone, stride: Literal[8, 32], size: tuple[int, int], stride8: Stride8) -> None:
+def test_output_shapes(backbone: Backbone, stride: Literal[4, 8, 32], size: tuple[int, int], stride8: Stride8) -> None:
     config = DescriptorNetConfig(backbone=backbone, output_stride=stride, descriptor_dim=5, stride8=stride8)
     net = DenseDescriptorNet(config).eval()
     h, w = size
@@ -66,16 +67,18 @@ def test_stride_8_keeps_odd_sizes_close(stride8: Stride8) -> None:
     assert des.shape[-2:] == (60, 84)
 
 
-@pytest.mark.parametrize("stride8", ["dilated", "skip"])
-def test_gradients_reach_every_stage(stride8: Stride8) -> None:
-    net = DenseDescriptorNet(DescriptorNetConfig(backbone="resnet18", descriptor_dim=3, stride8=stride8))
+@pytest.mark.parametrize(("stride", "stride8"), [(8, "dilated"), (8, "skip"), (4, "skip")])
+def test_gradients_reach_every_stage(stride: Literal[4, 8], stride8: Stride8) -> None:
+    config = DescriptorNetConfig(backbone="resnet18", descriptor_dim=3, output_stride=stride, stride8=stride8)
+    net = DenseDescriptorNet(config)
     image = torch.rand(1, 3, 48, 48, requires_grad=True)
     des = net(image)
     (des[:, :, 10:20, 30:40] ** 2).sum().backward()
     weights = [net.stem[0].weight, net.layer1[0].conv1.weight, net.layer3[0].conv1.weight, net.layer4[1].conv2.weight]
     if net.skip is not None:
         skip = net.skip
-        weights += [skip.lateral2.weight, skip.lateral3.weight, skip.lateral4.weight, skip.smooth.weight]
+        weights += [skip.lateral(level).weight for level in ((1, 2, 3, 4) if stride == 4 else (2, 3, 4))]
+        weights.append(skip.smooth.weight)
     for weight in [*weights, net.head.weight]:
         assert isinstance(weight, torch.Tensor) and weight.grad is not None and weight.grad.abs().sum() > 0
     assert image.grad is not None and torch.isfinite(image.grad).all()
@@ -124,6 +127,8 @@ def test_config_rejects_unknown_fields_and_bad_values() -> None:
         DescriptorNetConfig.model_validate({"output_stride": 16})
     with pytest.raises(ValidationError):
         DescriptorNetConfig(descriptor_dim=0)
+    with pytest.raises(ValidationError, match="stride8 to 'skip'"):
+        DescriptorNetConfig(output_stride=4, stride8="dilated")
 
 
 def test_rejects_non_rgb_input() -> None:
@@ -155,13 +160,15 @@ def test_skip_connections_keep_the_strided_backbone() -> None:
 
 
 @pytest.mark.parametrize(
-    ("backbone", "stride8"), [("resnet34", "dilated"), ("resnet18", "dilated"), ("resnet18", "skip")]
+    ("backbone", "stride", "stride8"),
+    [("resnet34", 8, "dilated"), ("resnet18", 8, "dilated"), ("resnet18", 8, "skip"), ("resnet18", 4, "skip")],
 )
 def test_inference_copy_gives_the_same_descriptors_and_leaves_the_original_trainable(
-    backbone: Backbone, stride8: Stride8
+    backbone: Backbone, stride: Literal[4, 8], stride8: Stride8
 ) -> None:
     torch.manual_seed(0)
-    net = DenseDescriptorNet(DescriptorNetConfig(backbone=backbone, descriptor_dim=3, stride8=stride8))
+    config = DescriptorNetConfig(backbone=backbone, descriptor_dim=3, output_stride=stride, stride8=stride8)
+    net = DenseDescriptorNet(config)
     for module in net.modules():  # BatchNorm statistics unlike the identity, as after training
         if isinstance(module, torch.nn.BatchNorm2d):
             assert module.running_mean is not None and module.running_var is not None
