@@ -80,6 +80,12 @@ class PolicyTrainingConfig(BaseModel):
     reference_erosion: int | None = Field(
         default=None, ge=0, le=16, description="Border cells of the reference mask left out when sampling descriptors."
     )
+    reference_frame: int = Field(
+        default=0,
+        ge=-100_000,
+        le=100_000,
+        description="Frame of the first training episode the descriptor set is sampled from (-1: the last).",
+    )
     eta: float | None = Field(default=None, gt=0, description="Kernel width of the correspondence softmax.")
     camera: str | None = Field(default=None, description="The policy's camera (default: the first).")
     image_size: tuple[int, int] | None = Field(

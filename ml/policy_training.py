@@ -54,21 +54,21 @@ class _Parts:
 
 
 def _reference_descriptor_set(
-    des: np.ndarray, episode: PolicyEpisode, config: PolicyTrainingConfig
+    des: np.ndarray, frame: int, episode: PolicyEpisode, config: PolicyTrainingConfig
 ) -> tuple[torch.Tensor, np.ndarray]:
-    """P descriptors spread over the object in `des` (D, h, w), the descriptor image of the first frame of the
+    """P descriptors spread over the object in `des` (D, h, w), the descriptor image of frame `frame` of the
     first training episode (masked by that frame's label), and their pixels in the recorded image (P, 2)."""
     reader = EpisodeReader(episode.path)
     cam = episode.camera.name
-    label = reader.frame(0, [f"ground_truth/cameras/{cam}/label"])[f"ground_truth/cameras/{cam}/label"]
-    mask = torch.from_numpy(label == int(reader.attrs["labels"]["object"]))
+    key = f"ground_truth/cameras/{cam}/label"
+    mask = torch.from_numpy(reader.frame(frame, [key])[key] == int(reader.attrs["labels"]["object"]))
     reference = torch.from_numpy(des.astype(np.float32))
     h, w = reference.shape[-2:]
     rows = ((torch.arange(h) + 0.5) * (mask.shape[0] / h)).long()
     cols = ((torch.arange(w) + 0.5) * (mask.shape[1] / w)).long()
     coarse_mask = mask[rows[:, None], cols[None, :]]
     if not coarse_mask.any():
-        raise ValueError(f"the object is not visible in the reference frame of {episode.path} (camera {cam})")
+        raise ValueError(f"the object is not visible in frame {frame} of {episode.path} (camera {cam})")
     assert config.reference_erosion is not None, "a resolved config"
     coarse_mask = erode_keeping(coarse_mask, config.reference_erosion, config.keypoints)
     generator = torch.Generator().manual_seed(config.seed)
@@ -77,11 +77,20 @@ def _reference_descriptor_set(
     return descriptors, map_to_image(uv.numpy(), (h, w), (int(mask.shape[0]), int(mask.shape[1])))
 
 
+def reference_frame_index(config: PolicyTrainingConfig, frames: int) -> int:
+    """The frame of the reference episode the descriptor set is sampled from (`reference_frame`, -1 = the last)."""
+    frame = config.reference_frame if config.reference_frame >= 0 else frames + config.reference_frame
+    if not 0 <= frame < frames:
+        raise ValueError(f"reference_frame {config.reference_frame} is outside the reference episode ({frames} frames)")
+    return frame
+
+
 def _keypoint_tracking(
     cfg: PolicyTrainingConfig, data: PolicyDataset, reference: PolicyEpisode, uv: np.ndarray, d_set: torch.Tensor
 ) -> dict[str, float]:
     """Tracking error of the sampled descriptor set's keypoints on `data` (see ml.keypoint_tracking)."""
-    points = reference_points(reference.path, reference.camera.name, uv)
+    frame = reference_frame_index(cfg, len(reference))
+    points = reference_points(reference.path, reference.camera.name, uv, frame)
     assert cfg.eta is not None, "a resolved config"
     errors = [tracking_errors_px(e.path, e.des, d_set, cfg.eta, points) for e in data.episodes if e.des is not None]
     return tracking_summary(errors, points.image_hw[1])
@@ -233,12 +242,14 @@ def train_policy(
             d_set = torch.as_tensor(resume["descriptor_set"], dtype=torch.float32)
         else:
             first = train.episodes[0]
+            frame = reference_frame_index(cfg, len(first))
             if first.des is not None:  # frozen network: the cached descriptor images
-                reference = first.des[0]
+                reference = first.des[frame]
             else:  # dense: the network's own descriptor image of the reference frame
                 assert first.rgb is not None and descriptor_net is not None
-                reference = episode_descriptors(descriptor_net, first.rgb[:1], cfg.descriptor_resolution)[0]
-            d_set, reference_uv = _reference_descriptor_set(reference, first, cfg)
+                rgb = first.rgb[frame : frame + 1]
+                reference = episode_descriptors(descriptor_net, rgb, cfg.descriptor_resolution)[0]
+            d_set, reference_uv = _reference_descriptor_set(reference, frame, first, cfg)
             if first.des is not None and cfg.representation == "dd_2d":
                 check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
                 tracking = _keypoint_tracking(cfg, check, first, reference_uv, d_set)

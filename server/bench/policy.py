@@ -6,7 +6,8 @@
 - Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset's resolution (320x240,
   ResNet-18 with a skip-connection stride-8 head): render the policy camera, describe the image, compute the
   keypoints, pick the action, simulate 0.1 s. Target >= 10 Hz. Also, in the same run, with the dilated stride-8
-  ResNet-18 at 320x240 (the preset before) and at the former 160x120 with a dilated ResNet-34.
+  ResNet-18 at 320x240 (the preset before), with the skip head at output stride 4 (`output_stride: 4`) and at
+  the former 160x120 with a dilated ResNet-34.
   Measured twice: the descriptor network in float32 (the default) and in bfloat16 (`load_policy(...,
   precision="bfloat16")`, the keypoints still in float32).
 
@@ -100,12 +101,22 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         control = _control_rate(dd_path, control_steps)
         control_bf16 = _control_rate(dd_path, control_steps, "bfloat16")
         e2e.pop("model_path")
-        dilated_net = _descriptor_model(root / "descriptor_model_dilated.pt", stride8="dilated")
+        dilated_net = _descriptor_model(root / "descriptor_model_dilated.pt", output_stride=8, stride8="dilated")
         dd_dilated = _train("dd_2d", 20, paths, root / "dd_dilated", dilated_net)
         control_dilated = _control_rate(Path(dd_dilated["model_path"]), control_steps)
+        stride4_net = _descriptor_model(root / "descriptor_model_stride4.pt", output_stride=4, stride8="skip")
+        dd_stride4 = _train("dd_2d", 20, paths, root / "dd_stride4", stride4_net)
+        control_stride4 = _control_rate(Path(dd_stride4["model_path"]), control_steps)
         # The cpu preset before it moved to 320x240: 160x120 whole images, ResNet-34 (same run, for the ratio).
         small = [p for _, p in _episodes(settings, 2, CPU_RESOLUTION)]
-        old_net = _descriptor_model(root / "descriptor_model_160.pt", image_size=CPU_RESOLUTION, backbone="resnet34")
+        old_net = _descriptor_model(
+            root / "descriptor_model_160.pt",
+            image_size=CPU_RESOLUTION,
+            backbone="resnet34",
+            output_stride=8,
+            stride8="dilated",
+            descriptor_dim=3,
+        )
         dd_160 = _train("dd_2d", 20, small, root / "dd160", old_net)
         control_160 = _control_rate(Path(dd_160["model_path"]), control_steps)
     return {
@@ -123,6 +134,7 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         "control_bfloat16_descriptor_net": control_bf16,
         "control_320x240_dilated_resnet18": control_dilated,
         "control_rate_ratio_skip_to_dilated": round(control["control_rate_hz"] / control_dilated["control_rate_hz"], 2),
+        "control_320x240_skip_stride4": control_stride4,
         "control_160x120_resnet34": control_160,
         "control_rate_ratio_320_to_160": round(control["control_rate_hz"] / control_160["control_rate_hz"], 2),
     }

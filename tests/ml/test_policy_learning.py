@@ -252,6 +252,33 @@ def test_every_representation_trains_and_acts(
         assert np.all(np.abs(policy.last_keypoints[:, 2]) < 1.0)
 
 
+@pytest.mark.parametrize("frame", [0, -1])
+def test_the_descriptor_set_is_sampled_from_the_reference_frame_asked_for(
+    reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path, frame: int
+) -> None:
+    config = PolicyTrainingConfig(representation="dd_2d", steps=1, batch_size=2, reference_frame=frame)
+    result = train_policy(
+        config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
+    )
+    des = np.concatenate([np.load(f) for f in tmp_path.rglob("*.npy")])  # the one episode's cached images
+    reference = des[frame].reshape(des.shape[1], -1).T  # (h*w, D)
+    d_set = np.asarray(result["descriptor_set"], np.float32)
+    distance = np.linalg.norm(d_set[:, None, :] - reference[None], axis=-1).min(axis=1)
+    assert np.all(distance < 1e-5)  # the untrained set is made of that frame's descriptors
+    other = des[-1 - frame].reshape(des.shape[1], -1).T
+    assert np.linalg.norm(d_set[:, None, :] - other[None], axis=-1).min(axis=1).max() > 1e-4
+
+
+def test_a_reference_frame_outside_the_episode_is_refused(
+    reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
+) -> None:
+    config = PolicyTrainingConfig(representation="dd_2d", steps=1, reference_frame=100_000)
+    with pytest.raises(ValueError, match="reference_frame 100000 is outside the reference episode"):
+        train_policy(
+            config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
+        )
+
+
 def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
