@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Literal, cast
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 if TYPE_CHECKING:  # the network module imports torch; job registration must not
     from ml.descriptor_net import DescriptorNetConfig
@@ -42,6 +42,12 @@ PRESETS: dict[str, dict[str, object]] = {
         "crop_size": (640, 480),  # whole images
     },
 }
+
+
+def check_stride(output_stride: int | None, stride8: str | None) -> None:
+    """Output stride 4 exists only with the skip head (layer1 joins its top-down path)."""
+    if output_stride == 4 and stride8 != "skip":
+        raise ValueError("output_stride 4 is made by the skip head: set stride8 to 'skip'")
 
 
 class DescriptorTrainingConfig(BaseModel):
@@ -90,6 +96,12 @@ class DescriptorTrainingConfig(BaseModel):
     eval_pixels_per_pair: int = Field(default=100, ge=1)
     eval_pairs: int = Field(default=20, ge=1)
     seed: int = Field(default=0, ge=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> DescriptorTrainingConfig:
+        resolved = self.resolve()
+        check_stride(resolved.output_stride, resolved.stride8)
+        return self
 
     def resolve(self) -> DescriptorTrainingConfig:
         """A copy with every preset-dependent field filled in."""

@@ -27,6 +27,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from ml.descriptor_config import check_stride
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -60,8 +62,7 @@ class DescriptorNetConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> DescriptorNetConfig:
-        if self.output_stride == 4 and self.stride8 != "skip":
-            raise ValueError("output_stride 4 is made by the skip head: set stride8 to 'skip'")
+        check_stride(self.output_stride, self.stride8)
         return self
 
 
@@ -122,14 +123,11 @@ class SkipHead(nn.Module):
 
     def forward(self, stages: dict[int, Tensor]) -> Tensor:
         """`stages`: each joined stage's output, by layer number."""
-        x: Tensor | None = None
-        for level in self.levels:
+        coarsest, *finer = self.levels
+        x = self.lateral(coarsest)(stages[coarsest])
+        for level in finer:
             lateral = self.lateral(level)(stages[level])
-            if x is not None:
-                x = lateral + F.interpolate(x, size=lateral.shape[-2:], mode="bilinear", align_corners=False)
-            else:
-                x = lateral
-        assert x is not None
+            x = lateral + F.interpolate(x, size=lateral.shape[-2:], mode="bilinear", align_corners=False)
         return self.relu(self.bn(self.smooth(x)))
 
 
@@ -158,8 +156,8 @@ class DenseDescriptorNet(nn.Module):
         elif self.config.output_stride in (4, 8):
             layers = {1: resnet.layer1, 2: resnet.layer2, 3: resnet.layer3, 4: resnet.layer4}
             joined = range(1 if self.config.output_stride == 4 else 2, 5)
-            self.skip = SkipHead({i: _out_channels(layers[i]) for i in joined}, width=_out_channels(resnet.layer2))
             head_channels = _out_channels(resnet.layer2)
+            self.skip = SkipHead({i: _out_channels(layers[i]) for i in joined}, width=head_channels)
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool)
         self.layer1 = resnet.layer1
         self.layer2 = resnet.layer2

@@ -86,10 +86,15 @@ def reference_frame_index(config: PolicyTrainingConfig, frames: int) -> int:
 
 
 def _keypoint_tracking(
-    cfg: PolicyTrainingConfig, data: PolicyDataset, reference: PolicyEpisode, uv: np.ndarray, d_set: torch.Tensor
+    cfg: PolicyTrainingConfig,
+    data: PolicyDataset,
+    reference: PolicyEpisode,
+    frame: int,
+    uv: np.ndarray,
+    d_set: torch.Tensor,
 ) -> dict[str, float]:
-    """Tracking error of the sampled descriptor set's keypoints on `data` (see ml.keypoint_tracking)."""
-    frame = reference_frame_index(cfg, len(reference))
+    """Tracking error on `data` of the keypoints of the descriptor set sampled at pixels `uv` of frame `frame` of
+    `reference` (see ml.keypoint_tracking)."""
     points = reference_points(reference.path, reference.camera.name, uv, frame)
     assert cfg.eta is not None, "a resolved config"
     errors = [tracking_errors_px(e.path, e.des, d_set, cfg.eta, points) for e in data.episodes if e.des is not None]
@@ -252,7 +257,7 @@ def train_policy(
             d_set, reference_uv = _reference_descriptor_set(reference, frame, first, cfg)
             if first.des is not None and cfg.representation == "dd_2d":
                 check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
-                tracking = _keypoint_tracking(cfg, check, first, reference_uv, d_set)
+                tracking = _keypoint_tracking(cfg, check, first, frame, reference_uv, d_set)
                 hooks.log(
                     f"descriptor-set keypoints vs ground truth on {len(check.episodes)} episode(s): "
                     f"median {tracking['median_px']:.1f} px, 90 % {tracking['p90_px']:.1f} px"

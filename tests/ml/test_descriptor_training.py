@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 
 from ml.descriptor_config import DescriptorTrainingConfig
 from ml.descriptor_model import DescriptorModelError, load_descriptor_model
@@ -111,3 +112,9 @@ def test_the_presets_window_never_exceeds_the_images_asked_for() -> None:
     assert DescriptorTrainingConfig(image_size=(120, 90)).resolve().crop_size == (120, 90)
     assert DescriptorTrainingConfig(crop_size=(200, 100)).resolve().crop_size == (200, 100)
     assert DescriptorTrainingConfig(preset="paper").resolve().crop_size == (640, 480)
+
+
+def test_stride_4_is_refused_with_the_dilated_network_before_any_training() -> None:
+    assert DescriptorTrainingConfig(output_stride=4).network().output_stride == 4  # the cpu preset's skip head
+    with pytest.raises(ValidationError, match="set stride8 to 'skip'"):
+        DescriptorTrainingConfig(preset="paper", output_stride=4)  # the paper preset's dilated network
