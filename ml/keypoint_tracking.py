@@ -53,13 +53,23 @@ def reference_points(path: Path, camera: str, uv_image: np.ndarray, frame: int =
 
 
 def tracking_errors_px(
-    path: Path, des: np.ndarray, descriptors: torch.Tensor, eta: float, reference: ReferencePoints
+    path: Path,
+    des: np.ndarray,
+    descriptors: torch.Tensor,
+    eta: float,
+    reference: ReferencePoints,
+    excluded: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(T, P) distances in recorded image pixels between each DD keypoint and where its object point is."""
+    """(T, P) distances in recorded image pixels between each DD keypoint and where its object point is.
+
+    `excluded` (T, h, w) bool: cells of `des` left out of the softmax (the robot's).
+    """
     reader = EpisodeReader(path)
     X_WO = reader.array("ground_truth/X_WO").astype(np.float64)
+    left_out = None if excluded is None else torch.from_numpy(np.asarray(excluded, bool))
     with torch.no_grad():
-        keypoints = spatial_expectation_2d(torch.from_numpy(np.asarray(des, np.float32)), descriptors.float(), eta)
+        des_t = torch.from_numpy(np.asarray(des, np.float32))
+        keypoints = spatial_expectation_2d(des_t, descriptors.float(), eta, left_out)
     keypoints_px = map_to_image(keypoints.numpy(), (int(des.shape[-2]), int(des.shape[-1])), reference.image_hw)
     errors = np.empty(keypoints_px.shape[:2])
     for t in range(len(des)):

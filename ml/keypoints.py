@@ -44,10 +44,28 @@ def correspondence_weights(des: Tensor, descriptors: Tensor, eta: float | Tensor
     return torch.softmax(descriptor_logits(des, descriptors, eta), dim=-1).reshape(b, -1, h, w)
 
 
-def spatial_expectation_2d(des: Tensor, descriptors: Tensor, eta: float | Tensor) -> Tensor:
-    """2D keypoints: expected (u, v) under softmax(-||f(u, v) - d_i||^2 / eta). -> (B, P, 2)"""
+def _keep_out(logits: Tensor, excluded: Tensor | None) -> Tensor:
+    """`logits` (B, P, N) with the pixels of `excluded` (B, H, W) bool set to -inf; an image whose pixels are all
+    excluded keeps them all (a keypoint somewhere beats none)."""
+    if excluded is None:
+        return logits
+    b = logits.shape[0]
+    if excluded.shape[0] != b or excluded[0].numel() != logits.shape[-1]:
+        raise ValueError(f"excluded pixels {tuple(excluded.shape)} do not fit {b} images of {logits.shape[-1]} pixels")
+    out = excluded.reshape(b, 1, -1).bool()
+    out = out & ~out.all(dim=-1, keepdim=True)
+    return logits.masked_fill(out, float("-inf"))
+
+
+def spatial_expectation_2d(
+    des: Tensor, descriptors: Tensor, eta: float | Tensor, excluded: Tensor | None = None
+) -> Tensor:
+    """2D keypoints: expected (u, v) under softmax(-||f(u, v) - d_i||^2 / eta). -> (B, P, 2)
+
+    Pixels of `excluded` (B, H, W) bool are left out of the softmax (the robot's, say).
+    """
     h, w = des.shape[-2:]
-    weights = torch.softmax(descriptor_logits(des, descriptors, eta), dim=-1)  # (B, P, N)
+    weights = torch.softmax(_keep_out(descriptor_logits(des, descriptors, eta), excluded), dim=-1)  # (B, P, N)
     u, v = _pixel_grid(h, w, weights)
     return torch.stack([weights @ u, weights @ v], dim=-1)
 
@@ -69,18 +87,19 @@ def spatial_expectation_3d(
     depth_m: Tensor,
     K: Tensor,
     X_WC: Tensor | None = None,
+    excluded: Tensor | None = None,
 ) -> Tensor:
     """3D keypoints: expected back-projected point under the descriptor softmax. -> (B, P, 3)
 
     depth_m (B, H, W) in metres at the descriptor image's resolution, K (B, 3, 3) or (3, 3) its intrinsics. Pixels
-    with no depth (<= 0 or not finite) are left out of the softmax. Points are in the camera frame, or in the world
-    frame when the camera pose X_WC (B, 4, 4) or (4, 4) is given. A keypoint whose image has no depth at all comes
-    out as the camera origin.
+    with no depth (<= 0 or not finite) and those of `excluded` (B, H, W) bool are left out of the softmax. Points
+    are in the camera frame, or in the world frame when the camera pose X_WC (B, 4, 4) or (4, 4) is given. A
+    keypoint whose image has no depth at all comes out as the camera origin.
     """
     b, _, h, w = des.shape
     if depth_m.shape != (b, h, w):
         raise ValueError(f"depth {tuple(depth_m.shape)} must be (B, H, W) = {(b, h, w)} like the descriptors")
-    logits = descriptor_logits(des, descriptors, eta)  # (B, P, N)
+    logits = _keep_out(descriptor_logits(des, descriptors, eta), excluded)  # (B, P, N)
     valid = (torch.isfinite(depth_m) & (depth_m > 0)).reshape(b, 1, -1)
     depth = torch.where(valid.reshape(b, h, w), depth_m, torch.zeros_like(depth_m))
     # A softmax restricted to the valid pixels; an image with none gives all-zero weights instead of NaN.

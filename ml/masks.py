@@ -128,6 +128,32 @@ def object_mask(
     return mask
 
 
+def robot_pixels(
+    depth_mm: np.ndarray,
+    K: np.ndarray,
+    X_WC: np.ndarray,
+    X_WE: np.ndarray,
+    gripper_width_m: float | None = None,
+    config: MaskConfig = MaskConfig(),
+    margin_m: float = 0.01,
+    tip_margin_m: float = 0.002,
+) -> np.ndarray:
+    """Pixels (H, W) bool that see the robot: inside the hand's boxes at `X_WE` (grown by `margin_m`, by
+    `tip_margin_m` beyond the finger tips, which may hover just above an object), higher
+    above the table than any object (the arm), or above the table outside the workspace (the arm's base).
+    From the depth image, the calibration and the hand pose only."""
+    p_W, valid = backproject_image(depth_mm, K, X_WC)
+    height = p_W[..., 2] - config.table_z_m
+    lo, hi = config.workspace_min_xy, config.workspace_max_xy
+    inside = (p_W[..., 0] >= lo[0]) & (p_W[..., 0] <= hi[0]) & (p_W[..., 1] >= lo[1]) & (p_W[..., 1] <= hi[1])
+    above = valid & (height > config.min_height_m)
+    robot = above & ((height >= config.max_height_m) | ~inside)
+    rows, cols = np.nonzero(above & ~robot)  # the hand may be anywhere above the table
+    hand = hand_points(p_W[rows, cols], X_WE, margin_m, tip_margin_m, gripper_width_m)
+    robot[rows[hand], cols[hand]] = True
+    return robot
+
+
 def _max_filter(image: np.ndarray, radius: int, outside: int | bool) -> np.ndarray:
     """Maximum over the (2 radius + 1)^2 square around each pixel, `outside` beyond the image (separable).
 

@@ -21,8 +21,9 @@ from ml.descriptor_cache import describe
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet, inference_net
 from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, camera_from_json, camera_to_json, normalize_uv
+from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, ROBOT, camera_from_json, camera_to_json, normalize_uv
 from ml.policy_nets import LSTMPolicy, LSTMState, MLPPolicy
+from ml.robot_cells import robot_cells
 from sim.atomic_io import atomic_open
 from sim.commands import action_from_setpoint, rotation_from_vector, rotation_vector, setpoint_from_action
 from sim.object_points import object_points_O, project
@@ -245,6 +246,11 @@ class Policy:
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
                 des = describe(self.model.descriptor_net, batch[RGB], self.model.config.descriptor_resolution)
             batch[DES] = des.float()
+        if ROBOT in self._needs:
+            frame = obs.cameras[cam.name]
+            hw = (int(batch[DES].shape[-2]), int(batch[DES].shape[-1]))
+            X_WE, width = obs.X_WE.GetAsMatrix4()[None], np.array([obs.gripper_width_m])
+            batch[ROBOT] = torch.from_numpy(robot_cells(frame.depth_mm[None], cam.K, cam.X_WC, X_WE, width, hw))
         return batch
 
     @torch.inference_mode()

@@ -64,6 +64,7 @@ def make_representation(
                 image_hw=(camera.height, camera.width),
                 net=descriptor_net if config.descriptor_mode == "dense" else None,
                 resolution=config.descriptor_resolution,
+                exclude_robot=bool(config.exclude_robot),  # None in policies saved before the option
             )
     elif rep == "e2e_resnet34":
         module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("auto")))

@@ -29,14 +29,14 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
         # out. With the cpu descriptors (skip head) eta 0.02 is an argmax over cells: held-out loss 0.149 against
         # 0.032 at eta 0.2 with erosion 1 (D = 3); dd_2d on reach_tr 44-68 % over three seeds (D = 16), where the
         # dilated D = 3 descriptors at eta 0.02 and no erosion gave 30 % (README, Measured).
-        "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.2, "reference_erosion": 1},
+        "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.2, "reference_erosion": 1, "exclude_robot": False},
     },
     # PAPER.md: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
     # 200k steps.
     "paper": {
         "mlp": {"steps": 75_000, "lr": 1e-4, "lr_decay_every": 10_000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 200_000, "lr": 2e-3, "lr_decay_every": 40_000, "lr_decay": 0.75, "batch_size": 8},
-        "common": {"action_scale": (1.0, 10.0, 1.0), "eta": 0.02, "reference_erosion": 0},
+        "common": {"action_scale": (1.0, 10.0, 1.0), "eta": 0.02, "reference_erosion": 0, "exclude_robot": False},
     },
 }
 
@@ -87,6 +87,11 @@ class PolicyTrainingConfig(BaseModel):
         description="Frame of the first training episode the descriptor set is sampled from (-1: the last).",
     )
     eta: float | None = Field(default=None, gt=0, description="Kernel width of the correspondence softmax.")
+    exclude_robot: bool | None = Field(
+        default=None,
+        description="Leave the cells that see the robot (from depth and the hand pose) out of the correspondence "
+        "softmax of dd_2d / dd_3d (fixed or optimized descriptor set).",
+    )
     camera: str | None = Field(default=None, description="The policy's camera (default: the first).")
     image_size: tuple[int, int] | None = Field(
         default=None, description="(width, height) images are resized to for ae / e2e (default: as recorded)."
@@ -116,12 +121,19 @@ class PolicyTrainingConfig(BaseModel):
     def _check(self) -> PolicyTrainingConfig:
         if self.descriptor_mode == "pretrained_channels" and self.representation != "dd_2d":
             raise ValueError("descriptor_mode 'pretrained_channels' goes with representation 'dd_2d'")
+        if self.exclude_robot and not self.frozen_descriptors:
+            raise ValueError(
+                "exclude_robot goes with dd_2d / dd_3d and a fixed or optimized descriptor set "
+                f"(got {self.representation} with descriptor_mode {self.descriptor_mode!r})"
+            )
         return self
 
     def resolve(self) -> PolicyTrainingConfig:
         """A copy with every preset-dependent field filled in."""
         preset = {**PRESETS[self.preset][self.policy], **PRESETS[self.preset]["common"]}
         filled: dict[str, object] = {k: v for k, v in preset.items() if getattr(self, k) is None}
+        if self.exclude_robot is None and not self.frozen_descriptors:
+            filled["exclude_robot"] = False  # only descriptor-set keypoints can leave cells out
         if self.grad_clip is None and self.policy == "lstm":
             filled["grad_clip"] = 1.0
         return self.model_copy(update=filled)

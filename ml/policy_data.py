@@ -25,6 +25,7 @@ from sim.station import CameraSpec
 
 # Batch fields a representation may ask for.
 GT_3D, GT_2D, RGB, DEPTH, MASK, DES = "gt_3d", "gt_2d", "rgb", "depth_m", "mask", "des"
+ROBOT = "robot"  # the cells of the descriptor images that see the robot (ml.robot_cells)
 Z = "z"  # the representation itself, precomputed when nothing in it is trained
 
 
@@ -83,6 +84,7 @@ class PolicyEpisode:
     depth_m: np.ndarray | None = None  # (T, H, W) float32
     mask: np.ndarray | None = None  # (T, H, W) bool, the object's pixels (ground truth)
     des: np.ndarray | None = None  # (T, D, h, w) float32, coarse descriptor images
+    robot: np.ndarray | None = None  # (T, h, w) bool, the cells of `des` that see the robot
 
     def __len__(self) -> int:
         return len(self.X_WE)
@@ -187,7 +189,7 @@ class PolicyDataset:
         self.R_WE_start = np.repeat(np.stack([e.R_WE_start for e in episodes]), lengths, axis=0)
         self.camera = episodes[0].camera
         self._fields: dict[str, np.ndarray] = {}
-        for name in (GT_3D, GT_2D, RGB, DEPTH, MASK, DES):
+        for name in (GT_3D, GT_2D, RGB, DEPTH, MASK, DES, ROBOT):
             arrays = [getattr(e, name) for e in episodes]
             if all(a is not None for a in arrays):
                 self._fields[name] = cat(arrays)
@@ -235,7 +237,7 @@ class PolicyDataset:
             values = array[idx]
             if name == RGB:
                 out[name] = torch.from_numpy(values).permute(0, 3, 1, 2).float() / 255.0
-            elif name == MASK:
+            elif name in (MASK, ROBOT):
                 out[name] = torch.from_numpy(values)
             else:
                 out[name] = torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))

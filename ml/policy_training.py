@@ -26,6 +26,7 @@ from ml.policy_builders import make_net, make_representation
 from ml.policy_config import PolicyTrainingConfig
 from ml.policy_data import DEPTH, GT_2D, GT_3D, MASK, RGB, PolicyDataset, PolicyEpisode, Z, load_policy_episode
 from ml.policy_nets import LSTMPolicy
+from ml.robot_cells import episode_robot_cells
 from sim.episode_store import EpisodeReader
 
 STATS_FRAMES = 512  # frames used to fit the normalization of z
@@ -97,7 +98,9 @@ def _keypoint_tracking(
     `reference` (see ml.keypoint_tracking)."""
     points = reference_points(reference.path, reference.camera.name, uv, frame)
     assert cfg.eta is not None, "a resolved config"
-    errors = [tracking_errors_px(e.path, e.des, d_set, cfg.eta, points) for e in data.episodes if e.des is not None]
+    errors = [
+        tracking_errors_px(e.path, e.des, d_set, cfg.eta, points, e.robot) for e in data.episodes if e.des is not None
+    ]
     return tracking_summary(errors, points.image_hw[1])
 
 
@@ -186,6 +189,8 @@ def _load(
                 descriptor_net, descriptor_sha, e.path, e.camera.name, e.rgb, cache_dir, config.descriptor_resolution
             )
             e.rgb = None  # the frozen network never runs during training
+            if config.exclude_robot:
+                e.robot = episode_robot_cells(e.path, e.camera.name, (int(e.des.shape[-2]), int(e.des.shape[-1])))
     sizes = {(e.camera.name, e.camera.width, e.camera.height) for e in episodes}
     if len(sizes) > 1:
         raise ValueError(f"the episodes' policy cameras differ: {sorted(sizes)}")

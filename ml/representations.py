@@ -19,7 +19,7 @@ from ml.keypoints import (
     spatial_expectation_2d,
     spatial_expectation_3d,
 )
-from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB
+from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, ROBOT
 from ml.spatial_softmax_net import SpatialSoftmaxEncoder
 
 
@@ -54,7 +54,8 @@ class DescriptorKeypoints(nn.Module):
     Modes: `fixed` (descriptor set frozen), `optimize` (d_i trained with the policy, the network frozen; the
     descriptor images come precomputed in the batch's `des`), `dense` (the network trained too: the batch brings
     `rgb` and the network runs here). Keypoints come from the stride-8 map (`coarse`) or from the map upsampled to
-    the image (`image`).
+    the image (`image`). With `exclude_robot` the cells that see the robot (the batch's `robot`) are left out of
+    the softmax.
     """
 
     def __init__(
@@ -68,9 +69,13 @@ class DescriptorKeypoints(nn.Module):
         image_hw: tuple[int, int],
         net: DenseDescriptorNet | None = None,
         resolution: str = "coarse",
+        exclude_robot: bool = False,
     ) -> None:
         super().__init__()
         self.resolution = resolution
+        if exclude_robot and mode == "dense":
+            raise ValueError("exclude_robot needs precomputed descriptor images (a fixed or optimized set)")
+        self.exclude_robot = exclude_robot
         if mode not in ("fixed", "optimize", "dense"):
             raise ValueError(f"descriptor mode must be fixed, optimize or dense, got {mode!r}")
         if mode == "dense" and net is None:
@@ -83,7 +88,10 @@ class DescriptorKeypoints(nn.Module):
         self.register_buffer("K", camera_K.clone().float())
         self.register_buffer("X_WC", camera_X_WC.clone().float())
         self.net = net if mode == "dense" else None
-        self.needs = frozenset({RGB if mode == "dense" else DES} | ({DEPTH} if three_d else set()))
+        needs = (
+            {RGB if mode == "dense" else DES} | ({DEPTH} if three_d else set()) | ({ROBOT} if exclude_robot else set())
+        )
+        self.needs = frozenset(needs)
         self.out_dim = descriptor_set.shape[0] * (3 if three_d else 2)
         self.uses_images = True
 
@@ -96,11 +104,14 @@ class DescriptorKeypoints(nn.Module):
         """(B, P, 2) in [-1, 1], or (B, P, 3) world points for DD-3D."""
         des = self._des(batch)
         hw = (int(des.shape[-2]), int(des.shape[-1]))
+        excluded = batch[ROBOT] if self.exclude_robot else None
+        if excluded is not None and tuple(excluded.shape[-2:]) != hw:
+            raise ValueError(f"robot cells {tuple(excluded.shape)} do not match the descriptor images {hw}")
         if not self.three_d:
-            return _to_unit(spatial_expectation_2d(des, self.descriptors, self.eta), hw)
+            return _to_unit(spatial_expectation_2d(des, self.descriptors, self.eta, excluded), hw)
         depth = resize_depth_nearest(batch[DEPTH], hw)
         K = rescale_intrinsics(self.K, self.image_hw, hw)
-        return spatial_expectation_3d(des, self.descriptors, self.eta, depth, K, self.X_WC)
+        return spatial_expectation_3d(des, self.descriptors, self.eta, depth, K, self.X_WC, excluded)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         return self.keypoints(batch).flatten(1)

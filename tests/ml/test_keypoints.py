@@ -95,6 +95,25 @@ def test_pixels_without_depth_are_left_out() -> None:
     assert torch.allclose(nothing[0, 0], torch.tensor([1.0, 2.0, 3.0]))  # the camera origin, not NaN
 
 
+def test_excluded_pixels_are_left_out_of_the_softmax() -> None:
+    des, descriptors = _with_minimum_at([(5, 7), (13, 2)])
+    des[:, :, 2, 9] = 0.1  # the runner-up of both images
+    excluded = torch.zeros(2, H, W, dtype=torch.bool)
+    excluded[0, 7, 5] = True  # the best pixel of image 0 sees the robot
+    keypoints = spatial_expectation_2d(des, descriptors, 0.001, excluded)
+    assert torch.allclose(keypoints[:, 0], torch.tensor([[9.0, 2.0], [13.0, 2.0]]), atol=1e-4)
+    depth_m = torch.ones(2, H, W)
+    points = spatial_expectation_3d(des, descriptors, 0.001, depth_m, K, excluded=excluded)
+    assert torch.allclose(points[0, 0], torch.tensor([(9 - 7.5) / 100, (2 - 5.5) / 90, 1.0]), atol=1e-5)
+    # An image whose pixels are all excluded keeps them all rather than giving no keypoint.
+    everything = torch.ones(2, H, W, dtype=torch.bool)
+    assert torch.allclose(
+        spatial_expectation_2d(des, descriptors, 0.001, everything), spatial_expectation_2d(des, descriptors, 0.001)
+    )
+    with pytest.raises(ValueError, match="do not fit"):
+        spatial_expectation_2d(des, descriptors, 0.001, excluded[:1])
+
+
 def test_gradients_reach_the_descriptor_set_and_the_images() -> None:
     gen = torch.Generator().manual_seed(3)
     des = torch.rand(2, D, H, W, generator=gen, requires_grad=True)

@@ -134,6 +134,16 @@ def test_the_kernel_width_and_the_reference_erosion_come_from_the_preset() -> No
     assert asked.eta == 0.05 and asked.reference_erosion == 0
 
 
+def test_robot_cells_are_left_out_only_where_descriptor_images_are_cached() -> None:
+    assert PolicyTrainingConfig(exclude_robot=True).resolve().exclude_robot
+    assert PolicyTrainingConfig(representation="e2e").resolve().exclude_robot is False
+    assert PolicyTrainingConfig(descriptor_mode="dense").resolve().exclude_robot is False
+    with pytest.raises(ValueError, match="exclude_robot goes with dd_2d / dd_3d"):
+        PolicyTrainingConfig(descriptor_mode="dense", exclude_robot=True)
+    with pytest.raises(ValueError, match="exclude_robot goes with dd_2d / dd_3d"):
+        PolicyTrainingConfig(representation="gt_2d", exclude_robot=True)
+
+
 def _train(paths: list[Path], out: Path, **overrides: Any) -> dict[str, object]:
     config = PolicyTrainingConfig(representation="gt_2d", steps=30, eval_every=10, **overrides)
     return train_policy(config, paths[:1], paths[1:], out)
@@ -224,6 +234,8 @@ def descriptor_model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
         ("gt_3d", {}),
         ("dd_2d", {"descriptor_mode": "fixed"}),
         ("dd_2d", {"descriptor_resolution": "coarse_x2", "reference_erosion": 1}),
+        ("dd_2d", {"exclude_robot": True}),
+        ("dd_3d", {"descriptor_mode": "fixed", "descriptor_resolution": "image", "exclude_robot": True}),
         ("dd_3d", {"descriptor_resolution": "image"}),  # 160x120: the stride-8 map has only 13 cells on the box
         ("dd_2d", {"descriptor_mode": "dense"}),
         ("dd_2d", {"descriptor_mode": "pretrained_channels"}),
