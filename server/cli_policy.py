@@ -67,7 +67,9 @@ def _evaluation_summary(jobs: dict[int, Any]) -> dict[str, Any] | None:
 def cmd_eval(settings: Settings, db: Database, config: dict[str, Any]) -> int:
     shards = int(config.get("shards") or max(1, settings.workers))
     config["shards"] = shards
-    job_id = _submit(db, "evaluate", config)
+    # Waits for a policy job still training; a failed or cancelled one is refused before anything is queued.
+    parents = [int(config["policy_job_id"])] if config.get("policy_job_id") is not None else []
+    job_id = _submit(db, "evaluate", config, parents)
     jobs = _bar(settings, db, [job_id], shards - 1)
     summary = _evaluation_summary(jobs)
     failed = [f"job {j.id} ({j.kind}): {j.error or j.status}" for j in jobs.values() if j.status != "succeeded"]

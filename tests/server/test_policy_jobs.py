@@ -129,3 +129,18 @@ def test_experiment_compare_prints_and_stores_a_table(settings: Settings, db: Da
     with db.read() as s:
         kinds = sorted(a.kind for a in s.scalars(select(Artifact).where(Artifact.kind == "comparison")))
     assert kinds == ["comparison", "comparison"]
+
+
+def test_evaluating_a_cancelled_policy_job_is_refused_before_anything_is_queued(
+    settings: Settings, db: Database, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from server.cli import main
+
+    train = _submit(db, "train_policy", {"task": "reach_tr", "representation": "gt_2d", "steps": 40}, [])
+    with db.write() as s:
+        jobs.cancel(s, train)
+    argv = ["--data-dir", str(settings.data_dir), "--database-url", settings.resolved_database_url]
+    assert main(["eval", "--policy-job", str(train), *argv]) == 2
+    assert f"parent job {train} is cancelled" in capsys.readouterr().err
+    with db.read() as s:
+        assert [j.kind for j in s.scalars(select(Job))] == ["train_policy"]
