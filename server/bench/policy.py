@@ -41,11 +41,15 @@ def _descriptor_model(path: Path, **overrides: Any) -> Path:
     return save_descriptor_model(DescriptorModel(DenseDescriptorNet(config.network()), config), path)
 
 
-def _train(rep: str, steps: int, paths: list[Path], out: Path, descriptors: Path | None) -> dict[str, Any]:
+def _train(
+    rep: str, steps: int, paths: list[Path], out: Path, descriptors: Path | None, **overrides: Any
+) -> dict[str, Any]:
     from ml.policy_config import PolicyTrainingConfig
     from ml.policy_training import train_policy
 
-    config = PolicyTrainingConfig(representation=rep, steps=steps, eval_every=10 * steps, checkpoint_every=10 * steps)
+    config = PolicyTrainingConfig(
+        representation=rep, steps=steps, eval_every=10 * steps, checkpoint_every=10 * steps, **overrides
+    )
     started = time.perf_counter()
     result = train_policy(config, paths, [], out, descriptor_model_path=descriptors, cache_dir=out / "cache")
     return {
