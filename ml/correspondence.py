@@ -10,6 +10,7 @@ camera's +z axis (Drake's camera frame: +x right, +y down, +z forward).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,10 +64,25 @@ def backproject(depth_mm: np.ndarray, K: np.ndarray, X_WC: np.ndarray, uv: np.nd
 
 
 def backproject_image(depth_mm: np.ndarray, K: np.ndarray, X_WC: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World point of every pixel: `(p_W (H, W, 3), valid (H, W))`."""
+    """World point of every pixel: `(p_W (H, W, 3), valid (H, W))`.
+
+    The rays of a camera are kept between calls (a fixed camera, frame after frame, in the loop)."""
+    K, X_WC = np.asarray(K, dtype=np.float64), np.asarray(X_WC, dtype=np.float64)
     H, W = depth_mm.shape
-    p_W, valid = backproject(depth_mm, K, X_WC, all_pixels(H, W))
-    return p_W.reshape(H, W, 3), valid.reshape(H, W)
+    rays_W = _world_rays(K.tobytes(), X_WC.tobytes(), H, W)  # (H, W, 3): p_W = t + z * ray
+    z = depth_mm.astype(np.float64) / MM_PER_M
+    return X_WC[:3, 3] + z[..., None] * rays_W, depth_mm > 0
+
+
+@functools.lru_cache(maxsize=8)
+def _world_rays(K_bytes: bytes, X_WC_bytes: bytes, height: int, width: int) -> np.ndarray:
+    K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
+    X_WC = np.frombuffer(X_WC_bytes, dtype=np.float64).reshape(4, 4)
+    uv = all_pixels(height, width)
+    p_C = np.stack(_rays(K, uv[:, 0], uv[:, 1], np.ones(len(uv))), axis=1)
+    rays = p_C @ X_WC[:3, :3].T
+    rays.setflags(write=False)
+    return rays.reshape(height, width, 3)
 
 
 def project(p_W: np.ndarray, K: np.ndarray, X_WC: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -17,13 +17,15 @@ PRESETS: dict[str, dict[str, object]] = {
     # on the CI machine for 3000 steps). At 320 x 240 the sugar box spans about 6 x 4 cells of the stride-8 map,
     # enough for DD keypoints to resolve its yaw; 160 x 120 (3 x 2 cells) was not. The skip head makes the map at
     # about a quarter of the dilated network's cost (dd_2d closed loop 15.8 Hz against 8.9 Hz); D = 16 gave
-    # dd_2d 64 % on reach_tr against 52 % with D = 3 (README, Measured).
+    # dd_2d 64 % on reach_tr against 52 % with D = 3. Output stride 4 (the skip head's stride-4 map): the box
+    # spans about 12 x 8 cells; with the policy preset's robot exclusion dd_2d reached 71 % over three policy
+    # seeds, against 59 % at stride 8 without it (README, Measured).
     "cpu": {
         "image_size": (320, 240),
         "crop_size": (160, 120),
         "steps": 3000,
         "backbone": "resnet18",
-        "output_stride": 8,
+        "output_stride": 4,
         "stride8": "skip",
         "descriptor_dim": 16,
         "matches_per_pair": 1000,

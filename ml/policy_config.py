@@ -25,11 +25,12 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "cpu": {
         "mlp": {"steps": 20_000, "lr": 1e-3, "lr_decay_every": 5000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 3000, "lr": 2e-3, "lr_decay_every": 1000, "lr_decay": 0.75, "batch_size": 8},
-        # The kernel spans a few stride-8 cells and the mask's border cells (object mixed with table) are left
-        # out. With the cpu descriptors (skip head) eta 0.02 is an argmax over cells: held-out loss 0.149 against
-        # 0.032 at eta 0.2 with erosion 1 (D = 3); dd_2d on reach_tr 44-68 % over three seeds (D = 16), where the
-        # dilated D = 3 descriptors at eta 0.02 and no erosion gave 30 % (README, Measured).
-        "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.2, "reference_erosion": 1, "exclude_robot": False},
+        # The kernel spans a few cells of the cpu descriptors' stride-4 map, the mask's border cells (object mixed
+        # with table) are left out, and so are the cells that see the robot. dd_2d on reach_tr over three policy
+        # seeds: 71 % pooled (70-72) with these, 63 % without the robot exclusion, 59 % with stride-8 descriptors
+        # at eta 0.2 (there eta 0.02 was an argmax over cells), 30 % with the dilated D = 3 descriptors at eta
+        # 0.02 and no erosion (README, Measured).
+        "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.05, "reference_erosion": 1, "exclude_robot": True},
     },
     # PAPER.md: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
     # 200k steps.

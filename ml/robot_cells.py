@@ -48,6 +48,11 @@ def robot_cells(
 def episode_robot_cells(path: Path, camera: str, hw: tuple[int, int]) -> np.ndarray:
     """Robot cells (T, h, w) of every frame of a recorded episode, seen by `camera`, on an (h, w) map."""
     reader = EpisodeReader(path)
+    if f"cameras/{camera}/depth_mm" not in set(reader.keys()):
+        raise ValueError(
+            f"episode {path} has no depth images of camera {camera!r}, which exclude_robot needs to find the "
+            "robot's pixels: record with depth or set exclude_robot=false"
+        )
     return robot_cells(
         reader.array(f"cameras/{camera}/depth_mm"),
         reader.array(f"cameras/{camera}/K").astype(np.float64),

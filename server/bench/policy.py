@@ -3,11 +3,11 @@
 - Training: steps per second of the policy training loop (batch 16, MLP) for dd_2d with descriptor images
   computed once and cached, against e2e_resnet34, which runs the ResNet-34 forward and backward every step. The
   paper reports 1-2 orders of magnitude between the two.
-- Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset's resolution (320x240,
-  ResNet-18 with a skip-connection stride-8 head): render the policy camera, describe the image, compute the
-  keypoints, pick the action, simulate 0.1 s. Target >= 10 Hz. Also, in the same run, with the dilated stride-8
-  ResNet-18 at 320x240 (the preset before), with the skip head at output stride 4 (`output_stride: 4`) and at
-  the former 160x120 with a dilated ResNet-34.
+- Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset (320x240, ResNet-18 with the
+  skip-connection head at output stride 4, the robot's cells left out of the softmax): render the policy camera,
+  describe the image, find the robot's cells, compute the keypoints, pick the action, simulate 0.1 s. Target
+  >= 10 Hz. Also, in the same run: the robot's cells kept (the exclusion's cost), the skip head at stride 8 (the
+  preset before) and the dilated stride-8 ResNet-18 (the one before that).
   Measured twice: the descriptor network in float32 (the default) and in bfloat16 (`load_policy(...,
   precision="bfloat16")`, the keypoints still in float32).
 
@@ -25,7 +25,7 @@ import torch
 
 from server.bench.descriptors import _episodes
 from server.settings import Settings
-from sim.scenario import CPU_RESOLUTION, POLICY_RESOLUTION
+from sim.scenario import POLICY_RESOLUTION
 
 if TYPE_CHECKING:
     from ml.policy import Precision
@@ -105,24 +105,16 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         control = _control_rate(dd_path, control_steps)
         control_bf16 = _control_rate(dd_path, control_steps, "bfloat16")
         e2e.pop("model_path")
+        kept = _train("dd_2d", 20, paths, root / "dd_kept", descriptors, exclude_robot=False)
+        control_kept = _control_rate(Path(kept["model_path"]), control_steps)
+        # The cpu preset before: the skip head at stride 8, eta 0.2, the robot's cells kept (same run, for ratios).
+        stride8_net = _descriptor_model(root / "descriptor_model_stride8.pt", output_stride=8, stride8="skip")
+        dd_stride8 = _train("dd_2d", 20, paths, root / "dd_stride8", stride8_net, eta=0.2, exclude_robot=False)
+        control_stride8 = _control_rate(Path(dd_stride8["model_path"]), control_steps)
         dilated_net = _descriptor_model(root / "descriptor_model_dilated.pt", output_stride=8, stride8="dilated")
-        dd_dilated = _train("dd_2d", 20, paths, root / "dd_dilated", dilated_net)
+        dd_dilated = _train("dd_2d", 20, paths, root / "dd_dilated", dilated_net, eta=0.2, exclude_robot=False)
         control_dilated = _control_rate(Path(dd_dilated["model_path"]), control_steps)
-        stride4_net = _descriptor_model(root / "descriptor_model_stride4.pt", output_stride=4, stride8="skip")
-        dd_stride4 = _train("dd_2d", 20, paths, root / "dd_stride4", stride4_net)
-        control_stride4 = _control_rate(Path(dd_stride4["model_path"]), control_steps)
-        # The cpu preset before it moved to 320x240: 160x120 whole images, ResNet-34 (same run, for the ratio).
-        small = [p for _, p in _episodes(settings, 2, CPU_RESOLUTION)]
-        old_net = _descriptor_model(
-            root / "descriptor_model_160.pt",
-            image_size=CPU_RESOLUTION,
-            backbone="resnet34",
-            output_stride=8,
-            stride8="dilated",
-            descriptor_dim=3,
-        )
-        dd_160 = _train("dd_2d", 20, small, root / "dd160", old_net)
-        control_160 = _control_rate(Path(dd_160["model_path"]), control_steps)
+    hz = control["control_rate_hz"]
     return {
         "bench": "policy",
         "command": (
@@ -136,9 +128,10 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         },
         "control": control,
         "control_bfloat16_descriptor_net": control_bf16,
+        "control_robot_cells_kept": control_kept,
+        "robot_exclusion_ms_per_step": round(control["ms_policy_per_step"] - control_kept["ms_policy_per_step"], 1),
+        "control_320x240_skip_stride8": control_stride8,
+        "control_rate_ratio_preset_to_stride8": round(hz / control_stride8["control_rate_hz"], 2),
         "control_320x240_dilated_resnet18": control_dilated,
-        "control_rate_ratio_skip_to_dilated": round(control["control_rate_hz"] / control_dilated["control_rate_hz"], 2),
-        "control_320x240_skip_stride4": control_stride4,
-        "control_160x120_resnet34": control_160,
-        "control_rate_ratio_320_to_160": round(control["control_rate_hz"] / control_160["control_rate_hz"], 2),
+        "control_rate_ratio_preset_to_dilated": round(hz / control_dilated["control_rate_hz"], 2),
     }

@@ -107,7 +107,7 @@ def test_loading_something_else_is_a_clear_error(tmp_path: Path) -> None:
 def test_the_presets_window_never_exceeds_the_images_asked_for() -> None:
     cpu = DescriptorTrainingConfig().resolve()
     assert cpu.image_size == (320, 240) and cpu.crop_size == (160, 120)
-    assert cpu.network().stride8 == "skip" and cpu.network().descriptor_dim == 16
+    assert cpu.network().stride8 == "skip" and cpu.network().descriptor_dim == 16 and cpu.network().output_stride == 4
     assert DescriptorTrainingConfig(preset="paper").network().stride8 == "dilated"
     assert DescriptorTrainingConfig(image_size=(120, 90)).resolve().crop_size == (120, 90)
     assert DescriptorTrainingConfig(crop_size=(200, 100)).resolve().crop_size == (200, 100)

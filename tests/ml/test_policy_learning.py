@@ -127,11 +127,11 @@ def test_descriptor_images_come_at_three_resolutions() -> None:
 
 def test_the_kernel_width_and_the_reference_erosion_come_from_the_preset() -> None:
     cpu = PolicyTrainingConfig().resolve()
-    assert cpu.eta == 0.2 and cpu.reference_erosion == 1
+    assert cpu.eta == 0.05 and cpu.reference_erosion == 1 and cpu.exclude_robot
     paper = PolicyTrainingConfig(preset="paper").resolve()
-    assert paper.eta == 0.02 and paper.reference_erosion == 0
-    asked = PolicyTrainingConfig(eta=0.05, reference_erosion=0).resolve()
-    assert asked.eta == 0.05 and asked.reference_erosion == 0
+    assert paper.eta == 0.02 and paper.reference_erosion == 0 and not paper.exclude_robot
+    asked = PolicyTrainingConfig(eta=0.2, reference_erosion=0, exclude_robot=False).resolve()
+    assert asked.eta == 0.2 and asked.reference_erosion == 0 and not asked.exclude_robot
 
 
 def test_robot_cells_are_left_out_only_where_descriptor_images_are_cached() -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from ml.masks import robot_pixels
 from ml.robot_cells import episode_robot_cells, pixels_to_cells
@@ -46,3 +47,19 @@ def test_episode_robot_cells_follow_the_hand_down_to_the_box(reach_episodes: lis
     print(f"robot cells {int(cells.sum())}, labelled robot {int(robot.sum())}, both {int((cells & robot).sum())}")
     assert (cells & robot).sum() >= 0.9 * robot.sum()
     assert (cells & ~robot).sum() <= 0.1 * cells.sum()
+
+
+def test_an_episode_without_depth_images_is_refused_with_what_to_do(tmp_path: Path) -> None:
+    from sim.episodes import run_episode
+    from sim.experts import expert_for
+    from sim.scenario import scenario_for_task
+    from sim.simulation import StationSim
+    from sim.task_runtime import ObjectConfig
+
+    scenario = scenario_for_task("reach_tr", render=False)
+    scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"time_limit_s": 0.3})})
+    blind = tmp_path / "blind.zarr"
+    expert = expert_for(scenario.task, scenario.object_nominal_W)
+    run_episode(StationSim(scenario), ObjectConfig(0.0, 0.0, 0.0), expert, seed=0, record_to=blind)
+    with pytest.raises(ValueError, match=r"no depth images of camera 'left'.*exclude_robot=false"):
+        episode_robot_cells(blind, "left", (15, 20))
