@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.db.models import Artifact, Episode, Evaluation, Job, Rollout, Task
 from server.errors import InvalidInputError, NotFoundError
 from server.schemas.evaluations import EvaluationCreate
+from server.services import episodes as episode_service
 from server.services.paging import page
 
 
@@ -60,5 +64,19 @@ def rollouts(session: Session, evaluation_id: int, offset: int, limit: int) -> t
     return page(session, query, offset, limit, Rollout.index, Rollout.id)
 
 
-def delete(session: Session, evaluation_id: int) -> None:
-    session.delete(get(session, evaluation_id))
+def delete(session: Session, evaluation_id: int, data_dir: Path) -> None:
+    """Delete the evaluation, its rollouts and the episodes they recorded (rows and folders): a later evaluation
+    given the same id (SQLite reuses the highest one) must not find them in its folder."""
+    evaluation = get(session, evaluation_id)
+    recorded = session.scalars(
+        select(Episode).join(Rollout, Rollout.episode_id == Episode.id).where(Rollout.evaluation_id == evaluation_id)
+    ).all()
+    folders = {(data_dir / e.store_path).parent for e in recorded}
+    session.delete(evaluation)
+    session.flush()
+    for episode in recorded:
+        episode_service.delete(session, episode.id, data_dir)
+    root = data_dir.resolve()
+    for folder in folders:  # what is left there: partial recordings of a shard that was killed
+        if folder.name == f"evaluation_{evaluation_id}" and folder.resolve().is_relative_to(root):
+            shutil.rmtree(folder, ignore_errors=True)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from fastapi.testclient import TestClient
 
+from server.settings import Settings
+
 
 def test_evaluation_with_rollouts(client: TestClient) -> None:
     task = client.get("/api/v1/tasks", params={"kind": "reach_tr"}).json()["data"][0]
@@ -41,3 +43,23 @@ def test_evaluation_errors_name_the_field(client: TestClient) -> None:
     response = client.post("/api/v1/evaluations", json={"task_id": task["id"], "rollouts": [bad]})
     assert response.status_code == 422
     assert response.json()["detail"][0]["loc"] == ["body", "rollouts", "0", "episode_id"]
+
+
+def test_deleting_an_evaluation_deletes_the_episodes_its_rollouts_recorded(
+    client: TestClient, settings: Settings
+) -> None:
+    task = client.get("/api/v1/tasks", params={"kind": "reach_tr"}).json()["data"][0]
+    folder = settings.data_dir / "episodes" / "reach_tr" / "rollouts" / "evaluation_1"
+    (folder / "rollout_00001.zarr.partial").mkdir(parents=True)  # a shard killed mid-rollout
+    store = "episodes/reach_tr/rollouts/evaluation_1/rollout_00000.zarr"
+    (settings.data_dir / store).mkdir()
+    body = {"task_id": task["id"], "source": "policy", "split": "test", "status": "complete", "store_path": store}
+    episode = client.post("/api/v1/episodes", json=body).json()
+    kept = client.post("/api/v1/episodes", json={"task_id": task["id"], "source": "expert"}).json()
+    row = {"index": 0, "object_x": 0, "object_y": 0, "object_yaw_deg": 0, "success": True, "episode_id": episode["id"]}
+    evaluation = client.post("/api/v1/evaluations", json={"task_id": task["id"], "rollouts": [row]}).json()
+    assert evaluation["id"] == 1
+    assert client.delete(f"/api/v1/evaluations/{evaluation['id']}").status_code == 204
+    assert client.get(f"/api/v1/episodes/{episode['id']}").status_code == 404
+    assert not folder.exists()
+    assert client.get(f"/api/v1/episodes/{kept['id']}").status_code == 200  # other episodes stay

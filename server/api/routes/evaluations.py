@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from server.api.deps import DbDep, Id, PageDep
+from server.api.deps import DbDep, Id, PageDep, SettingsDep
 from server.schemas.common import Page
 from server.schemas.evaluations import (
     ComparisonPublic,
@@ -54,9 +54,10 @@ def list_rollouts(db: DbDep, evaluation_id: Id, paging: PageDep) -> Page[Rollout
 
 
 @router.delete("/{evaluation_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_evaluation(db: DbDep, evaluation_id: Id) -> Response:
+def delete_evaluation(db: DbDep, settings: SettingsDep, evaluation_id: Id) -> Response:
+    """Delete the evaluation, its rollouts and the episodes they recorded."""
     with db.write() as s:
-        evaluations.delete(s, evaluation_id)
+        evaluations.delete(s, evaluation_id, settings.data_dir)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
