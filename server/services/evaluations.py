@@ -64,19 +64,22 @@ def rollouts(session: Session, evaluation_id: int, offset: int, limit: int) -> t
     return page(session, query, offset, limit, Rollout.index, Rollout.id)
 
 
+def record_folder(data_dir: Path, task: str, evaluation_id: int) -> Path:
+    """Where the rollouts of an evaluation of task `task` (its name) are recorded."""
+    return data_dir / "episodes" / task / "rollouts" / f"evaluation_{evaluation_id}"
+
+
 def delete(session: Session, evaluation_id: int, data_dir: Path) -> None:
     """Delete the evaluation, its rollouts and the episodes they recorded (rows and folders): a later evaluation
     given the same id (SQLite reuses the highest one) must not find them in its folder."""
     evaluation = get(session, evaluation_id)
+    task = session.get(Task, evaluation.task_id)
     recorded = session.scalars(
-        select(Episode).join(Rollout, Rollout.episode_id == Episode.id).where(Rollout.evaluation_id == evaluation_id)
+        select(Episode.id).join(Rollout, Rollout.episode_id == Episode.id).where(Rollout.evaluation_id == evaluation_id)
     ).all()
-    folders = {(data_dir / e.store_path).parent for e in recorded}
     session.delete(evaluation)
     session.flush()
-    for episode in recorded:
-        episode_service.delete(session, episode.id, data_dir)
-    root = data_dir.resolve()
-    for folder in folders:  # what is left there: partial recordings of a shard that was killed
-        if folder.name == f"evaluation_{evaluation_id}" and folder.resolve().is_relative_to(root):
-            shutil.rmtree(folder, ignore_errors=True)
+    for episode_id in recorded:
+        episode_service.delete(session, episode_id, data_dir)
+    if task is not None:  # what is left there: partial recordings of a shard that was killed
+        shutil.rmtree(record_folder(data_dir, task.name, evaluation_id), ignore_errors=True)

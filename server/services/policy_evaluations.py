@@ -15,6 +15,7 @@ from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus, Evaluation, Rollout
 from server.errors import InvalidInputError
 from server.services import artifacts as artifact_service
+from server.services import evaluations as evaluation_service
 from server.services import tasks as task_service
 
 if TYPE_CHECKING:
@@ -82,7 +83,7 @@ def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, sha
     all_configs = configurations(scenario_for_task(task, render=False).task, "test", seed, count)
     mine = [i for i in range(count) if i % shards == shard]
     todo = [(i, all_configs[i], seed + i) for i in mine if i not in done]
-    record_dir = data_dir / "episodes" / task / "rollouts" / f"evaluation_{evaluation_id}" if cfg["record"] else None
+    record_dir = evaluation_service.record_folder(data_dir, task, evaluation_id) if cfg["record"] else None
     return ShardPlan(
         evaluation_id, task, task_id, policy_path, todo, len(mine) - len(todo), record_dir, cfg.get("disturbances")
     )

@@ -63,3 +63,9 @@ def test_deleting_an_evaluation_deletes_the_episodes_its_rollouts_recorded(
     assert client.get(f"/api/v1/episodes/{episode['id']}").status_code == 404
     assert not folder.exists()
     assert client.get(f"/api/v1/episodes/{kept['id']}").status_code == 200  # other episodes stay
+    # An evaluation whose only recording was cut off: its folder goes too.
+    evaluation = client.post("/api/v1/evaluations", json={"task_id": task["id"], "rollouts": []}).json()
+    partial = settings.data_dir / "episodes" / "reach_tr" / "rollouts" / f"evaluation_{evaluation['id']}"
+    (partial / "rollout_00000.zarr.partial").mkdir(parents=True)
+    assert client.delete(f"/api/v1/evaluations/{evaluation['id']}").status_code == 204
+    assert not partial.exists()
