@@ -37,6 +37,21 @@ def reach_episodes(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     return paths
 
 
+def record_blind_episode(path: Path, time_limit_s: float = 1.0) -> Path:
+    """Record a reach_tr episode without cameras (no images, no depth) at `path`."""
+    from sim.episodes import run_episode
+    from sim.experts import expert_for
+    from sim.scenario import scenario_for_task
+    from sim.simulation import StationSim
+    from sim.task_runtime import ObjectConfig
+
+    scenario = scenario_for_task("reach_tr", render=False)
+    scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"time_limit_s": time_limit_s})})
+    expert = expert_for(scenario.task, scenario.object_nominal_W)
+    run_episode(StationSim(scenario), ObjectConfig(0.0, 0.0, 0.0), expert, seed=0, record_to=path, stop_when_done=False)
+    return path
+
+
 @pytest.fixture(scope="session")
 def reach_readers(reach_episodes: list[Path]) -> list[EpisodeReader]:
     """Readers of `reach_episodes`."""

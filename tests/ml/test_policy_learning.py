@@ -25,6 +25,7 @@ from sim.episode_store import EpisodeReader
 from sim.scenario import scenario_for_task
 from sim.simulation import StationSim
 from sim.task_runtime import ObjectConfig
+from tests.ml.conftest import record_blind_episode
 
 
 def _dataset(paths: list[Path], stride: int = 1) -> PolicyDataset:
@@ -308,21 +309,7 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     assert camera.K[0, 0] == pytest.approx(recorded[0, 0] / 2)
 
     # gt_3d needs no camera: episodes recorded without images are enough, and rollouts render nothing.
-    from sim.episodes import run_episode
-    from sim.experts import expert_for
-
-    scenario = scenario_for_task("reach_tr", render=False)
-    scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"time_limit_s": 1.0})})
-    sim = StationSim(scenario)
-    blind = tmp_path / "blind.zarr"
-    run_episode(
-        sim,
-        ObjectConfig(0.0, 0.0, 0.0),
-        expert_for(scenario.task, scenario.object_nominal_W),
-        seed=0,
-        record_to=blind,
-        stop_when_done=False,
-    )
+    blind = record_blind_episode(tmp_path / "blind.zarr")
     assert EpisodeReader(blind).camera_names() == []
     result = train_policy(PolicyTrainingConfig(representation="gt_3d", steps=2), [blind], [], tmp_path / "gt")
     from ml.rollouts import run_rollouts

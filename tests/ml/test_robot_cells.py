@@ -10,7 +10,7 @@ import pytest
 from ml.masks import robot_pixels
 from ml.robot_cells import episode_robot_cells, pixels_to_cells
 from sim.episode_store import EpisodeReader
-from tests.ml.conftest import CLOSE_FRAMES, HIGH_FRAMES
+from tests.ml.conftest import CLOSE_FRAMES, HIGH_FRAMES, record_blind_episode
 from tests.ml.test_masks import frame_views
 
 
@@ -50,16 +50,6 @@ def test_episode_robot_cells_follow_the_hand_down_to_the_box(reach_episodes: lis
 
 
 def test_an_episode_without_depth_images_is_refused_with_what_to_do(tmp_path: Path) -> None:
-    from sim.episodes import run_episode
-    from sim.experts import expert_for
-    from sim.scenario import scenario_for_task
-    from sim.simulation import StationSim
-    from sim.task_runtime import ObjectConfig
-
-    scenario = scenario_for_task("reach_tr", render=False)
-    scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"time_limit_s": 0.3})})
-    blind = tmp_path / "blind.zarr"
-    expert = expert_for(scenario.task, scenario.object_nominal_W)
-    run_episode(StationSim(scenario), ObjectConfig(0.0, 0.0, 0.0), expert, seed=0, record_to=blind)
+    blind = record_blind_episode(tmp_path / "blind.zarr", time_limit_s=0.3)
     with pytest.raises(ValueError, match=r"no depth images of camera 'left'.*exclude_robot=false"):
         episode_robot_cells(blind, "left", (15, 20))
