@@ -62,6 +62,15 @@ def perturb_hand(
     return noisy, width_m + rng.normal(0.0, gripper_m, b)
 
 
+def keypoint_noise(shape: tuple[int, ...], width: int, height: int, px: float, rng: np.random.Generator) -> np.ndarray:
+    """Gaussian noise of `px` pixels for 2D keypoints z (..., 2P) laid out (u, v, u, v, ...) in [-1, 1] units of a
+    width x height image (2 / width per pixel in u, 2 / height in v)."""
+    if shape[-1] % 2:
+        raise ValueError(f"2D keypoints have an even length, got {shape[-1]}")
+    per_pixel = np.tile([2.0 / width, 2.0 / height], shape[-1] // 2)
+    return rng.standard_normal(shape) * px * per_pixel
+
+
 def scaled(action: Tensor, scale: tuple[float, float, float] = PAPER_SCALE) -> Tensor:
     """Actions (..., 7) in the loss's units: translation, rotation and gripper times their `scale`."""
     t, r, g = scale

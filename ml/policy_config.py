@@ -15,6 +15,8 @@ PolicyKind = Literal["mlp", "lstm"]
 
 # Representations that need a trained descriptor network.
 DESCRIPTOR_REPRESENTATIONS = frozenset({"dd_2d", "dd_3d"})
+# Representations whose z is 3D points (world frame) rather than 2D image coordinates.
+THREE_D = frozenset({"gt_3d", "dd_3d"})
 # Representations whose encoder sees camera images while the policy trains (slow on a CPU).
 IMAGE_TRAINED = frozenset({"ae", "e2e", "e2e_resnet34"})
 
@@ -51,6 +53,13 @@ class NoiseConfig(BaseModel):
     translation_m: float = Field(default=0.001, ge=0, description="Standard deviation per axis.")
     rotation_deg: float = Field(default=1.0, ge=0, description="Standard deviation per axis (axis-angle).")
     gripper_m: float = Field(default=0.01, ge=0)
+    keypoints_px: float = Field(
+        default=0.0,
+        ge=0,
+        le=100,
+        description="Standard deviation of the noise added to 2D keypoints z (gt_2d, dd_2d, e2e, ae, e2e_resnet34), "
+        "in pixels of the policy camera; 0 leaves z as it is.",
+    )
 
 
 class PolicyTrainingConfig(BaseModel):
@@ -122,6 +131,8 @@ class PolicyTrainingConfig(BaseModel):
     def _check(self) -> PolicyTrainingConfig:
         if self.descriptor_mode == "pretrained_channels" and self.representation != "dd_2d":
             raise ValueError("descriptor_mode 'pretrained_channels' goes with representation 'dd_2d'")
+        if self.noise.keypoints_px > 0 and self.representation in THREE_D:
+            raise ValueError(f"noise.keypoints_px is for 2D keypoints; {self.representation} gives 3D points")
         if self.exclude_robot and not self.frozen_descriptors:
             raise ValueError(
                 "exclude_robot goes with dd_2d / dd_3d and a fixed or optimized descriptor set "

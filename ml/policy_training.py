@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ml.behavior_cloning import bc_loss
+from ml.behavior_cloning import bc_loss, keypoint_noise
 from ml.descriptor_cache import cached_descriptors, episode_descriptors
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet
@@ -132,6 +132,10 @@ class _Fitter:
         noise = self.config.noise if rng is not None else None
         o_robot, action = data.robot_and_action(idx, rng, noise)
         z = _z(self.parts.representation, data.features(idx))
+        if noise is not None and noise.enabled and noise.keypoints_px > 0:
+            assert rng is not None
+            shift = keypoint_noise(tuple(z.shape), data.camera.width, data.camera.height, noise.keypoints_px, rng)
+            z = z + torch.from_numpy(shift).to(z)
         x = torch.cat([self.norm.apply("z", z), self.norm.apply("o_robot", torch.from_numpy(o_robot).float())], -1)
         return x, torch.from_numpy(action).float()
 

@@ -10,12 +10,12 @@ import pytest
 import torch
 from pydrake.math import RigidTransform
 
-from ml.behavior_cloning import actions_from_setpoints, bc_loss, perturb_hand, robot_observations
+from ml.behavior_cloning import actions_from_setpoints, bc_loss, keypoint_noise, perturb_hand, robot_observations
 from ml.descriptor_cache import cached_descriptors, describe
 from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
 from ml.descriptor_training import TrainingHooks
 from ml.policy import Policy, PolicyFileError, load_policy, load_policy_model
-from ml.policy_config import PolicyTrainingConfig
+from ml.policy_config import NoiseConfig, PolicyTrainingConfig
 from ml.policy_data import GT_2D, GT_3D, RGB, PolicyDataset, Z, load_policy_episode
 from ml.policy_training import train_policy
 from ml.representations import DescriptorKeypoints, FeaturePoints
@@ -55,6 +55,17 @@ def test_noise_augmentation_keeps_the_global_setpoint(reach_episodes: list[Path]
     o_noisy = robot_observations(X_noisy, data.R_WE_start, width)
     np.testing.assert_allclose(o_noisy[:, :3], X_noisy[:, :3, 3])
     np.testing.assert_allclose(o_noisy[:, 12], width)
+
+
+def test_keypoint_noise_is_as_wide_as_asked_in_camera_pixels() -> None:
+    shift = keypoint_noise((20_000, 32), 320, 240, 1.5, np.random.default_rng(0))
+    pixels = shift.reshape(-1, 16, 2) / 2 * np.array([320, 240])  # back from [-1, 1] units to pixels
+    np.testing.assert_allclose(pixels.std(axis=(0, 1)), [1.5, 1.5], rtol=0.02)
+    assert abs(pixels.mean()) < 0.01
+    with pytest.raises(ValueError, match="even length"):
+        keypoint_noise((4, 3), 320, 240, 1.0, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="keypoints_px is for 2D keypoints"):
+        PolicyTrainingConfig(representation="dd_3d", noise=NoiseConfig(keypoints_px=1.0))
 
 
 def test_the_loss_matches_a_hand_computation() -> None:
@@ -197,9 +208,16 @@ class _Interrupt(Exception):
     pass
 
 
-@pytest.mark.parametrize("policy", ["mlp", "lstm"])
-def test_an_interrupted_policy_run_resumes_exactly(reach_episodes: list[Path], tmp_path: Path, policy: str) -> None:
-    config = PolicyTrainingConfig(representation="gt_3d", policy=policy, steps=12, sequence_length=4)
+@pytest.mark.parametrize(
+    ("policy", "representation", "noise"),
+    [("mlp", "gt_3d", {}), ("lstm", "gt_3d", {}), ("mlp", "gt_2d", {"keypoints_px": 2.0})],
+)
+def test_an_interrupted_policy_run_resumes_exactly(
+    reach_episodes: list[Path], tmp_path: Path, policy: str, representation: str, noise: dict[str, float]
+) -> None:
+    config = PolicyTrainingConfig(
+        representation=representation, policy=policy, steps=12, sequence_length=4, noise=NoiseConfig(**noise)
+    )
     straight = train_policy(config, reach_episodes[:1], [], tmp_path / "straight")
     saved: dict[str, Any] = {}
 
