@@ -170,4 +170,6 @@ class PolicyTrainingConfig(BaseModel):
             name += "[e2e]" if self.ae_finetune else ""
         if not self.noise.enabled:
             name += "[no-noise]"
+        elif self.noise.keypoints_px > 0:
+            name += f"[keypoint-noise {self.noise.keypoints_px:g}px]"
         return f"{name}/{self.policy}"
