@@ -171,5 +171,5 @@ class PolicyTrainingConfig(BaseModel):
         if not self.noise.enabled:
             name += "[no-noise]"
         elif self.noise.keypoints_px > 0:
-            name += f"[keypoint-noise {self.noise.keypoints_px:g}px]"
+            name += f"[keypoint-noise-{self.noise.keypoints_px:g}px]"
         return f"{name}/{self.policy}"

@@ -64,7 +64,7 @@ def test_keypoint_noise_is_as_wide_as_asked_in_camera_pixels() -> None:
     assert abs(pixels.mean()) < 0.01
     with pytest.raises(ValueError, match="even length"):
         keypoint_noise((4, 3), 320, 240, 1.0, np.random.default_rng(0))
-    assert PolicyTrainingConfig(noise=NoiseConfig(keypoints_px=1.0)).method == "dd_2d[keypoint-noise 1px]/mlp"
+    assert PolicyTrainingConfig(noise=NoiseConfig(keypoints_px=1.0)).method == "dd_2d[keypoint-noise-1px]/mlp"
     with pytest.raises(ValueError, match="keypoints_px is for 2D keypoints"):
         PolicyTrainingConfig(representation="dd_3d", noise=NoiseConfig(keypoints_px=1.0))
 
