@@ -132,8 +132,8 @@ class _Fitter:
         noise = self.config.noise if rng is not None else None
         o_robot, action = data.robot_and_action(idx, rng, noise)
         z = _z(self.parts.representation, data.features(idx))
-        if noise is not None and noise.enabled and noise.keypoints_px > 0:
-            assert rng is not None
+        if rng is not None and self.config.noise.enabled and self.config.noise.keypoints_px > 0:
+            noise = self.config.noise
             shift = keypoint_noise(tuple(z.shape), data.camera.width, data.camera.height, noise.keypoints_px, rng)
             z = z + torch.from_numpy(shift).to(z)
         x = torch.cat([self.norm.apply("z", z), self.norm.apply("o_robot", torch.from_numpy(o_robot).float())], -1)

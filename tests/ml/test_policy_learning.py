@@ -69,6 +69,33 @@ def test_keypoint_noise_is_as_wide_as_asked_in_camera_pixels() -> None:
         PolicyTrainingConfig(representation="dd_3d", noise=NoiseConfig(keypoints_px=1.0))
 
 
+def test_training_batches_carry_the_keypoint_noise_and_held_out_batches_do_not(reach_episodes: list[Path]) -> None:
+    from ml.policy import Normalization
+    from ml.policy_training import _Fitter, _Parts
+    from ml.representations import GroundTruthPoints
+
+    still_hand = NoiseConfig(translation_m=0.0, rotation_deg=0.0, gripper_m=0.0, keypoints_px=2.0)
+    config = PolicyTrainingConfig(representation="gt_2d", noise=still_hand).resolve()
+    data = _dataset(reach_episodes)
+    representation = GroundTruthPoints(GT_2D, 16)
+    everything = np.arange(len(data))
+    o_robot, action = data.robot_and_action(everything)
+    z = representation(data.features(everything)).numpy()
+    norm = Normalization.fit(o_robot=o_robot, z=z, action=action)
+    fitter = _Fitter(config, _Parts(representation, torch.nn.Linear(45, 7)), norm)
+    noisy, target = fitter._inputs(data, everything, np.random.default_rng(0))
+    clean, clean_target = fitter._inputs(data, everything, None)
+    torch.testing.assert_close(noisy[:, 32:], clean[:, 32:])  # o_robot: the hand noise is off here
+    torch.testing.assert_close(target, clean_target)
+    _, z_std = norm.tensors("z", noisy)
+    pixels = (
+        ((noisy[:, :32] - clean[:, :32]) * z_std).reshape(-1, 16, 2)
+        / 2
+        * torch.tensor([data.camera.width, data.camera.height])
+    )
+    assert pixels.std().item() == pytest.approx(2.0, rel=0.05)
+
+
 def test_the_loss_matches_a_hand_computation() -> None:
     predicted = torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.0, 0.02, 0.05]])
     target = torch.tensor([[0.0, 0.0, -0.02, 0.0, 0.0, 0.0, 0.05]])
