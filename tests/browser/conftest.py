@@ -22,6 +22,7 @@ from server.bench.browser import CHROMIUM, CHROMIUM_ARGS
 from tests.server.test_serve import free_port
 
 REPO = Path(__file__).resolve().parents[2]
+ACTION_TIMEOUT_MS = 120_000
 
 
 @pytest.fixture(scope="session")
@@ -37,8 +38,13 @@ def browser() -> Iterator[Browser]:
 
 @pytest.fixture
 def page(browser: Browser) -> Iterator[Page]:
-    """A fresh browser context and page; console errors fail the test."""
+    """A fresh browser context and page; console errors fail the test.
+
+    Actions wait up to ACTION_TIMEOUT_MS (Playwright's default is 30 s): on a loaded 2-core machine the software-
+    rendered 3D view can hold the page's main thread for tens of seconds while a scene loads, and a click waits.
+    """
     context = browser.new_context(viewport={"width": 1280, "height": 900})
+    context.set_default_timeout(ACTION_TIMEOUT_MS)
     tab = context.new_page()
     errors: list[str] = []
     tab.on("pageerror", lambda exc: errors.append(str(exc)))

@@ -11,7 +11,7 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, Page
 
-from tests.browser.conftest import LiveServer, screenshot, start_server, stop_server
+from tests.browser.conftest import ACTION_TIMEOUT_MS, LiveServer, screenshot, start_server, stop_server
 from tests.server.test_serve import free_port
 
 pytestmark = pytest.mark.slow
@@ -46,17 +46,26 @@ def open_app(page: Page, url: str) -> None:
             time.sleep(1)
 
 
+def status(page: Page) -> str:
+    """The teleop panel's status line (task, time, who controls, hand pose, motion)."""
+    return page.get_by_text("controlled by").first.inner_text()
+
+
 def hand(page: Page) -> tuple[float, float, float]:
-    text = page.get_by_text("controlled by").first.inner_text()
+    text = status(page)
     match = HAND.search(text)
     assert match, text
     return float(match[1]), float(match[2]), float(match[3])
 
 
-def wait_for(check: Callable[[], bool], what: str, timeout_s: float = 60.0) -> None:
+def wait_for(
+    check: Callable[[], bool], what: str, timeout_s: float = 120.0, shown: Callable[[], str] | None = None
+) -> None:
+    """Poll `check`; on timeout say what the page showed (`shown`)."""
     deadline = time.monotonic() + timeout_s
     while not check():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}" + (f"; the page showed: {shown()!r}" if shown else ""))
         time.sleep(0.2)
 
 
@@ -71,30 +80,31 @@ def test_teleoperate_record_save_and_find_the_episode_in_the_api(
     open_app(page, url)
     plus_x = page.get_by_role("button", name="+x", exact=True)
     plus_x.wait_for(timeout=120_000)
-    wait_for(lambda: "controlled by you" in page.get_by_text("controlled by").first.inner_text(), "control")
+    wait_for(lambda: "controlled by you" in status(page), "control", shown=lambda: status(page))
     x0, y0, _ = hand(page)
 
     for _ in range(6):  # buttons: each press moves the target 1 cm
         plus_x.click()
         time.sleep(0.1)
-    wait_for(lambda: hand(page)[0] > x0 + 0.04, "the hand to move in +x")
+    wait_for(lambda: hand(page)[0] > x0 + 0.04, "the hand to move in +x", shown=lambda: status(page))
     _, y1, _ = hand(page)
     assert abs(y1 - y0) < 0.01
-    wait_for(lambda: "holding still" in page.get_by_text("controlled by").first.inner_text(), "the arm to hold")
+    wait_for(lambda: "holding still" in status(page), "the arm to hold", shown=lambda: status(page))
     screenshot(page, screenshot_dir, "teleop_moved_plus_x")
 
     page.mouse.click(400, 450)  # focus the page, away from any input
     for _ in range(4):  # keys: J is +y
         page.keyboard.press("j")
         time.sleep(0.1)
-    wait_for(lambda: hand(page)[1] > y1 + 0.02, "the J key to move the hand in +y")
+    wait_for(lambda: hand(page)[1] > y1 + 0.02, "the J key to move the hand in +y", shown=lambda: status(page))
 
     # A second browser watches: it sees the same arm, its controls are off until it takes control.
     watcher_context = browser.new_context(viewport={"width": 1280, "height": 900})
+    watcher_context.set_default_timeout(ACTION_TIMEOUT_MS)
     watcher = watcher_context.new_page()
     open_app(watcher, url)
     watcher.get_by_role("button", name="+x", exact=True).wait_for(timeout=60_000)
-    wait_for(lambda: "controlled by client" in watcher.get_by_text("controlled by").first.inner_text(), "watching")
+    wait_for(lambda: "controlled by client" in status(watcher), "watching", shown=lambda: status(watcher))
     assert watcher.get_by_role("button", name="+x", exact=True).is_disabled()
     assert abs(hand(watcher)[0] - hand(page)[0]) < 0.01
     screenshot(watcher, screenshot_dir, "teleop_watcher")
