@@ -18,6 +18,11 @@ NAMING_CONVENTION = {
 }
 
 
+# Ids are never reused: a deleted job's, episode's or evaluation's id is not handed to a new row (SQLite would
+# otherwise reuse the highest id after its row is deleted; PostgreSQL's sequences never do).
+NEVER_REUSE_IDS: dict[str, Any] = {"sqlite_autoincrement": True}
+
+
 def utcnow() -> datetime:
     """Timezone-aware current time in UTC."""
     return datetime.now(UTC)

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import inspect, select, text
+from sqlalchemy import delete, func, inspect, select, text
+from sqlalchemy.exc import IntegrityError
 
 import server.db.models  # noqa: F401
 from server.db.base import Base
 from server.db.engine import Database
 from server.db.migrate import current_revision, upgrade
-from server.db.models import Task
+from server.db.models import Artifact, Job, JobDependency, Task
 
 
 def test_models_and_migrations_agree(database_url: str) -> None:
@@ -41,3 +45,60 @@ def test_sqlite_pragmas(tmp_path: object) -> None:
         assert conn.execute(text("PRAGMA journal_mode")).scalar() == "wal"
         assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
         assert conn.execute(text("PRAGMA busy_timeout")).scalar() == 30000
+
+
+def test_a_deleted_rows_id_is_never_given_to_a_new_row(db: Database) -> None:
+    with db.write() as s:
+        jobs = [Job(kind="count"), Job(kind="count")]
+        s.add_all(jobs)
+        s.flush()
+        last = jobs[-1].id
+        s.delete(jobs[-1])
+    with db.write() as s:
+        new = Job(kind="count")
+        s.add(new)
+        s.flush()
+        assert new.id > last
+
+
+def test_the_sqlite_rebuild_keeps_every_row_and_link_and_stops_reusing_ids(tmp_path: Path) -> None:
+    """A database made at the first revision, with jobs, a dependency and an artifact, upgraded in place."""
+    db = Database.from_url(f"sqlite:///{tmp_path}/old.db")
+    upgrade(db.engine, "0001")
+    with db.write() as s:
+        parent, child, last = Job(kind="count"), Job(kind="count"), Job(kind="count")
+        s.add_all([parent, child, last])
+        s.flush()
+        s.add(JobDependency(job_id=child.id, parent_id=parent.id))
+        s.add(Artifact(job_id=parent.id, kind="log", path="jobs/1/log.txt"))
+        ids = (parent.id, child.id, last.id)
+    with db.write() as s:  # at 0001, SQLite hands the highest id out again once its row is gone
+        s.execute(delete(Job).where(Job.id == ids[2]))
+
+    upgrade(db.engine)
+
+    assert current_revision(db.engine) == "0002"
+    with db.read() as s:
+        assert s.scalars(select(Job.id).order_by(Job.id)).all() == [ids[0], ids[1]]
+        assert s.execute(select(JobDependency.job_id, JobDependency.parent_id)).all() == [(ids[1], ids[0])]
+        assert s.scalars(select(Artifact.job_id)).all() == [ids[0]]
+    with db.write() as s:
+        new = Job(kind="count")
+        s.add(new)
+        s.flush()
+        assert new.id == ids[1] + 1  # the sequence starts after the rows kept; ids deleted before cannot be known
+        s.delete(new)
+    with db.write() as s:
+        newer = Job(kind="count")
+        s.add(newer)
+        s.flush()
+        assert newer.id == ids[1] + 2
+    with db.engine.connect() as conn:  # foreign keys are enforced again, and cascade as before
+        assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
+    with pytest.raises(IntegrityError), db.write() as s:
+        s.add(JobDependency(job_id=ids[0], parent_id=10_000))
+    with db.write() as s:
+        s.execute(delete(Job).where(Job.id == ids[0]))
+    with db.read() as s:
+        assert s.scalar(select(func.count()).select_from(JobDependency)) == 0
+        assert s.scalars(select(Artifact.job_id)).all() == [None]

@@ -5,12 +5,13 @@ from __future__ import annotations
 from sqlalchemy import Enum, Float, ForeignKey, Integer, String
 from sqlalchemy.orm import Mapped, mapped_column
 
-from server.db.base import Base, TimestampMixin
+from server.db.base import NEVER_REUSE_IDS, Base, TimestampMixin
 from server.db.models.enums import EpisodeSource, EpisodeSplit, EpisodeStatus
 
 
 class Episode(TimestampMixin, Base):
     __tablename__ = "episodes"
+    __table_args__ = NEVER_REUSE_IDS
 
     id: Mapped[int] = mapped_column(primary_key=True)
     task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id", ondelete="RESTRICT"), index=True)

@@ -7,11 +7,12 @@ from typing import Any
 from sqlalchemy import Float, ForeignKey, Integer, String
 from sqlalchemy.orm import Mapped, mapped_column
 
-from server.db.base import Base, TimestampMixin
+from server.db.base import NEVER_REUSE_IDS, Base, TimestampMixin
 
 
 class Evaluation(TimestampMixin, Base):
     __tablename__ = "evaluations"
+    __table_args__ = NEVER_REUSE_IDS
 
     id: Mapped[int] = mapped_column(primary_key=True)
     task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id", ondelete="RESTRICT"), index=True)

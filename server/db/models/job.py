@@ -8,13 +8,13 @@ from typing import Any
 from sqlalchemy import Enum, Float, Index, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
-from server.db.base import Base, TimestampMixin
+from server.db.base import NEVER_REUSE_IDS, Base, TimestampMixin
 from server.db.models.enums import JobStatus
 
 
 class Job(TimestampMixin, Base):
     __tablename__ = "jobs"
-    __table_args__ = (Index("ix_jobs_claim", "status", "priority", "id"),)
+    __table_args__ = (Index("ix_jobs_claim", "status", "priority", "id"), NEVER_REUSE_IDS)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     kind: Mapped[str] = mapped_column(String(64), index=True)

@@ -7,12 +7,12 @@ from datetime import datetime
 from sqlalchemy import Float, ForeignKey, Index, Integer, String
 from sqlalchemy.orm import Mapped, mapped_column
 
-from server.db.base import Base, utcnow
+from server.db.base import NEVER_REUSE_IDS, Base, utcnow
 
 
 class Metric(Base):
     __tablename__ = "metrics"
-    __table_args__ = (Index("ix_metrics_series", "job_id", "name", "step"),)
+    __table_args__ = (Index("ix_metrics_series", "job_id", "name", "step"), NEVER_REUSE_IDS)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))

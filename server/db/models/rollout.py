@@ -5,11 +5,12 @@ from __future__ import annotations
 from sqlalchemy import Float, ForeignKey, Integer, String
 from sqlalchemy.orm import Mapped, mapped_column
 
-from server.db.base import Base, TimestampMixin
+from server.db.base import NEVER_REUSE_IDS, Base, TimestampMixin
 
 
 class Rollout(TimestampMixin, Base):
     __tablename__ = "rollouts"
+    __table_args__ = NEVER_REUSE_IDS
 
     id: Mapped[int] = mapped_column(primary_key=True)
     evaluation_id: Mapped[int] = mapped_column(ForeignKey("evaluations.id", ondelete="CASCADE"), index=True)

@@ -7,12 +7,13 @@ from typing import Any
 from sqlalchemy import Enum, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
-from server.db.base import Base, TimestampMixin
+from server.db.base import NEVER_REUSE_IDS, Base, TimestampMixin
 from server.db.models.enums import TaskKind
 
 
 class Task(TimestampMixin, Base):
     __tablename__ = "tasks"
+    __table_args__ = NEVER_REUSE_IDS
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(100), unique=True)
