@@ -21,7 +21,18 @@ from ml.descriptor_cache import describe
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet, inference_net
 from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, ROBOT, camera_from_json, camera_to_json, normalize_uv
+from ml.policy_data import (
+    DEPTH,
+    DES,
+    GT_2D,
+    GT_3D,
+    RGB,
+    ROBOT,
+    SECOND,
+    camera_from_json,
+    camera_to_json,
+    normalize_uv,
+)
 from ml.policy_nets import LSTMPolicy, LSTMState, MLPPolicy
 from ml.robot_cells import robot_cells
 from sim.atomic_io import atomic_open
@@ -104,6 +115,7 @@ class PolicyModel:
     control_rate_hz: float
     descriptor_net: DenseDescriptorNet | None = None  # frozen network computing `des` (fixed / optimize)
     descriptor_model_path: Path | None = None
+    second_camera: CameraSpec | None = None  # `second_camera`: its fields come as "second/..." (ml.policy_data)
 
     def action(self, batch: dict[str, Tensor], o_robot: Tensor, state: LSTMState | None = None) -> Any:
         """Normalized inputs -> de-normalized action; (B, T, ...) and a state for the LSTM."""
@@ -172,6 +184,7 @@ def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
         frozen_net = load_descriptor_model(descriptor_path, device).net
     init = payload.get("representation_init", {})
     representation, net = build_policy_parts(config, camera, init, frozen_net, len(normalization.stats["z"][0]))
+    second_camera = camera_from_json(init["second_camera"]) if "second_camera" in init else None
     representation.load_state_dict(payload["representation"])
     net.load_state_dict(payload["net"])
     representation.eval()
@@ -186,6 +199,7 @@ def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
         control_rate_hz=float(payload.get("control_rate_hz", 10.0)),
         descriptor_net=inference_net(frozen_net) if frozen_net is not None and config.frozen_descriptors else None,
         descriptor_model_path=descriptor_path,
+        second_camera=second_camera,
     )
 
 
@@ -230,27 +244,27 @@ class Policy:
             if GT_2D in self._needs:
                 uv = normalize_uv(project(points_W, cam.K, cam.X_WC), cam.width, cam.height)
                 batch[GT_2D] = torch.tensor(uv[None], dtype=torch.float32)
+        views = [("", cam)] + ([(SECOND, self.model.second_camera)] if self.model.second_camera is not None else [])
         if RGB in self._needs or DEPTH in self._needs:
-            if cam.name not in obs.cameras:
-                raise RuntimeError(f"the policy needs the images of camera {cam.name!r}; the observation has none")
-            frame = obs.cameras[cam.name]
-            if frame.rgb.shape[:2] != (cam.height, cam.width):
-                raise RuntimeError(
-                    f"camera {cam.name!r} gives {frame.rgb.shape[1]}x{frame.rgb.shape[0]} images; the policy was "
-                    f"trained on {cam.width}x{cam.height}"
-                )
-            batch[RGB] = torch.from_numpy(frame.rgb).permute(2, 0, 1)[None].float() / 255.0
-            batch[DEPTH] = torch.from_numpy(frame.depth_mm.astype(np.float32) / 1000.0)[None]
+            for prefix, view in views:
+                frame = _camera_frame(obs, view)
+                batch[prefix + RGB] = torch.from_numpy(frame.rgb).permute(2, 0, 1)[None].float() / 255.0
+                batch[prefix + DEPTH] = torch.from_numpy(frame.depth_mm.astype(np.float32) / 1000.0)[None]
         if self.model.descriptor_net is not None:
-            # bfloat16 only for the network; the keypoints' distances (|f|^2 - 2 f.d + |d|^2) need float32.
+            # Both cameras in one batch. bfloat16 only for the network; the keypoints' distances
+            # (|f|^2 - 2 f.d + |d|^2) need float32.
+            rgb = torch.cat([batch[prefix + RGB] for prefix, _ in views])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
-                des = describe(self.model.descriptor_net, batch[RGB], self.model.config.descriptor_resolution)
-            batch[DES] = des.float()
+                des = describe(self.model.descriptor_net, rgb, self.model.config.descriptor_resolution).float()
+            for i, (prefix, _) in enumerate(views):
+                batch[prefix + DES] = des[i : i + 1]
         if ROBOT in self._needs:
-            frame = obs.cameras[cam.name]
             hw = (int(batch[DES].shape[-2]), int(batch[DES].shape[-1]))
             X_WE, width = obs.X_WE.GetAsMatrix4()[None], np.array([obs.gripper_width_m])
-            batch[ROBOT] = torch.from_numpy(robot_cells(frame.depth_mm[None], cam.K, cam.X_WC, X_WE, width, hw))
+            for prefix, view in views:
+                depth = obs.cameras[view.name].depth_mm[None]
+                cells = robot_cells(depth, view.K, view.X_WC, X_WE, width, hw)
+                batch[prefix + ROBOT] = torch.from_numpy(cells)
         return batch
 
     @torch.inference_mode()
@@ -268,6 +282,19 @@ class Policy:
         goal, width = self._goal
         phase = ((self._step - 1) % self.stride + 1) / self.stride
         return action_from_setpoint(obs.X_WE, _interpolate(self._start, goal, phase), width)
+
+
+def _camera_frame(obs: Observation, cam: CameraSpec) -> Any:
+    """The observation's frame of camera `cam`, checked against the size the policy was trained on."""
+    if cam.name not in obs.cameras:
+        raise RuntimeError(f"the policy needs the images of camera {cam.name!r}; the observation has none")
+    frame = obs.cameras[cam.name]
+    if frame.rgb.shape[:2] != (cam.height, cam.width):
+        raise RuntimeError(
+            f"camera {cam.name!r} gives {frame.rgb.shape[1]}x{frame.rgb.shape[0]} images; the policy was "
+            f"trained on {cam.width}x{cam.height}"
+        )
+    return frame
 
 
 def _interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransform:

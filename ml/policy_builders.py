@@ -9,9 +9,15 @@ from torch import nn
 
 from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
 from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import GT_2D, GT_3D
+from ml.policy_data import GT_2D, GT_3D, camera_from_json, camera_to_json
 from ml.policy_nets import LSTMPolicy, MLPPolicy, make_policy_net
-from ml.representations import ChannelKeypoints, DescriptorKeypoints, FeaturePoints, GroundTruthPoints
+from ml.representations import (
+    ChannelKeypoints,
+    DescriptorKeypoints,
+    FeaturePoints,
+    GroundTruthPoints,
+    TwoCameraKeypoints,
+)
 from ml.spatial_softmax_net import SpatialSoftmaxEncoder
 from sim.commands import O_ROBOT_DIM
 from sim.station import CameraSpec
@@ -31,11 +37,13 @@ def make_representation(
     descriptor_net: DenseDescriptorNet | None = None,
     descriptor_set: torch.Tensor | None = None,
     encoder: SpatialSoftmaxEncoder | None = None,
+    second_camera: CameraSpec | None = None,
+    second_descriptor_set: torch.Tensor | None = None,
 ) -> nn.Module:
     """The representation module a (resolved) config trains, with `init_args` recording how to rebuild it.
 
-    dd_* need the descriptor network (and, except for pretrained_channels, the descriptor set); ae needs the
-    pre-trained encoder.
+    dd_* need the descriptor network (and, except for pretrained_channels, the descriptor set; with
+    `second_camera` also that camera and its descriptor set); ae needs the pre-trained encoder.
     """
     rep = config.representation
     init: dict[str, Any] = {}
@@ -52,20 +60,14 @@ def make_representation(
             if descriptor_set is None:
                 raise ValueError(f"{rep} needs a descriptor set")
             init["descriptor_set_shape"] = list(descriptor_set.shape)
-            if config.eta is None:
-                raise ValueError("eta is unset: resolve the config first")
-            module = DescriptorKeypoints(
-                descriptor_set,
-                config.eta,
-                config.descriptor_mode,
-                three_d=rep == "dd_3d",
-                camera_K=torch.as_tensor(camera.K),
-                camera_X_WC=torch.as_tensor(camera.X_WC),
-                image_hw=(camera.height, camera.width),
-                net=descriptor_net if config.descriptor_mode == "dense" else None,
-                resolution=config.descriptor_resolution,
-                exclude_robot=bool(config.exclude_robot),  # None in policies saved before the option
-            )
+            module = _descriptor_keypoints(config, camera, descriptor_net, descriptor_set)
+            if config.second_camera is not None:
+                if second_camera is None or second_descriptor_set is None:
+                    raise ValueError(f"second_camera {config.second_camera!r} needs that camera and its descriptor set")
+                init["second_camera"] = camera_to_json(second_camera)
+                init["second_descriptor_set_shape"] = list(second_descriptor_set.shape)
+                second = _descriptor_keypoints(config, second_camera, descriptor_net, second_descriptor_set)
+                module = TwoCameraKeypoints(module, second)
     elif rep == "e2e_resnet34":
         module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("auto")))
     elif rep == "e2e":
@@ -78,6 +80,25 @@ def make_representation(
         raise ValueError(f"unknown representation {rep!r}")
     module.init_args = init
     return module
+
+
+def _descriptor_keypoints(
+    config: PolicyTrainingConfig, camera: CameraSpec, net: DenseDescriptorNet, descriptor_set: torch.Tensor
+) -> DescriptorKeypoints:
+    if config.eta is None:
+        raise ValueError("eta is unset: resolve the config first")
+    return DescriptorKeypoints(
+        descriptor_set,
+        config.eta,
+        config.descriptor_mode,
+        three_d=config.representation == "dd_3d",
+        camera_K=torch.as_tensor(camera.K),
+        camera_X_WC=torch.as_tensor(camera.X_WC),
+        image_hw=(camera.height, camera.width),
+        net=net if config.descriptor_mode == "dense" else None,
+        resolution=config.descriptor_resolution,
+        exclude_robot=bool(config.exclude_robot),  # None in policies saved before the option
+    )
 
 
 def make_net(config: PolicyTrainingConfig, z_dim: int) -> MLPPolicy | LSTMPolicy:
@@ -100,9 +121,11 @@ def build_policy_parts(
             net = DenseDescriptorNet(DescriptorNetConfig.model_validate({**init["network"], "pretrained": "none"}))
         if "descriptor_set_shape" in init:
             descriptor_set = torch.zeros(*init["descriptor_set_shape"])
+    second_camera = camera_from_json(init["second_camera"]) if "second_camera" in init else None
+    second_set = torch.zeros(*init["second_descriptor_set_shape"]) if "second_descriptor_set_shape" in init else None
     encoder = SpatialSoftmaxEncoder(feature_points=config.keypoints) if config.representation == "ae" else None
     if config.representation == "e2e_resnet34":
         rep: nn.Module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("none")))
     else:
-        rep = make_representation(config, camera, net, descriptor_set, encoder)
+        rep = make_representation(config, camera, net, descriptor_set, encoder, second_camera, second_set)
     return rep, make_net(config, z_dim)

@@ -103,6 +103,11 @@ class PolicyTrainingConfig(BaseModel):
         "softmax of dd_2d / dd_3d (fixed or optimized descriptor set).",
     )
     camera: str | None = Field(default=None, description="The policy's camera (default: the first).")
+    second_camera: str | None = Field(
+        default=None,
+        description="A second camera for dd_2d / dd_3d with a fixed or optimized descriptor set: the keypoints of "
+        "its own descriptor set (sampled from the same reference frame) follow the first camera's in z.",
+    )
     image_size: tuple[int, int] | None = Field(
         default=None, description="(width, height) images are resized to for ae / e2e (default: as recorded)."
     )
@@ -133,6 +138,13 @@ class PolicyTrainingConfig(BaseModel):
             raise ValueError("descriptor_mode 'pretrained_channels' goes with representation 'dd_2d'")
         if self.noise.keypoints_px > 0 and self.representation in THREE_D:
             raise ValueError(f"noise.keypoints_px is for 2D keypoints; {self.representation} gives 3D points")
+        if self.second_camera is not None and not self.frozen_descriptors:
+            raise ValueError(
+                "second_camera goes with dd_2d / dd_3d and a fixed or optimized descriptor set "
+                f"(got {self.representation} with descriptor_mode {self.descriptor_mode!r})"
+            )
+        if self.second_camera is not None and self.second_camera == self.camera:
+            raise ValueError(f"second_camera {self.second_camera!r} is the policy's camera; name another")
         if self.exclude_robot and not self.frozen_descriptors:
             raise ValueError(
                 "exclude_robot goes with dd_2d / dd_3d and a fixed or optimized descriptor set "
@@ -165,6 +177,8 @@ class PolicyTrainingConfig(BaseModel):
         name = self.representation
         if self.uses_descriptors and self.descriptor_mode != "optimize":
             name += f"[{self.descriptor_mode}]"
+        if self.second_camera is not None:
+            name += "[2-cameras]"
         if self.representation == "ae":
             name += "[mask]" if self.ae_masked else ""
             name += "[e2e]" if self.ae_finetune else ""

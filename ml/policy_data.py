@@ -27,6 +27,12 @@ from sim.station import CameraSpec
 GT_3D, GT_2D, RGB, DEPTH, MASK, DES = "gt_3d", "gt_2d", "rgb", "depth_m", "mask", "des"
 ROBOT = "robot"  # the cells of the descriptor images that see the robot (ml.robot_cells)
 Z = "z"  # the representation itself, precomputed when nothing in it is trained
+SECOND = "second/"  # prefix of the second camera's fields (`second_camera`): "second/des", "second/robot"
+
+
+def second_view(batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The second camera's fields of a batch, under their plain names."""
+    return {name.removeprefix(SECOND): value for name, value in batch.items() if name.startswith(SECOND)}
 
 
 class PolicyDataError(ValueError):
@@ -85,6 +91,7 @@ class PolicyEpisode:
     mask: np.ndarray | None = None  # (T, H, W) bool, the object's pixels (ground truth)
     des: np.ndarray | None = None  # (T, D, h, w) float32, coarse descriptor images
     robot: np.ndarray | None = None  # (T, h, w) bool, the cells of `des` that see the robot
+    second: PolicyEpisode | None = None  # the same episode seen by the second camera (`second_camera`)
 
     def __len__(self) -> int:
         return len(self.X_WE)
@@ -193,6 +200,10 @@ class PolicyDataset:
             arrays = [getattr(e, name) for e in episodes]
             if all(a is not None for a in arrays):
                 self._fields[name] = cat(arrays)
+            seconds = [None if e.second is None else getattr(e.second, name) for e in episodes]
+            if all(a is not None for a in seconds):
+                self._fields[SECOND + name] = cat(seconds)
+        self.second_camera = episodes[0].second.camera if episodes[0].second is not None else None
 
     def __len__(self) -> int:
         return len(self.X_WE)
@@ -235,9 +246,10 @@ class PolicyDataset:
         out: dict[str, Tensor] = {}
         for name, array in self._fields.items():
             values = array[idx]
-            if name == RGB:
+            kind = name.removeprefix(SECOND)
+            if kind == RGB:
                 out[name] = torch.from_numpy(values).permute(0, 3, 1, 2).float() / 255.0
-            elif name in (MASK, ROBOT):
+            elif kind in (MASK, ROBOT):
                 out[name] = torch.from_numpy(values)
             else:
                 out[name] = torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))

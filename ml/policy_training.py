@@ -185,20 +185,36 @@ def _load(
 ) -> PolicyDataset:
     needs = needs_for(config)
     episodes = [load_policy_episode(p, config.camera, needs, image_size) for p in paths]
+    if config.second_camera is not None:
+        for e in episodes:
+            e.second = load_policy_episode(e.path, config.second_camera, needs, image_size)
+            if e.second.camera.name == e.camera.name:
+                raise ValueError(f"second_camera {config.second_camera!r} is the policy's camera; name another")
     if descriptor_net is not None:
         assert descriptor_sha is not None
         for e in episodes:
-            assert e.rgb is not None
-            e.des = cached_descriptors(
-                descriptor_net, descriptor_sha, e.path, e.camera.name, e.rgb, cache_dir, config.descriptor_resolution
-            )
-            e.rgb = None  # the frozen network never runs during training
-            if config.exclude_robot:
-                e.robot = episode_robot_cells(e.path, e.camera.name, (int(e.des.shape[-2]), int(e.des.shape[-1])))
-    sizes = {(e.camera.name, e.camera.width, e.camera.height) for e in episodes}
-    if len(sizes) > 1:
-        raise ValueError(f"the episodes' policy cameras differ: {sorted(sizes)}")
+            for view in (e, e.second):
+                if view is not None:
+                    _describe_view(view, descriptor_net, descriptor_sha, cache_dir, config)
+    for cameras in ([e.camera for e in episodes], [e.second.camera for e in episodes if e.second is not None]):
+        sizes = {(c.name, c.width, c.height) for c in cameras}
+        if len(sizes) > 1:
+            raise ValueError(f"the episodes' policy cameras differ: {sorted(sizes)}")
     return PolicyDataset(episodes, stride=stride)
+
+
+def _describe_view(
+    view: PolicyEpisode, net: DenseDescriptorNet, sha: str, cache_dir: Path | None, config: PolicyTrainingConfig
+) -> None:
+    """Replace one camera's images of an episode by their (cached) descriptor images, and its robot cells."""
+    assert view.rgb is not None
+    view.des = cached_descriptors(
+        net, sha, view.path, view.camera.name, view.rgb, cache_dir, config.descriptor_resolution
+    )
+    view.rgb = None  # the frozen network never runs during training
+    if config.exclude_robot:
+        hw = (int(view.des.shape[-2]), int(view.des.shape[-1]))
+        view.robot = episode_robot_cells(view.path, view.camera.name, hw)
 
 
 def train_policy(
@@ -247,13 +263,16 @@ def train_policy(
     held_out = _load(eval_paths, cfg, stride, frozen_net, sha, cache_dir, image_size) if eval_paths else None
     hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
 
-    d_set = None
+    d_set = second_set = None
     tracking: dict[str, float] | None = None
     if cfg.uses_descriptors and cfg.descriptor_mode != "pretrained_channels":
         if descriptor_set is not None:
             d_set = torch.as_tensor(descriptor_set, dtype=torch.float32)
+            second_set = d_set.clone() if cfg.second_camera is not None else None  # descriptors are view-invariant
         elif resume is not None:
             d_set = torch.as_tensor(resume["descriptor_set"], dtype=torch.float32)
+            if resume.get("second_descriptor_set") is not None:
+                second_set = torch.as_tensor(resume["second_descriptor_set"], dtype=torch.float32)
         else:
             first = train.episodes[0]
             frame = reference_frame_index(cfg, len(first))
@@ -264,6 +283,9 @@ def train_policy(
                 rgb = first.rgb[frame : frame + 1]
                 reference = episode_descriptors(descriptor_net, rgb, cfg.descriptor_resolution)[0]
             d_set, reference_uv = _reference_descriptor_set(reference, frame, first, cfg)
+            if first.second is not None:
+                assert first.second.des is not None, "a second camera goes with a frozen network"
+                second_set, _ = _reference_descriptor_set(first.second.des[frame], frame, first.second, cfg)
             if first.des is not None and cfg.representation == "dd_2d":
                 check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
                 tracking = _keypoint_tracking(cfg, check, first, frame, reference_uv, d_set)
@@ -275,7 +297,9 @@ def train_policy(
     pretrain_steps = cfg.ae_pretrain_steps if cfg.representation == "ae" else 0  # counted in the progress
     if cfg.representation == "ae":
         encoder = _pretrain_autoencoder(cfg, train, resume, hooks, pretrain_steps + cfg.steps)
-    representation = make_representation(cfg, train.camera, descriptor_net, d_set, encoder)
+    representation = make_representation(
+        cfg, train.camera, descriptor_net, d_set, encoder, train.second_camera, second_set
+    )
     if resume is not None:
         representation.load_state_dict(resume["representation"])
         normalization = Normalization.from_json(resume["normalization"], Path("checkpoint"))
@@ -314,6 +338,7 @@ def train_policy(
             "torch_rng": torch.get_rng_state(),
             "normalization": normalization.to_json(),
             "descriptor_set": None if d_set is None else d_set.tolist(),
+            "second_descriptor_set": None if second_set is None else second_set.tolist(),
             "encoder": None if encoder is None else encoder.state_dict(),
         }
 
@@ -360,6 +385,7 @@ def train_policy(
         control_rate_hz=control_rate,
         descriptor_net=frozen_net,
         descriptor_model_path=descriptor_model_path if cfg.uses_descriptors else None,
+        second_camera=train.second_camera,
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     path = save_policy(model, out_dir / "policy.pt")

@@ -61,14 +61,15 @@ class RolloutRecord:
 
 
 def rollout_scenario(policy: Policy, task: str, disturbances: bool | None = None) -> Scenario:
-    """The task's scenario with only the policy's camera, at the policy's resolution."""
+    """The task's scenario with only the policy's camera(s), at the policy's resolution."""
     cam = policy.model.camera
     scenario = scenario_for_task(task, render=policy.uses_images)
     if policy.uses_images:
         scenario = scenario.with_resolution(cam.width, cam.height)
-        cameras = [c for c in scenario.cameras if c.name == cam.name]
-        if not cameras:
-            raise ValueError(f"the task's scenario has no camera {cam.name!r} for this policy")
+        names = [cam.name] + ([policy.model.second_camera.name] if policy.model.second_camera is not None else [])
+        cameras = [c for c in scenario.cameras if c.name in names]
+        if len(cameras) < len(names):
+            raise ValueError(f"the task's scenario lacks a camera of {names} for this policy")
         scenario = scenario.model_copy(update={"cameras": cameras})
     else:
         scenario = scenario.model_copy(update={"cameras": []})

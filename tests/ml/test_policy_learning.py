@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,7 @@ from ml.policy_config import NoiseConfig, PolicyTrainingConfig
 from ml.policy_data import GT_2D, GT_3D, RGB, PolicyDataset, Z, load_policy_episode
 from ml.policy_training import train_policy
 from ml.representations import DescriptorKeypoints, FeaturePoints
+from ml.rollouts import rollout_scenario
 from ml.spatial_softmax_net import SpatialSoftmaxEncoder
 from sim.commands import setpoint_from_action
 from sim.episode_store import EpisodeReader
@@ -309,6 +311,76 @@ def test_every_representation_trains_and_acts(
     if representation == "dd_3d":
         assert policy.last_keypoints.shape == (16, 3)  # world points, near the table
         assert np.all(np.abs(policy.last_keypoints[:, 2]) < 1.0)
+
+
+def test_a_second_cameras_keypoints_follow_the_first_cameras_in_z(
+    reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
+) -> None:
+    config = PolicyTrainingConfig(representation="dd_2d", steps=2, batch_size=2, second_camera="right")
+    assert config.resolve().exclude_robot and config.method == "dd_2d[2-cameras]/mlp"
+    result = train_policy(
+        config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
+    )
+    policy = load_policy(Path(str(result["model_path"])))
+    assert policy.model.camera.name == "left"
+    assert policy.model.second_camera is not None and policy.model.second_camera.name == "right"
+    scenario = rollout_scenario(policy, "reach_tr")
+    assert [c.name for c in scenario.cameras] == ["left", "right"]
+    sim = StationSim(scenario_for_task("reach_tr").with_resolution(160, 120))
+    sim.reset(ObjectConfig(0.0, 0.0, 0.0))
+    obs = sim.observe(render=True)
+    policy.select_action(obs)
+    both = policy.last_keypoints
+    assert both is not None and both.shape == (32, 2) and np.all(np.abs(both) <= 1.0)
+
+    # The right camera's image moves only the second half of z: show it the left image instead.
+    policy.reset()
+    policy.select_action(replace(obs, cameras={**obs.cameras, "right": obs.cameras["left"]}))
+    swapped = policy.last_keypoints
+    assert swapped is not None
+    np.testing.assert_allclose(swapped[:16], both[:16], atol=1e-6)
+    assert np.abs(swapped[16:] - both[16:]).max() > 0.01
+
+    with pytest.raises(RuntimeError, match="camera 'right'"):
+        policy.select_action(replace(obs, cameras={"left": obs.cameras["left"]}))
+
+
+def test_a_two_camera_run_resumes_exactly(
+    reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
+) -> None:
+    config = PolicyTrainingConfig(representation="dd_2d", steps=6, batch_size=2, second_camera="right")
+    common: dict[str, Any] = {"descriptor_model_path": descriptor_model_file, "cache_dir": tmp_path / "cache"}
+    straight = train_policy(config, reach_episodes[:1], [], tmp_path / "straight", **common)
+    saved: dict[str, Any] = {}
+
+    def stop_at_3(checkpoint: Any) -> None:
+        state = checkpoint()
+        if state["step"] == 3:
+            saved.update(state)
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        train_policy(config, reach_episodes[:1], [], tmp_path / "cut", hooks=TrainingHooks(check=stop_at_3), **common)
+    resumed = train_policy(config, reach_episodes[:1], [], tmp_path / "cut", resume=saved, **common)
+    a, b = (load_policy_model(Path(str(r["model_path"]))) for r in (straight, resumed))
+    for part in ("net", "representation"):
+        sa, sb = getattr(a, part).state_dict(), getattr(b, part).state_dict()
+        assert sa.keys() == sb.keys()
+        for key in sa:
+            torch.testing.assert_close(sa[key], sb[key], msg=f"{part}.{key}")
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ({"representation": "gt_2d"}, "second_camera goes with dd_2d / dd_3d"),
+        ({"representation": "dd_2d", "descriptor_mode": "dense"}, "second_camera goes with dd_2d / dd_3d"),
+        ({"representation": "dd_2d", "camera": "right"}, "is the policy's camera"),
+    ],
+)
+def test_a_second_camera_is_refused_where_it_cannot_work(extra: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        PolicyTrainingConfig(second_camera="right", **extra)
 
 
 @pytest.mark.parametrize("frame", [0, -1])
