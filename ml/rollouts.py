@@ -22,6 +22,7 @@ from sim.simulation import StationSim
 from sim.task_runtime import ObjectConfig
 
 KEYPOINTS_KEY = "policy/keypoints"
+KEYPOINT_CAMERAS_ATTR = "keypoint_cameras"  # the cameras the 2D keypoints belong to, in order, equal shares
 
 
 @dataclass
@@ -67,7 +68,7 @@ def rollout_scenario(policy: Policy, task: str, disturbances: bool | None = None
     if policy.uses_images:
         scenario = scenario.with_resolution(cam.width, cam.height)
         names = [cam.name] + ([policy.model.second_camera.name] if policy.model.second_camera is not None else [])
-        cameras = [c for c in scenario.cameras if c.name in names]
+        cameras = [c for name in names for c in scenario.cameras if c.name == name]  # in the policy's order
         if len(cameras) < len(names):
             raise ValueError(f"the task's scenario lacks a camera of {names} for this policy")
         scenario = scenario.model_copy(update={"cameras": cameras})
@@ -90,6 +91,7 @@ def run_rollouts(
     """Roll the policy out from each (index, configuration, seed); record each as an episode under `record_dir`."""
     policy = load_policy(policy_path)
     scenario = rollout_scenario(policy, task, disturbances)
+    keypoint_cameras = [c.name for c in scenario.cameras]  # the policy's camera, then its second camera
     sim = StationSim(scenario)
     records = []
     try:
@@ -109,7 +111,7 @@ def run_rollouts(
                 policy,
                 seed=seed,
                 record_to=path,
-                attrs={"source": "rollout", "policy": str(policy_path)},
+                attrs={"source": "rollout", "policy": str(policy_path), KEYPOINT_CAMERAS_ATTR: keypoint_cameras},
                 stop_when_done=False,
                 frame_extras=extras if path is not None else None,
             )

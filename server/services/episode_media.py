@@ -18,6 +18,7 @@ from server.errors import InvalidInputError, NotFoundError
 from sim.episode_store import EpisodeFormatError, EpisodeReader, partial_path_for
 
 KEYPOINTS_KEY = "policy/keypoints"  # as written by ml.rollouts (not imported: it pulls in torch)
+KEYPOINT_CAMERAS_ATTR = "keypoint_cameras"  # the cameras whose image coordinates the 2D keypoints are, in order
 SUMMARY_ATTRS = (
     "task",
     "source",
@@ -98,13 +99,21 @@ def keypoints_px(reader: EpisodeReader, cameras: dict[str, tuple[int, int]]) -> 
     if not _has(reader, KEYPOINTS_KEY) or reader.frame_count == 0:
         return None
     points = reader.array(KEYPOINTS_KEY).astype(np.float64)  # (T, P, 2) or (T, P, 3)
+    owners = [str(c) for c in reader.attrs.get(KEYPOINT_CAMERAS_ATTR) or []]
     out: dict[str, list[Any]] = {}
     for camera, (width, height) in cameras.items():
         if points.shape[-1] == 2:
-            if len(cameras) != 1:
-                continue  # 2D keypoints belong to the policy's camera, the only one a rollout records
+            if owners:  # 2D keypoints in equal shares, one per camera, in the order named
+                if camera not in owners:
+                    continue
+                share = points.shape[1] // len(owners)
+                mine = points[:, owners.index(camera) * share : (owners.index(camera) + 1) * share]
+            elif len(cameras) != 1:
+                continue  # an older rollout: 2D keypoints belong to the policy's camera, the only one it recorded
+            else:
+                mine = points
             size = np.array([width, height], dtype=np.float64)
-            uv = (points + 1.0) / 2.0 * size - 0.5  # (T, P, 2)
+            uv = (mine + 1.0) / 2.0 * size - 0.5  # (T, P, 2)
         else:
             K_all = reader.array(f"cameras/{camera}/K")
             X_all = reader.array(f"cameras/{camera}/X_WC")

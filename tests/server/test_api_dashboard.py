@@ -132,6 +132,26 @@ def test_episode_replay_projects_the_policy_keypoints(client: TestClient, settin
     assert client.get("/api/v1/episodes/424242/replay").status_code == 404
 
 
+def test_two_cameras_2d_keypoints_are_drawn_each_on_its_own_camera(client: TestClient, settings: Settings) -> None:
+    """A two-camera rollout records 2P image keypoints: the first P are the left camera's, the rest the right's."""
+    rel = "episodes/reach_tr/test/rollout_2.zarr"
+    attrs = {"task": "reach_tr", "source": "rollout", "keypoint_cameras": ["left", "right"]}
+    with EpisodeWriter.create(settings.data_dir / rel, attrs) as w:
+        for t in range(2):
+            frame: dict[str, np.ndarray] = {"time": np.float64(0.1 * t)}
+            for cam in ("left", "right"):
+                frame[f"cameras/{cam}/rgb"] = np.zeros((H, W, 3), np.uint8)
+            # left: the image centre and its top-left corner; right: its bottom-right corner and the centre
+            frame["policy/keypoints"] = np.array([[0, 0], [-1, -1], [1, 1], [0, 0]], np.float32)
+            w.append(frame)
+        w.finalize()
+    body = {"task_id": _task_id(client), "source": "policy", "status": "complete", "frame_count": 2, "store_path": rel}
+    episode_id = client.post("/api/v1/episodes", json=body).json()["id"]
+    keypoints = client.get(f"/api/v1/episodes/{episode_id}/replay").json()["keypoints"]
+    assert keypoints["left"][1] == [[W / 2 - 0.5, H / 2 - 0.5], [-0.5, -0.5]]
+    assert keypoints["right"][1] == [[W - 0.5, H - 0.5], [W / 2 - 0.5, H / 2 - 0.5]]
+
+
 def _evaluation(client: TestClient, episode_id: int | None) -> dict[str, object]:
     rollouts = [
         {
