@@ -6,8 +6,9 @@
 - Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset (320x240, ResNet-18 with the
   skip-connection head at output stride 4, the robot's cells left out of the softmax): render the policy camera,
   describe the image, find the robot's cells, compute the keypoints, pick the action, simulate 0.1 s. Target
-  >= 10 Hz. Also, in the same run: the robot's cells kept (the exclusion's cost), the skip head at stride 8 (the
-  preset before) and the dilated stride-8 ResNet-18 (the one before that).
+  >= 10 Hz. Also, in the same run: the robot's cells kept (the exclusion's cost), a second camera
+  (`second_camera`: two images rendered and described per step), the skip head at stride 8 (the preset before)
+  and the dilated stride-8 ResNet-18 (the one before that).
   Measured twice: the descriptor network in float32 (the default) and in bfloat16 (`load_policy(...,
   precision="bfloat16")`, the keypoints still in float32).
 
@@ -107,6 +108,8 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         e2e.pop("model_path")
         kept = _train("dd_2d", 20, paths, root / "dd_kept", descriptors, exclude_robot=False)
         control_kept = _control_rate(Path(kept["model_path"]), control_steps)
+        two = _train("dd_2d", 20, paths, root / "dd_two_cameras", descriptors, second_camera="right")
+        control_two = _control_rate(Path(two["model_path"]), control_steps)
         # The cpu preset before: the skip head at stride 8, eta 0.2, the robot's cells kept (same run, for ratios).
         stride8_net = _descriptor_model(root / "descriptor_model_stride8.pt", output_stride=8, stride8="skip")
         dd_stride8 = _train("dd_2d", 20, paths, root / "dd_stride8", stride8_net, eta=0.2, exclude_robot=False)
@@ -130,6 +133,8 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         "control_bfloat16_descriptor_net": control_bf16,
         "control_robot_cells_kept": control_kept,
         "robot_exclusion_ms_per_step": round(control["ms_policy_per_step"] - control_kept["ms_policy_per_step"], 1),
+        "control_two_cameras": control_two,
+        "control_rate_ratio_preset_to_two_cameras": round(hz / control_two["control_rate_hz"], 2),
         "control_320x240_skip_stride8": control_stride8,
         "control_rate_ratio_preset_to_stride8": round(hz / control_stride8["control_rate_hz"], 2),
         "control_320x240_dilated_resnet18": control_dilated,
