@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -138,7 +139,7 @@ def test_two_cameras_2d_keypoints_are_drawn_each_on_its_own_camera(client: TestC
     attrs = {"task": "reach_tr", "source": "rollout", "keypoint_cameras": ["left", "right"]}
     with EpisodeWriter.create(settings.data_dir / rel, attrs) as w:
         for t in range(2):
-            frame: dict[str, np.ndarray] = {"time": np.float64(0.1 * t)}
+            frame: dict[str, Any] = {"time": np.float64(0.1 * t)}
             for cam in ("left", "right"):
                 frame[f"cameras/{cam}/rgb"] = np.zeros((H, W, 3), np.uint8)
             # left: the image centre and its top-left corner; right: its bottom-right corner and the centre
