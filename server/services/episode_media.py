@@ -18,7 +18,7 @@ from server.errors import InvalidInputError, NotFoundError
 from sim.episode_store import EpisodeFormatError, EpisodeReader, partial_path_for
 
 KEYPOINTS_KEY = "policy/keypoints"  # as written by ml.rollouts (not imported: it pulls in torch)
-KEYPOINT_CAMERAS_ATTR = "keypoint_cameras"  # the cameras whose image coordinates the 2D keypoints are, in order
+KEYPOINT_CAMERAS_ATTR = "keypoint_cameras"  # as written by ml.rollouts: the 2D keypoints' cameras, in order
 SUMMARY_ATTRS = (
     "task",
     "source",
@@ -106,8 +106,8 @@ def keypoints_px(reader: EpisodeReader, cameras: dict[str, tuple[int, int]]) -> 
             if owners:  # 2D keypoints in equal shares, one per camera, in the order named
                 if camera not in owners:
                     continue
-                share = points.shape[1] // len(owners)
-                mine = points[:, owners.index(camera) * share : (owners.index(camera) + 1) * share]
+                share, i = points.shape[1] // len(owners), owners.index(camera)
+                mine = points[:, i * share : (i + 1) * share]
             elif len(cameras) != 1:
                 continue  # an older rollout: 2D keypoints belong to the policy's camera, the only one it recorded
             else:
