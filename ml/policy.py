@@ -8,6 +8,7 @@ frozen descriptor network, the path and SHA-256 of its model file.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -208,18 +209,24 @@ class Policy:
 
     The LSTM runs at its own rate (5 Hz on a 10 Hz loop): on its steps it picks a global setpoint, and the
     steps in between move towards it by linear interpolation. `last_keypoints` holds the keypoints of the last
-    decision (for display and replay).
+    decision (for display and replay). Given several models (an ensemble, `ml.policy_ensemble`), the camera images
+    and descriptor images are computed once per decision and the members' actions are averaged; `last_keypoints`
+    are the first member's.
     """
 
     done = False  # a policy never declares itself done; the rollout runs to the task's time limit
 
-    def __init__(self, model: PolicyModel, precision: Precision = "float32") -> None:
+    def __init__(self, model: PolicyModel | Sequence[PolicyModel], precision: Precision = "float32") -> None:
         if precision not in ("float32", "bfloat16"):
             raise ValueError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
+        self.members = [model] if isinstance(model, PolicyModel) else list(model)
+        if not self.members:
+            raise ValueError("a policy needs at least one model")
+        model = self.members[0]  # an ensemble's members share its camera(s), rate and descriptor network
         self.model = model
         self.precision = precision
-        self.uses_images = bool(getattr(model.representation, "uses_images", True))
-        needs = set(getattr(model.representation, "needs", ()))
+        self.uses_images = any(bool(getattr(m.representation, "uses_images", True)) for m in self.members)
+        needs = {need for m in self.members for need in getattr(m.representation, "needs", ())}
         if model.descriptor_net is not None:
             needs = (needs - {DES}) | {RGB, DES}
         self._needs = needs
@@ -230,7 +237,7 @@ class Policy:
         self.reset()
 
     def reset(self) -> None:
-        self._state: LSTMState | None = None
+        self._states: list[LSTMState | None] = [None] * len(self.members)
         self._step = 0
         self._start: RigidTransform | None = None
         self._goal: tuple[RigidTransform, float] | None = None
@@ -268,15 +275,25 @@ class Policy:
         return batch
 
     @torch.inference_mode()
+    def decide(self, obs: Observation) -> np.ndarray:
+        """The relative action of one decision (an ensemble's: the mean of its members'); advances LSTM states."""
+        batch = self._batch(obs)
+        o_robot = torch.tensor(obs.o_robot[None], dtype=torch.float32)
+        actions = []
+        for i, member in enumerate(self.members):
+            keypoints = member.representation.keypoints(batch)  # z is the keypoints, flattened
+            action, self._states[i] = member.action_from_z(keypoints.flatten(1), o_robot, self._states[i])
+            actions.append(action[0].cpu().numpy().astype(np.float64))
+            if i == 0:
+                self.last_keypoints = keypoints[0].cpu().numpy()
+        # The mean of relative actions: translations, and rotation vectors in the hand's tangent space (the
+        # members' rotations are a few degrees apart, where that mean and the rotations' own mean agree).
+        return np.mean(actions, axis=0)
+
     def select_action(self, obs: Observation) -> np.ndarray:
         if self._step % self.stride == 0:
-            batch = self._batch(obs)
-            o_robot = torch.tensor(obs.o_robot[None], dtype=torch.float32)
-            keypoints = self.model.representation.keypoints(batch)  # z is the keypoints, flattened
-            action, self._state = self.model.action_from_z(keypoints.flatten(1), o_robot, self._state)
-            self.last_keypoints = keypoints[0].cpu().numpy()
             self._start = obs.X_WE
-            self._goal = setpoint_from_action(obs.X_WE, action[0].cpu().numpy().astype(np.float64))
+            self._goal = setpoint_from_action(obs.X_WE, self.decide(obs))
         self._step += 1
         assert self._start is not None and self._goal is not None
         goal, width = self._goal
@@ -307,6 +324,11 @@ def _interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransfo
 
 
 def load_policy(path: Path, device: str = "cpu", precision: Precision = "float32") -> Policy:
-    """The runtime policy of a policy file; `precision="bfloat16"` runs a frozen descriptor network in bfloat16
-    (about twice as fast on CPUs with AMX or AVX-512 BF16; DD keypoints move by a fraction of a pixel)."""
+    """The runtime policy of a policy file or of an ensemble file (ml.policy_ensemble); `precision="bfloat16"` runs
+    a frozen descriptor network in bfloat16 (about twice as fast on CPUs with AMX or AVX-512 BF16; DD keypoints move
+    by a fraction of a pixel)."""
+    from ml.policy_ensemble import is_ensemble_file, load_ensemble_models  # the ensemble file names policy files
+
+    if is_ensemble_file(path):
+        return Policy(load_ensemble_models(path, device), precision)
     return Policy(load_policy_model(path, device), precision)

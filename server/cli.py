@@ -245,7 +245,18 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     from server.cli_policy import policy_config_from_args
 
     settings = _settings(args)
-    return run(settings, _db(settings), policy_config_from_args(args, _parse_set))
+    return run(settings, _db(settings), policy_config_from_args(args, _parse_set), args.ensemble)
+
+
+def cmd_train_ensemble(args: argparse.Namespace) -> int:
+    from server.cli_policy import cmd_train_ensemble as run
+
+    try:
+        ids = [int(v) for v in args.policy_jobs.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"--policy-jobs takes comma-separated job ids, got {args.policy_jobs!r}") from None
+    settings = _settings(args)
+    return run(settings, _db(settings), ids)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -366,8 +377,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--descriptor-job", dest="descriptor_job_id", type=int, help="train_descriptors job (dd_*)")
     p.add_argument("--demos-job", dest="demos_job_id", type=int, help="use the episodes of this generate_demos job")
     p.add_argument("--no-noise", action="store_true", help="switch noise augmentation off")
+    p.add_argument(
+        "--ensemble",
+        type=int,
+        default=1,
+        metavar="K",
+        help="train K policies (seeds seed..seed+K-1) and their ensemble",
+    )
     p.add_argument("--config", help="the whole config as JSON")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config field")
+
+    p = add("ensemble", cmd_train_ensemble, "average the actions of trained policies (one policy)", train_sub)
+    p.add_argument("--policy-jobs", required=True, help="comma-separated train_policy job ids (2 or more)")
 
     p = add("eval", cmd_eval, "roll a trained policy out on the task's test configurations")
     p.add_argument("--policy-job", dest="policy_job_id", type=int, help="train_policy job whose policy to evaluate")

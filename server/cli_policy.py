@@ -48,12 +48,34 @@ def policy_config_from_args(args: argparse.Namespace, parse_set: Any) -> dict[st
     return config
 
 
-def cmd_train_policy(settings: Settings, db: Database, config: dict[str, Any]) -> int:
-    job_id = _submit(db, "train_policy", config)
+def _outcome(job: Any) -> dict[str, Any]:
+    return {"status": job.status, "message": job.message, "error": job.error}
+
+
+def cmd_train_policy(settings: Settings, db: Database, config: dict[str, Any], ensemble: int = 1) -> int:
+    """One policy; with `ensemble` K > 1, K policies (seeds seed .. seed + K - 1) and the ensemble of them."""
+    if ensemble < 1:
+        raise SystemExit("--ensemble must be at least 1")
+    seed = int(config.get("seed", 0))
+    job_ids = [
+        _submit(db, "train_policy", {**config, "seed": seed + i} if ensemble > 1 else config) for i in range(ensemble)
+    ]
+    if ensemble > 1:
+        job_ids.append(_submit(db, "ensemble_policy", {"policy_job_ids": job_ids}, job_ids))
+    jobs = _bar(settings, db, job_ids, max(0, min(ensemble, settings.workers) - 1))
+    for job_id in job_ids:
+        job = jobs[job_id]
+        result = job.result or {}
+        print(json.dumps({"job": job_id, **_outcome(job), "result": result}, default=str))
+    return 0 if all(jobs[j].status == "succeeded" for j in job_ids) else 1
+
+
+def cmd_train_ensemble(settings: Settings, db: Database, policy_job_ids: list[int]) -> int:
+    """The ensemble of trained (or still training) policies: waits for them, then combines them."""
+    job_id = _submit(db, "ensemble_policy", {"policy_job_ids": policy_job_ids}, policy_job_ids)
     jobs = _bar(settings, db, [job_id], 0)
     job = jobs[job_id]
-    result = job.result or {}
-    print(json.dumps({"job": job_id, "status": job.status, "message": job.message, "result": result}, default=str))
+    print(json.dumps({"job": job_id, **_outcome(job), "result": job.result}, default=str))
     return 0 if job.status == "succeeded" else 1
 
 

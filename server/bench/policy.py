@@ -7,8 +7,9 @@
   skip-connection head at output stride 4, the robot's cells left out of the softmax): render the policy camera,
   describe the image, find the robot's cells, compute the keypoints, pick the action, simulate 0.1 s. Target
   >= 10 Hz. Also, in the same run: the robot's cells kept (the exclusion's cost), a second camera
-  (`second_camera`: two images rendered and described per step), the skip head at stride 8 (the preset before)
-  and the dilated stride-8 ResNet-18 (the one before that).
+  (`second_camera`: two images rendered and described per step), an ensemble of three such policies
+  (`ml.policy_ensemble`: the images described once, three keypoint sets and MLPs), the skip head at stride 8
+  (the preset before) and the dilated stride-8 ResNet-18 (the one before that).
   Measured twice: the descriptor network in float32 (the default) and in bfloat16 (`load_policy(...,
   precision="bfloat16")`, the keypoints still in float32).
 
@@ -110,6 +111,19 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         control_kept = _control_rate(Path(kept["model_path"]), control_steps)
         two = _train("dd_2d", 20, paths, root / "dd_two_cameras", descriptors, second_camera="right")
         control_two = _control_rate(Path(two["model_path"]), control_steps)
+        # Three two-camera policies (seeds 0-2) averaged: the images are described once for all three.
+        from ml.policy_ensemble import save_ensemble
+
+        seeds = [Path(two["model_path"])] + [
+            Path(
+                _train("dd_2d", 20, paths, root / f"dd_two_{s}", descriptors, second_camera="right", seed=s)[
+                    "model_path"
+                ]
+            )
+            for s in (1, 2)
+        ]
+        save_ensemble(seeds, root / "ensemble.json")
+        control_ensemble = _control_rate(root / "ensemble.json", control_steps)
         # The cpu preset before: the skip head at stride 8, eta 0.2, the robot's cells kept (same run, for ratios).
         stride8_net = _descriptor_model(root / "descriptor_model_stride8.pt", output_stride=8, stride8="skip")
         dd_stride8 = _train("dd_2d", 20, paths, root / "dd_stride8", stride8_net, eta=0.2, exclude_robot=False)
@@ -135,6 +149,10 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         "robot_exclusion_ms_per_step": round(control["ms_policy_per_step"] - control_kept["ms_policy_per_step"], 1),
         "control_two_cameras": control_two,
         "control_rate_ratio_preset_to_two_cameras": round(hz / control_two["control_rate_hz"], 2),
+        "control_two_cameras_ensemble_3": control_ensemble,
+        "control_rate_ratio_two_cameras_to_ensemble_3": round(
+            control_two["control_rate_hz"] / control_ensemble["control_rate_hz"], 2
+        ),
         "control_320x240_skip_stride8": control_stride8,
         "control_rate_ratio_preset_to_stride8": round(hz / control_stride8["control_rate_hz"], 2),
         "control_320x240_dilated_resnet18": control_dilated,

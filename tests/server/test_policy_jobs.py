@@ -144,3 +144,45 @@ def test_evaluating_a_cancelled_policy_job_is_refused_before_anything_is_queued(
     assert f"parent job {train} is cancelled" in capsys.readouterr().err
     with db.read() as s:
         assert [j.kind for j in s.scalars(select(Job))] == ["train_policy"]
+
+
+def _vmc(settings: Settings, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "server.cli", *args],
+        env=worker_env(settings),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+def test_an_ensemble_of_policy_seeds_trains_and_evaluates_from_the_command_line(
+    settings: Settings, db: Database
+) -> None:
+    demos = _vmc(settings, "demos", "generate", "--episodes", "3", "--seed", "7", "--resolution", "64", "48")
+    assert demos.returncode == 0, demos.stderr[-3000:]
+    policy_args = ["--representation", "gt_2d", "--steps", "20", "--set", "held_out_episodes=1"]
+    trained = _vmc(settings, "train", "policy", *policy_args, "--seed", "3", "--ensemble", "2")
+    assert trained.returncode == 0, trained.stdout[-3000:] + trained.stderr[-3000:]
+    *members, ensemble = [json.loads(line) for line in trained.stdout.strip().splitlines()[-3:]]
+    assert [m["result"]["seed"] for m in members] == [3, 4]
+    assert ensemble["result"]["method"] == "gt_2d[ensemble-2]/mlp"
+    assert [m["policy_job_id"] for m in ensemble["result"]["members"]] == [m["job"] for m in members]
+
+    evaluated = _vmc(settings, "eval", "--policy-job", str(ensemble["job"]), "--rollouts", "2", "--shards", "1")
+    assert evaluated.returncode == 0, evaluated.stdout[-3000:] + evaluated.stderr[-3000:]
+    summary = json.loads(evaluated.stdout.strip().splitlines()[-1])["summary"]
+    assert summary["rollouts"] == 2
+    with db.read() as s:
+        evaluation = s.get(Evaluation, summary["evaluation_id"])
+        assert evaluation is not None and evaluation.method == "gt_2d[ensemble-2]/mlp"
+        assert evaluation.rollout_count == 2
+
+    # Members that do not see the same inputs are refused, and the failed job says why.
+    other = _vmc(settings, "train", "policy", *policy_args, "--set", "camera=right")
+    other_job = json.loads(other.stdout.strip().splitlines()[-1])["job"]
+    mixed = _vmc(settings, "train", "ensemble", "--policy-jobs", f"{members[0]['job']},{other_job}")
+    assert mixed.returncode == 1
+    assert "in its camera" in json.loads(mixed.stdout.strip().splitlines()[-1])["error"]
+    single = _vmc(settings, "train", "ensemble", "--policy-jobs", str(other_job))
+    assert single.returncode != 0 and "at least 2" in single.stderr
