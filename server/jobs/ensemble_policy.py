@@ -71,7 +71,14 @@ def run(config: EnsembleConfig, ctx: JobContext) -> dict[str, Any]:
         }
         for job_id, artifact_id, _, meta in members
     ]
-    meta = {"config": members[0][3].get("config", {}), "method": method, "ensemble": listed}
+    # The demonstrations any member trained on: the success map draws them as training configurations.
+    trained_on = sorted({int(i) for *_, meta in members for i in meta.get("train_episode_ids", [])})
+    meta = {
+        "config": members[0][3].get("config", {}),
+        "method": method,
+        "ensemble": listed,
+        "train_episode_ids": trained_on,
+    }
     artifact_id = ctx.add_artifact("policy", target, meta)
     ctx.log(f"ensemble of {len(members)} policies (jobs {config.policy_job_ids}): {method}")
     return {"policy_artifact_id": artifact_id, "model_path": str(target), "method": method, "members": listed}

@@ -177,6 +177,7 @@ def test_an_ensemble_of_policy_seeds_trains_and_evaluates_from_the_command_line(
         evaluation = s.get(Evaluation, summary["evaluation_id"])
         assert evaluation is not None and evaluation.method == "gt_2d[ensemble-2]/mlp"
         assert evaluation.rollout_count == 2
+        assert evaluation.config["train_episode_ids"] == members[0]["result"]["train_episode_ids"]
 
     # Members that do not see the same inputs are refused, and the failed job says why.
     other = _vmc(settings, "train", "policy", *policy_args, "--set", "camera=right")
