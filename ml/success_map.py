@@ -138,16 +138,23 @@ def success_map_data(
     }
 
 
+TITLE_LINE = 56  # characters that fit above the axes on one line
+
+
 def _title(data: Mapping[str, Any], heading: str | None) -> str:
+    """ "<heading>: success k/n (xx%)", the count on a second line when that is too long (an ensemble's method)."""
     k, n = data["success_count"], data["rollout_count"]
     rate = f" ({100.0 * k / n:.0f}%)" if n else ""
-    return f"{heading if heading is not None else data['task']}: success {k}/{n}{rate}"
+    heading = heading if heading is not None else str(data["task"])
+    count = f"success {k}/{n}{rate}"
+    one_line = f"{heading}: {count}"
+    return one_line if len(one_line) <= TITLE_LINE else f"{heading}\n{count}"
 
 
 def success_map_png(data: Mapping[str, Any], path: Path, title: str | None = None) -> Path:
     """Draw the success map `data` (from `success_map_data`) as a PNG written atomically to `path`; returns `path`.
 
-    The title reads "<title or task>: success k/n (xx%)".
+    The title reads "<title or task>: success k/n (xx%)" (a long title gets the count on a second line).
     """
     fig = Figure(figsize=(6.4, 4.8), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)  # attaches itself to fig; no pyplot, no global backend

@@ -183,3 +183,13 @@ def test_png_of_an_empty_evaluation_without_yaw(tmp_path: Path) -> None:
     path = success_map_png(data, tmp_path / "empty.png", title="reach_t, no rollouts yet")
     with Image.open(path) as image:
         image.verify()
+
+
+def test_a_long_method_name_puts_the_count_on_its_own_title_line() -> None:
+    from ml.success_map import _title
+
+    data = success_map_data("reach_tr", ROLLOUTS, TRAIN)
+    k, n = data["success_count"], data["rollout_count"]
+    assert _title(data, None) == f"reach_tr: success {k}/{n} ({100 * k / n:.0f}%)"
+    long = "dd_2d[2-cameras][ensemble-3]/mlp on reach_tr"
+    assert _title(data, long).split("\n") == [long, f"success {k}/{n} ({100 * k / n:.0f}%)"]
