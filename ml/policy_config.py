@@ -9,6 +9,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from sim.object_points import POINTS_PER_OBJECT
+
 Representation = Literal["gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e", "e2e_resnet34"]
 DescriptorMode = Literal["fixed", "optimize", "dense", "pretrained_channels"]
 PolicyKind = Literal["mlp", "lstm"]
@@ -136,6 +138,11 @@ class PolicyTrainingConfig(BaseModel):
     def _check(self) -> PolicyTrainingConfig:
         if self.descriptor_mode == "pretrained_channels" and self.representation != "dd_2d":
             raise ValueError("descriptor_mode 'pretrained_channels' goes with representation 'dd_2d'")
+        if self.representation in ("gt_2d", "gt_3d") and self.keypoints != POINTS_PER_OBJECT:
+            raise ValueError(
+                f"{self.representation} uses the {POINTS_PER_OBJECT} object points the demonstrations recorded; "
+                f"keypoints {self.keypoints} is for the learned representations"
+            )
         if self.noise.keypoints_px > 0 and self.representation in THREE_D:
             raise ValueError(f"noise.keypoints_px is for 2D keypoints; {self.representation} gives 3D points")
         if self.second_camera is not None and not self.frozen_descriptors:

@@ -409,7 +409,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demos-job", type=int, help="use this generate_demos job's episodes instead of recording")
     p.add_argument("--descriptor-job", type=int, help="use this train_descriptors job instead of training one")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
-    p.add_argument("--methods", help="comma-separated representations (default gt_2d,dd_2d,e2e,ae)")
+    p.add_argument(
+        "--methods",
+        help="comma-separated representations (default gt_2d,dd_2d,e2e,ae), each with optional :key=value "
+        "settings, e.g. dd_2d:second_camera=right",
+    )
     p.add_argument("--policy", choices=["mlp", "lstm"], default="mlp")
     p.add_argument("--steps", type=int, help="policy training steps (default: the preset's)")
     p.add_argument("--ablation", choices=["noise"], help="noise: each method with and without noise augmentation")

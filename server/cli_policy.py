@@ -100,12 +100,18 @@ def cmd_eval(settings: Settings, db: Database, config: dict[str, Any]) -> int:
 
 
 def _methods(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """`--methods gt_2d,dd_2d:second_camera=right` -> one policy config per method; `:key=value` sets any
+    train_policy field of that method (as `--set` does)."""
+    from server.cli import _parse_set
+
     names = [m.strip() for m in (args.methods or ",".join(DEFAULT_METHODS)).split(",") if m.strip()]
     variants = []
     for name in names:
-        variants.append({"representation": name})
+        representation, *overrides = name.split(":")
+        variant = {**_parse_set(overrides), "representation": representation}
+        variants.append(variant)
         if args.ablation == "noise":
-            variants.append({"representation": name, "noise": {"enabled": False}})
+            variants.append({**variant, "noise": {**variant.get("noise", {}), "enabled": False}})
     return variants
 
 

@@ -184,6 +184,9 @@ def test_robot_cells_are_left_out_only_where_descriptor_images_are_cached() -> N
         PolicyTrainingConfig(descriptor_mode="dense", exclude_robot=True)
     with pytest.raises(ValueError, match="exclude_robot goes with dd_2d / dd_3d"):
         PolicyTrainingConfig(representation="gt_2d", exclude_robot=True)
+    # The ground truth is the 16 points the recorder stored; another count would not match them in the loop.
+    with pytest.raises(ValueError, match="uses the 16 object points"):
+        PolicyTrainingConfig(representation="gt_2d", keypoints=8)
 
 
 def _train(paths: list[Path], out: Path, **overrides: Any) -> dict[str, object]:

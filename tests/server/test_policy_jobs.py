@@ -111,7 +111,8 @@ def test_train_and_evaluate_a_policy_through_workers(settings: Settings, db: Dat
 
 
 def test_experiment_compare_prints_and_stores_a_table(settings: Settings, db: Database) -> None:
-    args = ["--task", "reach_tr", "--demos", "3", "--methods", "gt_2d,gt_3d", "--steps", "20", "--rollouts", "2"]
+    methods = "gt_2d,gt_3d,gt_2d:noise.enabled=false"
+    args = ["--task", "reach_tr", "--demos", "3", "--methods", methods, "--steps", "20", "--rollouts", "2"]
     run = subprocess.run(
         [sys.executable, "-m", "server.cli", "experiment", "compare", *args, "--shards", "1"],
         env=worker_env(settings),
@@ -121,7 +122,9 @@ def test_experiment_compare_prints_and_stores_a_table(settings: Settings, db: Da
     )
     assert run.returncode == 0, run.stdout[-3000:]
     summary = json.loads(run.stdout.strip().splitlines()[-1])
-    assert [r["representation"] for r in summary["rows"]] == ["gt_2d", "gt_3d"]
+    assert [r["representation"] for r in summary["rows"]] == ["gt_2d", "gt_3d", "gt_2d"]
+    assert [r["method"] for r in summary["rows"]] == ["gt_2d/mlp", "gt_3d/mlp", "gt_2d[no-noise]/mlp"]
+    assert summary["rows"][2]["noise"] is False
     assert all(r["rollouts"] == 2 and r["success_rate"] is not None and not r["errors"] for r in summary["rows"])
     assert "| gt_2d/mlp |" in run.stdout and "| gt_3d/mlp |" in run.stdout
     stored = {k: Path(v) for k, v in summary["stored"]["paths"].items()}
