@@ -34,7 +34,8 @@ def _inputs(model: PolicyModel) -> dict[str, Any]:
         "control rate": model.control_rate_hz,
         "policy": cfg.policy,
         "policy rate": cfg.lstm_rate_hz if cfg.policy == "lstm" else None,
-        "descriptor model": None if model.descriptor_model_path is None else file_sha256(model.descriptor_model_path),
+        # load_policy_model has checked each member's descriptor model against its SHA-256: one file, one network.
+        "descriptor model": None if model.descriptor_model_path is None else str(model.descriptor_model_path.resolve()),
         "descriptor resolution": cfg.descriptor_resolution if model.descriptor_net is not None else None,
         "frozen descriptor network": model.descriptor_net is not None,
     }

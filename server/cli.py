@@ -274,7 +274,7 @@ def cmd_experiment_compare(args: argparse.Namespace) -> int:
     from server.cli_policy import cmd_experiment_compare as run
 
     settings = _settings(args)
-    return run(settings, _db(settings), args)
+    return run(settings, _db(settings), args, _parse_set)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:

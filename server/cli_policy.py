@@ -99,28 +99,26 @@ def cmd_eval(settings: Settings, db: Database, config: dict[str, Any]) -> int:
     return 0 if summary is not None and not failed else 1
 
 
-def _methods(args: argparse.Namespace) -> list[dict[str, Any]]:
+def _methods(args: argparse.Namespace, parse_set: Any) -> list[dict[str, Any]]:
     """`--methods gt_2d,dd_2d:second_camera=right` -> one policy config per method; `:key=value` sets any
-    train_policy field of that method (as `--set` does)."""
-    from server.cli import _parse_set
-
+    train_policy field of that method (parsed by `parse_set`, as `--set` is)."""
     names = [m.strip() for m in (args.methods or ",".join(DEFAULT_METHODS)).split(",") if m.strip()]
     variants = []
     for name in names:
         representation, *overrides = name.split(":")
-        variant = {**_parse_set(overrides), "representation": representation}
+        variant = {**parse_set(overrides), "representation": representation}
         variants.append(variant)
         if args.ablation == "noise":
             variants.append({**variant, "noise": {**variant.get("noise", {}), "enabled": False}})
     return variants
 
 
-def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Namespace) -> int:
+def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Namespace, parse_set: Any) -> int:
     """Demonstrations -> descriptors -> one policy per method -> evaluations, as dependent jobs; then the table."""
     from ml.policy_config import DESCRIPTOR_REPRESENTATIONS
     from sim.scenario import POLICY_RESOLUTION
 
-    variants = _methods(args)
+    variants = _methods(args, parse_set)
     common = {"task": args.task, "preset": args.preset, "policy": args.policy, "seed": args.seed}
     if args.steps is not None:
         common["steps"] = args.steps

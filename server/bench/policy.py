@@ -96,6 +96,8 @@ def _control_rate(policy_path: Path, steps: int, precision: Precision = "float32
 
 def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 50) -> dict[str, Any]:
     """Training steps/s of dd_2d (cached descriptor images) vs e2e_resnet34, and the dd_2d control rate."""
+    from ml.policy_ensemble import save_ensemble
+
     with tempfile.TemporaryDirectory(prefix="vmc-bench-policy-") as tmp:
         root = Path(tmp)
         settings = Settings(data_dir=root / "data", database_url=f"sqlite:///{root / 'bench.db'}")
@@ -112,8 +114,6 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         two = _train("dd_2d", 20, paths, root / "dd_two_cameras", descriptors, second_camera="right")
         control_two = _control_rate(Path(two["model_path"]), control_steps)
         # Three two-camera policies (seeds 0-2) averaged: the images are described once for all three.
-        from ml.policy_ensemble import save_ensemble
-
         seeds = [Path(two["model_path"])] + [
             Path(
                 _train("dd_2d", 20, paths, root / f"dd_two_{s}", descriptors, second_camera="right", seed=s)[
