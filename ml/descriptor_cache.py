@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -20,7 +21,17 @@ from sim.atomic_io import atomic_write_bytes
 BATCH = 16
 
 
-def describe(net: DenseDescriptorNet, images: torch.Tensor, resolution: str) -> torch.Tensor:
+class DescriptorMaps(Protocol):
+    """What describing needs of a network: a `DenseDescriptorNet` or its int8 copy (`ml.descriptor_int8`)."""
+
+    def forward_coarse(self, images: torch.Tensor) -> torch.Tensor: ...
+
+    def upsample(self, coarse: torch.Tensor, size: tuple[int, int]) -> torch.Tensor: ...
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor: ...
+
+
+def describe(net: DescriptorMaps, images: torch.Tensor, resolution: str) -> torch.Tensor:
     """Descriptor images of (B, 3, H, W) images in [0, 1] at `resolution`: "coarse" (stride s), "coarse_x2"
     (the coarse map bilinearly upsampled to twice its size) or "image"."""
     if resolution == "coarse":

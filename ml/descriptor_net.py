@@ -214,13 +214,19 @@ class DenseDescriptorNet(nn.Module):
 
     def upsample(self, coarse: Tensor, size: tuple[int, int]) -> Tensor:
         """Bilinear upsampling of a coarse descriptor map to `size` = (H, W) (align_corners=False)."""
-        des = F.interpolate(coarse, size=size, mode="bilinear", align_corners=False)
-        return F.normalize(des, dim=1) if self.config.normalize else des
+        return upsample_descriptors(coarse, size, self.config.normalize)
 
     def forward(self, image: Tensor) -> Tensor:
         """Full-resolution descriptor image: (B, 3, H, W) in [0, 1] -> (B, D, H, W)."""
         h, w = image.shape[-2:]
         return self.upsample(self.forward_coarse(image), (int(h), int(w)))
+
+
+def upsample_descriptors(coarse: Tensor, size: tuple[int, int], normalize: bool) -> Tensor:
+    """Bilinear upsampling of (B, D, h, w) descriptors to `size` = (H, W) (align_corners=False), L2-normalized
+    again for a network that normalizes."""
+    des = F.interpolate(coarse, size=size, mode="bilinear", align_corners=False)
+    return F.normalize(des, dim=1) if normalize else des
 
 
 def _fuse_pairs(module: nn.Module, pairs: list[tuple[str, str]]) -> None:

@@ -11,14 +11,14 @@ import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
 from pydrake.math import RigidTransform
 from torch import Tensor, nn
 
-from ml.descriptor_cache import describe
+from ml.descriptor_cache import DescriptorMaps, describe
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet, inference_net
 from ml.policy_config import PolicyTrainingConfig
@@ -42,10 +42,14 @@ from sim.object_points import object_points_O, project
 from sim.simulation import Observation
 from sim.station import CameraSpec
 
+if TYPE_CHECKING:
+    from ml.descriptor_int8 import Int8DescriptorNet
+
 FORMAT = "vmc-policy"
 FORMAT_VERSION = 1
 NORMALIZED = ("o_robot", "z", "action")
-Precision = Literal["float32", "bfloat16"]
+Precision = Literal["float32", "bfloat16", "int8"]
+PRECISIONS = ("float32", "bfloat16", "int8")
 CONSTANT_STD = 1e-6
 
 
@@ -117,6 +121,7 @@ class PolicyModel:
     descriptor_net: DenseDescriptorNet | None = None  # frozen network computing `des` (fixed / optimize)
     descriptor_model_path: Path | None = None
     second_camera: CameraSpec | None = None  # `second_camera`: its fields come as "second/..." (ml.policy_data)
+    int8_descriptor: tuple[Path, str] | None = None  # the int8 copy of the frozen network and its SHA-256
 
     def action(self, batch: dict[str, Tensor], o_robot: Tensor, state: LSTMState | None = None) -> Any:
         """Normalized inputs -> de-normalized action; (B, T, ...) and a state for the LSTM."""
@@ -148,6 +153,10 @@ def save_policy(model: PolicyModel, path: Path) -> Path:
         "descriptor_model": None
         if model.descriptor_model_path is None
         else {"path": str(model.descriptor_model_path), "sha256": file_sha256(model.descriptor_model_path)},
+        # Beside the policy file, by name: the two move together.
+        "descriptor_int8": None
+        if model.int8_descriptor is None
+        else {"file": model.int8_descriptor[0].name, "sha256": model.int8_descriptor[1]},
     }
     with atomic_open(path, "wb") as f:
         torch.save(payload, f)
@@ -186,6 +195,7 @@ def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
     init = payload.get("representation_init", {})
     representation, net = build_policy_parts(config, camera, init, frozen_net, len(normalization.stats["z"][0]))
     second_camera = camera_from_json(init["second_camera"]) if "second_camera" in init else None
+    int8 = payload.get("descriptor_int8")
     representation.load_state_dict(payload["representation"])
     net.load_state_dict(payload["net"])
     representation.eval()
@@ -201,7 +211,26 @@ def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
         descriptor_net=inference_net(frozen_net) if frozen_net is not None and config.frozen_descriptors else None,
         descriptor_model_path=descriptor_path,
         second_camera=second_camera,
+        int8_descriptor=None if not int8 else (path.parent / str(int8["file"]), str(int8["sha256"])),
     )
+
+
+def int8_descriptor_net(model: PolicyModel) -> Int8DescriptorNet:
+    """The int8 copy of the policy's frozen descriptor network (`precision="int8"`), checked against its hash."""
+    from ml.descriptor_int8 import Int8DescriptorNet
+
+    if model.descriptor_net is None:
+        raise PolicyFileError("precision 'int8' runs a frozen descriptor network; this policy has none")
+    if model.int8_descriptor is None:
+        raise PolicyFileError(
+            "this policy has no int8 descriptor network (it was trained before they were written); retrain it"
+        )
+    path, sha = model.int8_descriptor
+    if not path.is_file():
+        raise PolicyFileError(f"the policy's int8 descriptor network {path} is missing")
+    if file_sha256(path) != sha:
+        raise PolicyFileError(f"the int8 descriptor network {path} changed since the policy was trained")
+    return Int8DescriptorNet(path, model.descriptor_net.config)
 
 
 class Policy:
@@ -217,8 +246,8 @@ class Policy:
     done = False  # a policy never declares itself done; the rollout runs to the task's time limit
 
     def __init__(self, model: PolicyModel | Sequence[PolicyModel], precision: Precision = "float32") -> None:
-        if precision not in ("float32", "bfloat16"):
-            raise ValueError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}; got {precision!r}")
         self.members = [model] if isinstance(model, PolicyModel) else list(model)
         if not self.members:
             raise ValueError("a policy needs at least one model")
@@ -230,6 +259,9 @@ class Policy:
         if model.descriptor_net is not None:
             needs = (needs - {DES}) | {RGB, DES}
         self._needs = needs
+        self._descriptor_net: DescriptorMaps | None = model.descriptor_net
+        if precision == "int8":
+            self._descriptor_net = int8_descriptor_net(model)
         lstm = isinstance(model.net, LSTMPolicy)
         self.stride = max(1, round(model.control_rate_hz / model.config.lstm_rate_hz)) if lstm else 1
         self._points_O = object_points_O(model.object_name, model.config.keypoints)
@@ -257,12 +289,12 @@ class Policy:
                 frame = _camera_frame(obs, view)
                 batch[prefix + RGB] = torch.from_numpy(frame.rgb).permute(2, 0, 1)[None].float() / 255.0
                 batch[prefix + DEPTH] = torch.from_numpy(frame.depth_mm.astype(np.float32) / 1000.0)[None]
-        if self.model.descriptor_net is not None:
-            # Both cameras in one batch. bfloat16 only for the network; the keypoints' distances
+        if self._descriptor_net is not None:
+            # Both cameras in one batch. bfloat16 / int8 only for the network; the keypoints' distances
             # (|f|^2 - 2 f.d + |d|^2) need float32.
             rgb = torch.cat([batch[prefix + RGB] for prefix, _ in views])
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
-                des = describe(self.model.descriptor_net, rgb, self.model.config.descriptor_resolution).float()
+                des = describe(self._descriptor_net, rgb, self.model.config.descriptor_resolution).float()
             for i, (prefix, _) in enumerate(views):
                 batch[prefix + DES] = des[i : i + 1]
         if ROBOT in self._needs:
@@ -324,9 +356,11 @@ def _interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransfo
 
 
 def load_policy(path: Path, device: str = "cpu", precision: Precision = "float32") -> Policy:
-    """The runtime policy of a policy file or of an ensemble file (ml.policy_ensemble); `precision="bfloat16"` runs
-    a frozen descriptor network in bfloat16 (about twice as fast on CPUs with AMX or AVX-512 BF16; DD keypoints move
-    by a fraction of a pixel)."""
+    """The runtime policy of a policy file or of an ensemble file (ml.policy_ensemble).
+
+    `precision="bfloat16"` runs a frozen descriptor network in bfloat16 (about twice as fast on CPUs with AMX or
+    AVX-512 BF16; DD keypoints move by a fraction of a pixel); `"int8"` runs the int8 copy written beside the policy
+    (`ml.descriptor_int8`)."""
     from ml.policy_ensemble import is_ensemble_file, load_ensemble_models  # the ensemble file names policy files
 
     if is_ensemble_file(path):

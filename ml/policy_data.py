@@ -91,6 +91,7 @@ class PolicyEpisode:
     mask: np.ndarray | None = None  # (T, H, W) bool, the object's pixels (ground truth)
     des: np.ndarray | None = None  # (T, D, h, w) float32, coarse descriptor images
     robot: np.ndarray | None = None  # (T, h, w) bool, the cells of `des` that see the robot
+    rgb_samples: np.ndarray | None = None  # (k, H, W, 3) uint8, a few frames kept once `rgb` is described
     second: PolicyEpisode | None = None  # the same episode seen by the second camera (`second_camera`)
 
     def __len__(self) -> int:

@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from ml.behavior_cloning import bc_loss, keypoint_noise
 from ml.descriptor_cache import cached_descriptors, episode_descriptors
+from ml.descriptor_int8 import calibration_frames, write_int8_net
 from ml.descriptor_model import load_descriptor_model
 from ml.descriptor_net import DenseDescriptorNet
 from ml.descriptor_set import erode_keeping, farthest_point_pixels
@@ -31,6 +32,8 @@ from sim.episode_store import EpisodeReader
 
 STATS_FRAMES = 512  # frames used to fit the normalization of z
 LOG_EVERY = 25
+SAMPLES_PER_VIEW = 3  # frames of each episode and camera kept to calibrate the int8 descriptor network
+INT8_FILE = "descriptor_int8.onnx"  # beside policy.pt
 
 
 def needs_for(config: PolicyTrainingConfig) -> set[str]:
@@ -211,10 +214,19 @@ def _describe_view(
     view.des = cached_descriptors(
         net, sha, view.path, view.camera.name, view.rgb, cache_dir, config.descriptor_resolution
     )
+    picks = np.linspace(0, len(view.rgb) - 1, min(SAMPLES_PER_VIEW, len(view.rgb))).round().astype(int)
+    view.rgb_samples = view.rgb[picks]  # to calibrate the int8 copy of the network on
     view.rgb = None  # the frozen network never runs during training
     if config.exclude_robot:
         hw = (int(view.des.shape[-2]), int(view.des.shape[-1]))
         view.robot = episode_robot_cells(view.path, view.camera.name, hw)
+
+
+def _write_int8(net: DenseDescriptorNet, data: PolicyDataset, path: Path) -> tuple[Path, str]:
+    """The int8 copy of the frozen network (`ml.descriptor_int8`), calibrated on frames of the policy's cameras."""
+    samples = [v.rgb_samples for e in data.episodes for v in (e, e.second) if v is not None]
+    write_int8_net(net, calibration_frames([s for s in samples if s is not None]), path)
+    return path, file_sha256(path)
 
 
 def train_policy(
@@ -228,7 +240,8 @@ def train_policy(
     descriptor_set: np.ndarray | None = None,
     cache_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Train the policy `config` describes; writes `out_dir/policy.pt` and returns a summary.
+    """Train the policy `config` describes; writes `out_dir/policy.pt` (and, with a frozen descriptor network,
+    its int8 copy `out_dir/descriptor_int8.onnx`) and returns a summary.
 
     Args:
         descriptor_model_path: the descriptor model (dd_2d, dd_3d).
@@ -262,6 +275,11 @@ def train_policy(
     train = _load(train_paths, cfg, stride, frozen_net, sha, cache_dir, image_size)
     held_out = _load(eval_paths, cfg, stride, frozen_net, sha, cache_dir, image_size) if eval_paths else None
     hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
+    int8 = None
+    if frozen_net is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        int8 = _write_int8(frozen_net, train, out_dir / INT8_FILE)
+        hooks.log(f"int8 descriptor network written ({len(train.episodes)} episodes' frames calibrate it)")
 
     d_set = second_set = None
     tracking: dict[str, float] | None = None
@@ -386,6 +404,7 @@ def train_policy(
         descriptor_net=frozen_net,
         descriptor_model_path=descriptor_model_path if cfg.uses_descriptors else None,
         second_camera=train.second_camera,
+        int8_descriptor=int8,
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     path = save_policy(model, out_dir / "policy.pt")

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ml.policy import Policy, load_policy
+from ml.policy import Policy, Precision, load_policy
 from sim.episode_store import remove_leftovers
 from sim.episodes import run_episode
 from sim.scenario import Scenario, scenario_for_task
@@ -87,9 +87,11 @@ def run_rollouts(
     record_dir: Path | None = None,
     disturbances: bool | None = None,
     on_rollout: Callable[[RolloutRecord], None] | None = None,
+    precision: Precision = "float32",
 ) -> list[RolloutRecord]:
-    """Roll the policy out from each (index, configuration, seed); record each as an episode under `record_dir`."""
-    policy = load_policy(policy_path)
+    """Roll the policy out from each (index, configuration, seed); record each as an episode under `record_dir`.
+    `precision` is how a frozen descriptor network runs (`ml.policy.load_policy`)."""
+    policy = load_policy(policy_path, precision=precision)
     scenario = rollout_scenario(policy, task, disturbances)
     keypoint_cameras = [c.name for c in scenario.cameras]  # the policy's camera, then its second camera
     sim = StationSim(scenario)

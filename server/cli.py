@@ -264,7 +264,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     config: dict[str, Any] = {"rollouts": args.rollouts, "seed": args.seed, "record": not args.no_record}
-    for key in ("policy_job_id", "policy_artifact_id", "task", "shards", "disturbances"):
+    for key in ("policy_job_id", "policy_artifact_id", "task", "shards", "disturbances", "precision"):
         if getattr(args, key) is not None:
             config[key] = getattr(args, key)
     return run(settings, _db(settings), config)
@@ -399,6 +399,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shards", type=int, help="parallel rollout jobs (default: VMC_WORKERS)")
     p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
     p.add_argument("--no-record", action="store_true", help="do not record the rollouts as episodes")
+    p.add_argument(
+        "--precision",
+        choices=("float32", "bfloat16", "int8"),
+        help="how a frozen descriptor network runs in the loop (default float32; int8: the copy beside the policy)",
+    )
 
     experiment = sub.add_parser("experiment", help="method comparisons", description="method comparisons")
     experiment_sub = experiment.add_subparsers(dest="experiment_command", required=True, metavar="ACTION")

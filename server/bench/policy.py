@@ -10,8 +10,9 @@
   (`second_camera`: two images rendered and described per step), an ensemble of three such policies
   (`ml.policy_ensemble`: the images described once, three keypoint sets and MLPs), the skip head at stride 8
   (the preset before) and the dilated stride-8 ResNet-18 (the one before that).
-  Measured twice: the descriptor network in float32 (the default) and in bfloat16 (`load_policy(...,
-  precision="bfloat16")`, the keypoints still in float32).
+  The descriptor network in float32 (the default), in bfloat16 (`load_policy(..., precision="bfloat16")`) and as
+  its int8 copy (`precision="int8"`, `ml.descriptor_int8`), the keypoints in float32 throughout. Each case runs
+  half its steps in a first pass over the cases and half in a second pass in reverse order.
 
 The descriptor network is untrained (speed does not depend on its weights); demonstrations are recorded fresh.
 """
@@ -63,7 +64,8 @@ def _train(
     }
 
 
-def _control_rate(policy_path: Path, steps: int, precision: Precision = "float32") -> dict[str, Any]:
+def _control_steps(policy_path: Path, steps: int, precision: Precision) -> tuple[float, float, str]:
+    """Wall seconds of `steps` closed-loop steps, the seconds of them spent in the policy, the resolution."""
     from ml.policy import load_policy
     from ml.rollouts import rollout_scenario
     from sim.simulation import StationSim
@@ -83,15 +85,38 @@ def _control_rate(policy_path: Path, steps: int, precision: Precision = "float32
         sim.advance()
     wall = time.perf_counter() - started
     sim.close()
-    return {
-        "precision": precision,
-        "resolution": f"{policy.model.camera.width}x{policy.model.camera.height}",
-        "steps": steps,
-        "control_rate_hz": round(steps / wall, 2),
-        "ms_per_step": round(1000 * wall / steps, 1),
-        "ms_policy_per_step": round(1000 * decide / steps, 1),
-        "target_10hz_met": steps / wall >= 10.0,
-    }
+    return wall, decide, f"{policy.model.camera.width}x{policy.model.camera.height}"
+
+
+def _control_rates(cases: dict[str, tuple[Path, Precision]], steps: int) -> dict[str, dict[str, Any]]:
+    """The closed-loop rate of each case. Half the steps in the cases' order, half in reverse order, so that no
+    case always runs first (in a fresh process) or last (after the others)."""
+    totals = {name: [0.0, 0.0, 0] for name in cases}
+    resolution = {}
+    half = max(1, steps // 2)
+    for order in (list(cases), list(reversed(cases))):
+        for name in order:
+            path, precision = cases[name]
+            wall, decide, resolution[name] = _control_steps(path, half, precision)
+            totals[name][0] += wall
+            totals[name][1] += decide
+            totals[name][2] += half
+    rates = {}
+    for name, (wall, decide, n) in totals.items():
+        rates[name] = {
+            "precision": cases[name][1],
+            "resolution": resolution[name],
+            "steps": n,
+            "control_rate_hz": round(n / wall, 2),
+            "ms_per_step": round(1000 * wall / n, 1),
+            "ms_policy_per_step": round(1000 * decide / n, 1),
+            "target_10hz_met": n / wall >= 10.0,
+        }
+    return rates
+
+
+def _ratio(rates: dict[str, dict[str, Any]], a: str, b: str) -> float:
+    return round(rates[a]["control_rate_hz"] / rates[b]["control_rate_hz"], 2)
 
 
 def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 50) -> dict[str, Any]:
@@ -106,15 +131,11 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
         dd = _train("dd_2d", steps, paths, root / "dd", descriptors)
         e2e = _train("e2e_resnet34", resnet_steps, paths, root / "e2e", None)
         dd_path = Path(dd.pop("model_path"))
-        control = _control_rate(dd_path, control_steps)
-        control_bf16 = _control_rate(dd_path, control_steps, "bfloat16")
         e2e.pop("model_path")
-        kept = _train("dd_2d", 20, paths, root / "dd_kept", descriptors, exclude_robot=False)
-        control_kept = _control_rate(Path(kept["model_path"]), control_steps)
-        two = _train("dd_2d", 20, paths, root / "dd_two_cameras", descriptors, second_camera="right")
-        control_two = _control_rate(Path(two["model_path"]), control_steps)
+        kept = Path(_train("dd_2d", 20, paths, root / "dd_kept", descriptors, exclude_robot=False)["model_path"])
+        two = Path(_train("dd_2d", 20, paths, root / "dd_two", descriptors, second_camera="right")["model_path"])
         # Three two-camera policies (seeds 0-2) averaged: the images are described once for all three.
-        seeds = [Path(two["model_path"])] + [
+        seeds = [two] + [
             Path(
                 _train("dd_2d", 20, paths, root / f"dd_two_{s}", descriptors, second_camera="right", seed=s)[
                     "model_path"
@@ -122,16 +143,28 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
             )
             for s in (1, 2)
         ]
-        save_ensemble(seeds, root / "ensemble.json")
-        control_ensemble = _control_rate(root / "ensemble.json", control_steps)
+        ensemble = root / "ensemble.json"
+        save_ensemble(seeds, ensemble)
         # The cpu preset before: the skip head at stride 8, eta 0.2, the robot's cells kept (same run, for ratios).
         stride8_net = _descriptor_model(root / "descriptor_model_stride8.pt", output_stride=8, stride8="skip")
-        dd_stride8 = _train("dd_2d", 20, paths, root / "dd_stride8", stride8_net, eta=0.2, exclude_robot=False)
-        control_stride8 = _control_rate(Path(dd_stride8["model_path"]), control_steps)
+        stride8 = _train("dd_2d", 20, paths, root / "dd_stride8", stride8_net, eta=0.2, exclude_robot=False)
         dilated_net = _descriptor_model(root / "descriptor_model_dilated.pt", output_stride=8, stride8="dilated")
-        dd_dilated = _train("dd_2d", 20, paths, root / "dd_dilated", dilated_net, eta=0.2, exclude_robot=False)
-        control_dilated = _control_rate(Path(dd_dilated["model_path"]), control_steps)
-    hz = control["control_rate_hz"]
+        dilated = _train("dd_2d", 20, paths, root / "dd_dilated", dilated_net, eta=0.2, exclude_robot=False)
+        rates = _control_rates(
+            {
+                "control": (dd_path, "float32"),
+                "control_int8_descriptor_net": (dd_path, "int8"),
+                "control_bfloat16_descriptor_net": (dd_path, "bfloat16"),
+                "control_robot_cells_kept": (kept, "float32"),
+                "control_two_cameras": (two, "float32"),
+                "control_two_cameras_int8": (two, "int8"),
+                "control_two_cameras_ensemble_3": (ensemble, "float32"),
+                "control_two_cameras_ensemble_3_int8": (ensemble, "int8"),
+                "control_320x240_skip_stride8": (Path(stride8["model_path"]), "float32"),
+                "control_320x240_dilated_resnet18": (Path(dilated["model_path"]), "float32"),
+            },
+            control_steps,
+        )
     return {
         "bench": "policy",
         "command": (
@@ -143,18 +176,18 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
             "e2e_resnet34": e2e,
             "speedup": round(dd["steps_per_second"] / e2e["steps_per_second"], 1),
         },
-        "control": control,
-        "control_bfloat16_descriptor_net": control_bf16,
-        "control_robot_cells_kept": control_kept,
-        "robot_exclusion_ms_per_step": round(control["ms_policy_per_step"] - control_kept["ms_policy_per_step"], 1),
-        "control_two_cameras": control_two,
-        "control_rate_ratio_preset_to_two_cameras": round(hz / control_two["control_rate_hz"], 2),
-        "control_two_cameras_ensemble_3": control_ensemble,
-        "control_rate_ratio_two_cameras_to_ensemble_3": round(
-            control_two["control_rate_hz"] / control_ensemble["control_rate_hz"], 2
+        **rates,
+        "control_rate_ratio_int8_to_float32": _ratio(rates, "control_int8_descriptor_net", "control"),
+        "robot_exclusion_ms_per_step": round(
+            rates["control"]["ms_policy_per_step"] - rates["control_robot_cells_kept"]["ms_policy_per_step"], 1
         ),
-        "control_320x240_skip_stride8": control_stride8,
-        "control_rate_ratio_preset_to_stride8": round(hz / control_stride8["control_rate_hz"], 2),
-        "control_320x240_dilated_resnet18": control_dilated,
-        "control_rate_ratio_preset_to_dilated": round(hz / control_dilated["control_rate_hz"], 2),
+        "control_rate_ratio_preset_to_two_cameras": _ratio(rates, "control", "control_two_cameras"),
+        "control_rate_ratio_two_cameras_to_ensemble_3": _ratio(
+            rates, "control_two_cameras", "control_two_cameras_ensemble_3"
+        ),
+        "control_rate_ratio_int8_to_float32_ensemble_3": _ratio(
+            rates, "control_two_cameras_ensemble_3_int8", "control_two_cameras_ensemble_3"
+        ),
+        "control_rate_ratio_preset_to_stride8": _ratio(rates, "control", "control_320x240_skip_stride8"),
+        "control_rate_ratio_preset_to_dilated": _ratio(rates, "control", "control_320x240_dilated_resnet18"),
     }

@@ -8,7 +8,7 @@ rollout ends, so a shard restarted after its worker died skips the rollouts alre
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -34,6 +34,11 @@ class EvaluateConfig(BaseModel):
     shards: int = Field(default=0, ge=0, le=64, description="Parallel shard jobs (0: one per local worker).")
     disturbances: bool | None = Field(default=None, description="Override the task's pushes on/off.")
     record: bool = Field(default=True, description="Record each rollout as an episode for replay.")
+    precision: Literal["float32", "bfloat16", "int8"] = Field(
+        default="float32",
+        description="How a frozen descriptor network runs in the loop: float32, bfloat16, or its int8 copy "
+        "(written beside the policy when it was trained).",
+    )
     method: str | None = Field(default=None, max_length=100, description="Label in tables (default: the policy's).")
 
 
@@ -67,17 +72,31 @@ def _policy_artifact(config: EvaluateConfig, ctx: JobContext) -> tuple[int, Path
         return artifact.id, path, dict(artifact.meta)
 
 
+def _check_precision(path: Path, precision: Literal["bfloat16", "int8"]) -> None:
+    """Refuse a precision the policy cannot run (int8 without its int8 descriptor network) before any shard runs."""
+    from ml.policy import PolicyFileError, load_policy
+
+    try:
+        load_policy(path, precision=precision)
+    except PolicyFileError as exc:
+        raise InvalidInputError("config.precision", str(exc)) from exc
+
+
 @register("evaluate", EvaluateConfig, "Roll a trained policy out on the task's test configurations.")
 def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
     """Create the evaluation and queue its shard jobs and summary job."""
     from server.settings import Settings
 
-    artifact_id, _path, meta = _policy_artifact(config, ctx)
+    artifact_id, path, meta = _policy_artifact(config, ctx)
+    if config.precision != "float32":
+        _check_precision(path, config.precision)
     policy_config = dict(meta.get("config", {}))
     task = config.task or str(policy_config.get("task", ""))
     shards = min(config.shards or max(1, Settings().workers), config.rollouts)
     resolved = config.model_copy(update={"task": task, "shards": shards, "policy_artifact_id": artifact_id})
     method = config.method or str(meta.get("method", "policy"))
+    if config.method is None and config.precision != "float32":
+        method += f"[{config.precision}]"
     evaluation_id = evals.create_evaluation(ctx.db, ctx.job_id, task, method, artifact_id, resolved, meta)
     with ctx.db.write() as s:
         shard_ids = [
@@ -116,7 +135,7 @@ def run_shard(config: RolloutShardConfig, ctx: JobContext) -> dict[str, Any]:
         ctx.progress(finished / max(len(todo), 1), f"{finished}/{len(todo)} rollouts")
         ctx.check()
 
-    run_rollouts(plan.policy_path, plan.task, todo, plan.record_dir, plan.disturbances, on_rollout)
+    run_rollouts(plan.policy_path, plan.task, todo, plan.record_dir, plan.disturbances, on_rollout, plan.precision)
     return {"evaluation_id": config.evaluation_id, "rollouts": finished, "skipped": plan.done}
 
 

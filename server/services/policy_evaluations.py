@@ -19,6 +19,7 @@ from server.services import evaluations as evaluation_service
 from server.services import tasks as task_service
 
 if TYPE_CHECKING:
+    from ml.policy import Precision
     from ml.rollouts import RolloutRecord
     from server.queue.context import JobContext
     from sim.task_runtime import ObjectConfig
@@ -60,6 +61,7 @@ class ShardPlan:
     done: int
     record_dir: Path | None
     disturbances: bool | None
+    precision: Precision = "float32"
 
 
 def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, shards: int) -> ShardPlan:
@@ -85,7 +87,15 @@ def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, sha
     todo = [(i, all_configs[i], seed + i) for i in mine if i not in done]
     record_dir = evaluation_service.record_folder(data_dir, task, evaluation_id) if cfg["record"] else None
     return ShardPlan(
-        evaluation_id, task, task_id, policy_path, todo, len(mine) - len(todo), record_dir, cfg.get("disturbances")
+        evaluation_id,
+        task,
+        task_id,
+        policy_path,
+        todo,
+        len(mine) - len(todo),
+        record_dir,
+        cfg.get("disturbances"),
+        cfg.get("precision", "float32"),
     )
 
 

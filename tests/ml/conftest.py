@@ -56,3 +56,18 @@ def record_blind_episode(path: Path, time_limit_s: float = 1.0) -> Path:
 def reach_readers(reach_episodes: list[Path]) -> list[EpisodeReader]:
     """Readers of `reach_episodes`."""
     return [EpisodeReader(path) for path in reach_episodes]
+
+
+@pytest.fixture(scope="session")
+def descriptor_model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained ResNet-18 descriptor model for 160 x 120 images (speed and plumbing do not need training)."""
+    import torch
+
+    from ml.descriptor_config import DescriptorTrainingConfig
+    from ml.descriptor_model import DescriptorModel, save_descriptor_model
+    from ml.descriptor_net import DenseDescriptorNet
+
+    config = DescriptorTrainingConfig(image_size=(160, 120), backbone="resnet18", pretrained="none").resolve()
+    path = tmp_path_factory.mktemp("descriptors") / "descriptor_model.pt"
+    torch.manual_seed(0)
+    return save_descriptor_model(DescriptorModel(DenseDescriptorNet(config.network()), config), path)

@@ -269,17 +269,6 @@ def test_an_interrupted_policy_run_resumes_exactly(
         torch.testing.assert_close(a[key], b[key], msg=key)
 
 
-@pytest.fixture(scope="module")
-def descriptor_model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from ml.descriptor_config import DescriptorTrainingConfig
-    from ml.descriptor_model import DescriptorModel, save_descriptor_model
-
-    config = DescriptorTrainingConfig(image_size=(160, 120), backbone="resnet18", pretrained="none").resolve()
-    path = tmp_path_factory.mktemp("descriptors") / "descriptor_model.pt"
-    torch.manual_seed(0)
-    return save_descriptor_model(DescriptorModel(DenseDescriptorNet(config.network()), config), path)
-
-
 @pytest.mark.parametrize(
     ("representation", "extra"),
     [

@@ -190,3 +190,39 @@ def test_an_ensemble_of_policy_seeds_trains_and_evaluates_from_the_command_line(
     assert "in its camera" in json.loads(mixed.stdout.strip().splitlines()[-1])["error"]
     single = _vmc(settings, "train", "ensemble", "--policy-jobs", str(other_job))
     assert single.returncode != 0 and "at least 2" in single.stderr
+
+
+def test_an_int8_evaluation_runs_the_descriptor_copy_written_beside_the_policy(
+    settings: Settings, db: Database
+) -> None:
+    from server.bench.heatmap_click import register_untrained_model
+
+    demos = _vmc(settings, "demos", "generate", "--episodes", "2", "--seed", "7", "--resolution", "64", "48")
+    assert demos.returncode == 0, demos.stderr[-3000:]
+    _, descriptor_job = register_untrained_model(db, settings.data_dir, [1, 2])
+    trained = _vmc(
+        settings, "train", "policy", "--representation", "dd_2d", "--descriptor-job", str(descriptor_job),
+        "--steps", "5", "--set", "held_out_episodes=0",
+    )  # fmt: skip
+    assert trained.returncode == 0, trained.stdout[-3000:] + trained.stderr[-3000:]
+    policy_job = json.loads(trained.stdout.strip().splitlines()[-1])["job"]
+    assert (settings.data_dir / "jobs" / str(policy_job) / "descriptor_int8.onnx").is_file()
+
+    evaluated = _vmc(
+        settings, "eval", "--policy-job", str(policy_job), "--rollouts", "1", "--shards", "1", "--precision", "int8"
+    )
+    assert evaluated.returncode == 0, evaluated.stdout[-3000:] + evaluated.stderr[-3000:]
+    summary = json.loads(evaluated.stdout.strip().splitlines()[-1])["summary"]
+    with db.read() as s:
+        evaluation = s.get(Evaluation, summary["evaluation_id"])
+        assert evaluation is not None and evaluation.rollout_count == 1
+        assert evaluation.method == "dd_2d/mlp[int8]" and evaluation.config["precision"] == "int8"
+
+    # A policy without a frozen descriptor network cannot run one in int8: refused before any rollout is queued.
+    gt = _vmc(settings, "train", "policy", "--representation", "gt_2d", "--steps", "5", "--set", "held_out_episodes=0")
+    gt_job = json.loads(gt.stdout.strip().splitlines()[-1])["job"]
+    refused = _vmc(settings, "eval", "--policy-job", str(gt_job), "--rollouts", "1", "--precision", "int8")
+    assert refused.returncode == 1
+    assert "this policy has none" in json.loads(refused.stdout.strip().splitlines()[-1])["failed"][0]
+    with db.read() as s:
+        assert len(list(s.scalars(select(Job).where(Job.kind == "evaluate_rollouts")))) == 1  # the first eval's
