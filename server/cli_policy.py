@@ -156,6 +156,16 @@ def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Name
     return 0 if all(r["success_rate"] is not None for r in table["rows"]) else 1
 
 
+def _evaluation_jobs(jobs: dict[int, Any], evaluation_id: int | None) -> list[Any]:
+    """The rollout shards and the summary job `evaluate` queued for `evaluation_id`."""
+    if evaluation_id is None:
+        return []
+    kinds = ("evaluate_rollouts", "summarize_evaluation")
+    return [
+        j for _, j in sorted(jobs.items()) if j.kind in kinds and (j.config or {}).get("evaluation_id") == evaluation_id
+    ]
+
+
 def compare_table(db: Database, task: str, evaluations: list[Any], jobs: dict[int, Any]) -> dict[str, Any]:
     """Rows shaped like the paper's Table I: method, success %, its 95 % interval, rollouts."""
     from server.db.models import Evaluation
@@ -176,7 +186,7 @@ def compare_table(db: Database, task: str, evaluations: list[Any], jobs: dict[in
             "rollouts": 0,
             "errors": [
                 f"job {j.id} ({j.kind}): {j.error or j.status}"  # a cancelled job has no error text
-                for j in (jobs.get(policy_job), result)
+                for j in [jobs.get(policy_job), result, *_evaluation_jobs(jobs, evaluation_id)]
                 if j is not None and j.status != "succeeded"
             ],
         }
@@ -195,7 +205,10 @@ def compare_table(db: Database, task: str, evaluations: list[Any], jobs: dict[in
     for r in rows:
         rate = "-" if r["success_rate"] is None else f"{100 * r['success_rate']:.1f}"
         ci = "-" if not r["ci95"] else f"{100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f}"
-        lines.append(f"| {r['method'] or r['representation']} | {rate} | {ci} | {r['rollouts']} |")
+        failed = (
+            f" (failed: {r['errors'][0].splitlines()[0][:160]})" if r["errors"] and r["success_rate"] is None else ""
+        )
+        lines.append(f"| {r['method'] or r['representation']}{failed} | {rate} | {ci} | {r['rollouts']} |")
     return {"task": task, "rows": rows, "markdown": "\n".join(lines)}
 
 
