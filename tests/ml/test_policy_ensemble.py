@@ -83,3 +83,29 @@ def test_an_ensemble_refuses_a_member_changed_or_gone_since(
     path.write_text(json.dumps({"format": "something else"}))
     with pytest.raises(PolicyFileError, match="not a readable policy ensemble"):
         load_policy(path)
+
+
+def test_an_ensemble_of_descriptor_keypoint_policies_describes_the_images_once(
+    reach_episodes: list[Path], descriptor_model_file: Path, tmp_path: Path
+) -> None:
+    paths = []
+    for seed in (0, 1):
+        config = PolicyTrainingConfig(representation="dd_2d", steps=3, batch_size=2, seed=seed)
+        result = train_policy(
+            config, reach_episodes[:1], [], tmp_path / f"dd{seed}", descriptor_model_path=descriptor_model_file
+        )
+        paths.append(Path(str(result["model_path"])))
+    path = tmp_path / "ensemble.json"
+    save_ensemble(paths, path)
+    sim = StationSim(scenario_for_task("reach_tr").with_resolution(160, 120))
+    sim.reset(ObjectConfig(0.0, 0.0, 0.0))
+    obs = sim.observe(render=True)
+    sim.close()
+    for precision in ("float32", "int8"):
+        ensemble = load_policy(path, precision=precision)
+        assert ensemble.members[1].descriptor_net is None  # one network for all members
+        singles = [load_policy(p, precision=precision) for p in paths]
+        actions = [policy.decide(obs) for policy in singles]
+        assert not np.allclose(singles[0].last_keypoints, singles[1].last_keypoints)  # own descriptor sets
+        np.testing.assert_allclose(ensemble.decide(obs), np.mean(actions, axis=0), atol=1e-5)
+        np.testing.assert_allclose(ensemble.last_keypoints, singles[0].last_keypoints, atol=1e-6)
