@@ -106,6 +106,7 @@ def test_an_ensemble_of_descriptor_keypoint_policies_describes_the_images_once(
         assert ensemble.members[1].descriptor_net is None  # one network for all members
         singles = [load_policy(p, precision=precision) for p in paths]
         actions = [policy.decide(obs) for policy in singles]
-        assert not np.allclose(singles[0].last_keypoints, singles[1].last_keypoints)  # own descriptor sets
+        first, second = (np.asarray(policy.last_keypoints) for policy in singles)
+        assert not np.allclose(first, second)  # each member's own descriptor set
         np.testing.assert_allclose(ensemble.decide(obs), np.mean(actions, axis=0), atol=1e-5)
-        np.testing.assert_allclose(ensemble.last_keypoints, singles[0].last_keypoints, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(ensemble.last_keypoints), first, atol=1e-6)
