@@ -43,15 +43,21 @@ class _Coarse(torch.nn.Module):
         return self.net.forward_coarse(images)
 
 
+# Loggers that report every pass of the export and the quantization at INFO (and triton's absence as a warning).
+_CHATTY = ("torch.utils.flop_counter", "torch.onnx", "onnxscript", "onnx_ir", "onnxruntime")
+
+
 @contextlib.contextmanager
-def _quiet(logger: str) -> Iterator[None]:
-    log = logging.getLogger(logger)
-    level = log.level
-    log.setLevel(logging.ERROR)
+def _quiet(loggers: Sequence[str]) -> Iterator[None]:
+    logs = [logging.getLogger(name) for name in loggers]
+    levels = [log.level for log in logs]
+    for log in logs:
+        log.setLevel(logging.ERROR)
     try:
         yield
     finally:
-        log.setLevel(level)
+        for log, level in zip(logs, levels, strict=True):
+            log.setLevel(level)
 
 
 def calibration_frames(episodes: Sequence[np.ndarray], count: int = CALIBRATION_FRAMES) -> np.ndarray:
@@ -72,18 +78,17 @@ def write_int8_net(net: DenseDescriptorNet, frames: np.ndarray, path: Path) -> P
     fused.channels_last = False  # ONNX graphs are NCHW
     images = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
     batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
-    with tempfile.TemporaryDirectory(prefix="vmc-int8-") as tmp:
+    with _quiet(_CHATTY), tempfile.TemporaryDirectory(prefix="vmc-int8-") as tmp:
         exported, prepared, quantized = (Path(tmp) / name for name in ("net.onnx", "pre.onnx", "int8.onnx"))
         example = images[:1].repeat(2, 1, 1, 1)  # a batch of 1 would be taken for a constant
-        with _quiet("torch.utils.flop_counter"):  # warns that triton (GPU kernels) is absent
-            program = torch.onnx.export(
-                _Coarse(fused).eval(),
-                (example,),
-                input_names=[INPUT],
-                dynamic_shapes={"images": {0: batch}},
-                dynamo=True,
-                verbose=False,
-            )
+        program = torch.onnx.export(
+            _Coarse(fused).eval(),
+            (example,),
+            input_names=[INPUT],
+            dynamic_shapes={"images": {0: batch}},
+            dynamo=True,
+            verbose=False,
+        )
         assert program is not None
         program.save(str(exported))
         quant_pre_process(str(exported), str(prepared))
