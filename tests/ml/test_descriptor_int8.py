@@ -55,7 +55,7 @@ def test_the_int8_network_describes_images_as_the_float32_network_does(
         int8.forward_coarse(images[0])
 
 
-def test_a_policy_runs_its_descriptor_network_in_int8(
+def test_a_policy_runs_its_descriptor_network_in_bfloat16_or_in_int8(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
     config = PolicyTrainingConfig(representation="dd_2d", descriptor_mode="fixed", steps=2, batch_size=2)
@@ -69,13 +69,16 @@ def test_a_policy_runs_its_descriptor_network_in_int8(
     obs = sim.observe(render=True)
     sim.close()
     keypoints: dict[str, np.ndarray] = {}
-    for precision in ("float32", "int8"):
+    for precision in ("float32", "bfloat16", "int8"):
         policy = load_policy(path, precision=precision)
         assert np.all(np.isfinite(policy.select_action(obs)))
         assert policy.last_keypoints is not None
         keypoints[precision] = policy.last_keypoints
     # [-1, 1] over 160 pixels: 0.05 is 4 pixels
+    np.testing.assert_allclose(keypoints["bfloat16"], keypoints["float32"], atol=0.05)
     np.testing.assert_allclose(keypoints["int8"], keypoints["float32"], atol=0.05)
+    with pytest.raises(ValueError, match="precision"):
+        load_policy(path, precision="float16")  # type: ignore[arg-type]
 
     int8_file = path.parent / INT8_FILE
     original = int8_file.read_bytes()

@@ -455,29 +455,6 @@ def test_normalization_treats_float_rounding_as_constant() -> None:
     assert torch.all(norm.apply("z", moved).abs() < 1.0)  # not 0.0028 / 1.5e-8
 
 
-def test_the_descriptor_network_can_run_in_bfloat16_in_the_loop(
-    reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
-) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", descriptor_mode="fixed", steps=2, batch_size=2)
-    result = train_policy(
-        config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
-    )
-    path = Path(str(result["model_path"]))
-    sim = StationSim(scenario_for_task("reach_tr").with_resolution(160, 120))
-    sim.reset(ObjectConfig(0.0, 0.0, 0.0))
-    obs = sim.observe(render=True)
-    keypoints: dict[str, np.ndarray] = {}
-    for precision in ("float32", "bfloat16"):
-        policy = load_policy(path, precision=precision)
-        assert np.all(np.isfinite(policy.select_action(obs)))
-        assert policy.last_keypoints is not None
-        keypoints[precision] = policy.last_keypoints
-    # [-1, 1] over 160 pixels: 0.05 is 4 pixels
-    np.testing.assert_allclose(keypoints["bfloat16"], keypoints["float32"], atol=0.05)
-    with pytest.raises(ValueError, match="precision"):
-        load_policy(path, precision="float16")  # type: ignore[arg-type]
-
-
 def test_the_autoencoder_baseline_reports_progress_through_its_pre_training(
     reach_episodes: list[Path], tmp_path: Path
 ) -> None:
