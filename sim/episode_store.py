@@ -459,6 +459,8 @@ class EpisodeReader:
 
     def array(self, key: str) -> np.ndarray:
         """All committed frames of one array, shape ``(frame_count, *frame_shape)``."""
+        if key not in self._specs:
+            raise KeyError(f"episode {self.path} has no array {key!r}")
         if key in self._packed:
             physical, offset, size = self._packed[key]
             rows = np.asarray(

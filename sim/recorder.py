@@ -50,7 +50,8 @@ def step_frame(
         frame[f"cameras/{cam.name}/K"] = cam.K
         frame[f"cameras/{cam.name}/X_WC"] = cam.X_WC
         frame[f"{GROUND_TRUTH}/cameras/{cam.name}/object_points_uv"] = project(points_W, cam.K, cam.X_WC)
-        frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label
+        if images.label is not None:
+            frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label
     return frame
 
 

@@ -52,10 +52,10 @@ def _image(diagram: Any, port: str, context: Any) -> np.ndarray:
     return np.asarray(cast(Any, diagram.GetOutputPort(port).Eval(context)).data)
 
 
-def _worker(scenario_json: str, camera: str, shm_name: str, slots: int, conn: Connection) -> None:
-    # Runs in the child: a station with only this camera, rendering whatever positions arrive. One
-    # rasterizer thread per process: the processes already run side by side, more threads only contend.
-    os.environ.setdefault("LP_NUM_THREADS", "1")
+def _worker(scenario_json: str, camera: str, shm_name: str, slots: int, threads: int, conn: Connection) -> None:
+    # Runs in the child: a station with only this camera, rendering whatever positions arrive. The cores are
+    # shared among the cameras' rasterizers: the processes run side by side, more threads would only contend.
+    os.environ.setdefault("LP_NUM_THREADS", str(threads))
     from sim.simulation import _clean_depth
     from sim.station import build_station
 
@@ -79,11 +79,17 @@ def _worker(scenario_json: str, camera: str, shm_name: str, slots: int, conn: Co
             station.plant.SetPositions(plant_context, positions)
             rgb_out[...] = _image(d, f"{camera}_rgb", context)[:, :, :3]
             depth_out[...] = _clean_depth(np.array(_image(d, f"{camera}_depth_mm", context)[:, :, 0]))
-            label_out[...] = _image(d, f"{camera}_label", context)[:, :, 0]
+            if scenario.render_labels:
+                label_out[...] = _image(d, f"{camera}_label", context)[:, :, 0]
             conn.send("done")
     finally:
         del ring
         shm.close()
+
+
+def _cores() -> int:
+    # A job worker's share of the machine (server/job_runner.py sets OMP_NUM_THREADS), else all of it.
+    return int(os.environ.get("OMP_NUM_THREADS") or os.cpu_count() or 1)
 
 
 class RenderPool:
@@ -100,12 +106,16 @@ class RenderPool:
         self._layouts: list[_Layout] = []
         self.cameras = [c.name for c in scenario.cameras]
         payload = scenario.model_dump_json()
+        self._labels = scenario.render_labels
+        threads = max(1, _cores() // max(1, len(scenario.cameras)))
         try:
             for cam in scenario.cameras:
                 layout = _Layout(cam.height, cam.width)
                 shm = SharedMemory(create=True, size=slots * layout.total)
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker, args=(payload, cam.name, shm.name, slots, child), daemon=True)
+                proc = ctx.Process(
+                    target=_worker, args=(payload, cam.name, shm.name, slots, threads, child), daemon=True
+                )
                 proc.start()
                 self._procs.append(proc)
                 self._conns.append(parent)
@@ -135,8 +145,9 @@ class RenderPool:
         self._in_flight.append(slot)
         self._next_slot = (slot + 1) % self.slots
 
-    def collect(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Wait for the oldest submitted images: camera -> (rgb, depth_mm, label), copies the caller owns."""
+    def collect(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+        """Wait for the oldest submitted images: camera -> (rgb, depth_mm, label), copies the caller owns (label
+        None when the scenario renders no labels)."""
         if not self._in_flight:
             raise RuntimeError("nothing submitted")
         slot = self._in_flight.popleft()
@@ -145,7 +156,7 @@ class RenderPool:
             if conn.recv() != "done":
                 raise RuntimeError(f"render process of camera {name} failed")
             rgb, depth, label = layout.views(shm.buf[slot * layout.total : (slot + 1) * layout.total])
-            out[name] = (rgb.copy(), depth.copy(), label.copy())
+            out[name] = (rgb.copy(), depth.copy(), label.copy() if self._labels else None)
         return out
 
     def close(self) -> None:

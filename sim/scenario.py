@@ -62,6 +62,9 @@ class Scenario(_Config):
     task: TaskConfig
     cameras: list[CameraConfig] = Field(default_factory=lambda: default_cameras())
     render: bool = Field(default=True, description="False builds no cameras (fast rollouts without images).")
+    render_labels: bool = Field(
+        default=True, description="Render the label images too (ground truth for object masks); rollouts do not."
+    )
     controller: ControllerConfig = ControllerConfig()
     physics_step_s: float = Field(default=0.002, gt=0, le=0.01)
     object_nominal_W: Vec3 = Field(default=(0.6, 0.0, 0.0), description="Table point of configuration (0, 0).")

@@ -27,7 +27,7 @@ class CameraFrame:
 
     rgb: np.ndarray  # (H, W, 3) uint8
     depth_mm: np.ndarray  # (H, W) uint16, 0 = no reading
-    label: np.ndarray  # (H, W) int16 body-index labels
+    label: np.ndarray | None  # (H, W) int16 body-index labels; None when the scenario renders none
 
 
 @dataclass
@@ -214,11 +214,13 @@ class StationSim:
         d = self.station.diagram
         rgba = cast(Any, d.GetOutputPort(f"{name}_rgb").Eval(self.context)).data
         depth = cast(Any, d.GetOutputPort(f"{name}_depth_mm").Eval(self.context)).data
-        label = cast(Any, d.GetOutputPort(f"{name}_label").Eval(self.context)).data
+        label = None
+        if self.scenario.render_labels:
+            label = np.array(cast(Any, d.GetOutputPort(f"{name}_label").Eval(self.context)).data[:, :, 0], np.int16)
         return CameraFrame(
             rgb=np.array(rgba[:, :, :3], dtype=np.uint8),
             depth_mm=_clean_depth(np.array(depth[:, :, 0], dtype=np.uint16)),
-            label=np.array(label[:, :, 0], dtype=np.int16),
+            label=label,
         )
 
 

@@ -128,7 +128,11 @@ class GripperCommand(LeafSystem):
     def __init__(self) -> None:
         super().__init__()
         self.DeclareVectorInputPort("width", 1)
-        self.DeclareVectorOutputPort("desired_state", 4, self.CalcDesiredState)
+        # Computed again only when the input changes: by default an output depends on time and state too, and
+        # this Python callback would run at every physics step (a third of the simulation's time).
+        self.DeclareVectorOutputPort(
+            "desired_state", 4, self.CalcDesiredState, prerequisites_of_calc={self.all_input_ports_ticket()}
+        )
 
     def CalcDesiredState(self, context: Context, output: BasicVector) -> None:
         half = float(np.clip(self.get_input_port(0).Eval(context)[0], 0.0, 0.11)) / 2.0
@@ -146,6 +150,7 @@ class ObjectWrench(LeafSystem):
             "spatial_forces",
             lambda: Value[list[ExternallyAppliedSpatialForce_[float]]](),
             self.CalcForces,
+            prerequisites_of_calc={self.all_input_ports_ticket()},  # not at every physics step (GripperCommand)
         )
 
     def CalcForces(self, context: Context, output: object) -> None:

@@ -198,6 +198,49 @@ def test_parallel_rendering_gives_the_same_images() -> None:
         pooled.close()
 
 
+def test_without_label_images_the_same_images_come_without_labels() -> None:
+    scenario = loads_scenario(SCENARIO_YAML)
+    bare = scenario.model_copy(update={"render_labels": False})
+    full, here, pooled = StationSim(scenario), StationSim(bare), StationSim(bare, parallel_render=True)
+    try:
+        frames = []
+        for sim in (full, here, pooled):
+            sim.reset(ObjectConfig(0.02, -0.05, 12.0))
+            frames.append(sim.observe(render=True).cameras)
+        for name in ("left", "right"):
+            assert frames[0][name].label is not None
+            for frame in (frames[1][name], frames[2][name]):
+                assert frame.label is None
+                np.testing.assert_array_equal(frame.rgb, frames[0][name].rgb)
+                np.testing.assert_array_equal(frame.depth_mm, frames[0][name].depth_mm)
+    finally:
+        pooled.close()
+
+
+def test_commands_changed_between_control_periods_take_effect(sim: StationSim) -> None:
+    # The gripper and wrench systems compute their outputs only when their inputs change: a change must reach
+    # the plant at the next physics step, and the last value must hold until changed.
+    sim.reset(ObjectConfig(0.0, 0.0, 0.0))
+    sim.command_setpoint(sim.hand_pose(), 0.02)
+    sim.advance(1.0)
+    assert sim.gripper_width() == pytest.approx(0.02, abs=2e-3)
+    sim.command_setpoint(sim.hand_pose(), 0.08)
+    sim.advance(1.0)
+    assert sim.gripper_width() == pytest.approx(0.08, abs=2e-3)
+    start = sim.object_pose().translation()
+    sim.advance(0.3)
+    np.testing.assert_allclose(sim.object_pose().translation(), start, atol=1e-4)  # nothing pushes yet
+    sim.set_object_wrench(np.array([0.0, 0.0, 0.0, 0.0, 3.0, 0.0]))  # 3 N along +y
+    sim.advance(0.3)
+    pushed = sim.object_pose().translation()
+    assert pushed[1] - start[1] > 0.005
+    sim.set_object_wrench(np.zeros(6))
+    sim.advance(0.5)
+    resting = sim.object_pose().translation()
+    sim.advance(0.3)
+    np.testing.assert_allclose(sim.object_pose().translation(), resting, atol=1e-4)  # the push has stopped
+
+
 def test_the_table_back_projects_onto_its_plane(sim: StationSim) -> None:
     obs = _observe(sim, ObjectConfig(0.0, 0.3, 0.0))
     table = int(sim.station.plant.GetBodyByName("table_top").index())
