@@ -1,7 +1,9 @@
 """Closed-loop rollouts of a trained policy in Drake: one per test configuration, judged by the task's criterion.
 
-The station renders only the policy's camera, at the resolution the policy was trained on. A rollout can be
-recorded as an episode (the policy's keypoints included, under `policy/keypoints`) for replay.
+The station renders only the policy's camera(s), at the resolution the policy was trained on, without label
+images (ground truth no policy sees), each camera in its own process (sim/render_pool.py): physics then runs
+without a renderer to keep up to date at every physics step, and two cameras render side by side. A rollout can
+be recorded as an episode (the policy's keypoints included, under `policy/keypoints`) for replay.
 """
 
 from __future__ import annotations
@@ -62,9 +64,9 @@ class RolloutRecord:
 
 
 def rollout_scenario(policy: Policy, task: str, disturbances: bool | None = None) -> Scenario:
-    """The task's scenario with only the policy's camera(s), at the policy's resolution."""
+    """The task's scenario with only the policy's camera(s), at the policy's resolution, without label images."""
     cam = policy.model.camera
-    scenario = scenario_for_task(task, render=policy.uses_images)
+    scenario = scenario_for_task(task, render=policy.uses_images, render_labels=False)
     if policy.uses_images:
         scenario = scenario.with_resolution(cam.width, cam.height)
         names = [cam.name] + ([policy.model.second_camera.name] if policy.model.second_camera is not None else [])
@@ -78,6 +80,11 @@ def rollout_scenario(policy: Policy, task: str, disturbances: bool | None = None
         pushes = scenario.task.disturbances.model_copy(update={"enabled": disturbances})
         scenario = scenario.model_copy(update={"task": scenario.task.model_copy(update={"disturbances": pushes})})
     return scenario
+
+
+def rollout_sim(scenario: Scenario) -> StationSim:
+    """The station a policy runs in: cameras, if any, render in their own processes."""
+    return StationSim(scenario, parallel_render=True)
 
 
 def run_rollouts(
@@ -94,7 +101,7 @@ def run_rollouts(
     policy = load_policy(policy_path, precision=precision)
     scenario = rollout_scenario(policy, task, disturbances)
     keypoint_cameras = [c.name for c in scenario.cameras]  # the policy's camera, then its second camera
-    sim = StationSim(scenario)
+    sim = rollout_sim(scenario)
     records = []
     try:
         for index, config, seed in configs:

@@ -318,6 +318,7 @@ def test_a_second_cameras_keypoints_follow_the_first_cameras_in_z(
     assert policy.model.second_camera is not None and policy.model.second_camera.name == "right"
     scenario = rollout_scenario(policy, "reach_tr")
     assert [c.name for c in scenario.cameras] == ["left", "right"]
+    assert not scenario.render_labels  # rollouts render (and record) no label images: no policy sees them
     sim = StationSim(scenario_for_task("reach_tr").with_resolution(160, 120))
     sim.reset(ObjectConfig(0.0, 0.0, 0.0))
     obs = sim.observe(render=True)
