@@ -4,17 +4,19 @@
   computed once and cached, against e2e_resnet34, which runs the ResNet-34 forward and backward every step. The
   paper reports 1-2 orders of magnitude between the two.
 - Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset (320x240, ResNet-18 with the
-  skip-connection head at output stride 4, the robot's cells left out of the softmax): render the policy camera,
-  describe the image, find the robot's cells, compute the keypoints, pick the action, simulate 0.1 s. Target
+  skip-connection head at output stride 4, the robot's cells left out of the softmax), in the station rollouts
+  use (`ml.rollouts.rollout_sim`: each camera renders in its own process, no label images): render the policy
+  camera, describe the image, find the robot's cells, compute the keypoints, pick the action, simulate 0.1 s. Target
   >= 10 Hz. Also, in the same run: the robot's cells kept (the exclusion's cost), a second camera
   (`second_camera`: two images rendered and described per step), an ensemble of three such policies
   (`ml.policy_ensemble`: the images described once, three keypoint sets and MLPs), the skip head at stride 8
   (the preset before) and the dilated stride-8 ResNet-18 (the one before that).
   The descriptor network in float32 (the default), in bfloat16 (`load_policy(..., precision="bfloat16")`) and as
-  its int8 copy (`precision="int8"`, `ml.descriptor_int8`), the keypoints in float32 throughout. Each case runs
-  half its steps in a first pass over the cases and half in a second pass in reverse order.
+  its int8 copy (`precision="int8"`, `ml.descriptor_int8`), the keypoints in float32 throughout. Each case's
+  steps are spread over four passes over the cases in alternating order, after one untimed step each time.
 
 The descriptor network is untrained (speed does not depend on its weights); demonstrations are recorded fresh.
+`machine_reference_ms` times a fixed workload at the start and at the end (`server.bench.machine`).
 """
 
 from __future__ import annotations
@@ -67,13 +69,14 @@ def _train(
 def _control_steps(policy_path: Path, steps: int, precision: Precision) -> tuple[float, float, str]:
     """Wall seconds of `steps` closed-loop steps, the seconds of them spent in the policy, the resolution."""
     from ml.policy import load_policy
-    from ml.rollouts import rollout_scenario
-    from sim.simulation import StationSim
+    from ml.rollouts import rollout_scenario, rollout_sim
     from sim.task_runtime import ObjectConfig
 
     policy = load_policy(policy_path, precision=precision)
-    sim = StationSim(rollout_scenario(policy, "reach_tr"))
-    obs = sim.reset(ObjectConfig(0.0, 0.0, 10.0))
+    sim = rollout_sim(rollout_scenario(policy, "reach_tr"))
+    sim.reset(ObjectConfig(0.0, 0.0, 10.0))
+    policy.select_action(sim.observe(render=True))  # warm-up, not timed: the first render and network run allocate
+    policy.reset()
     decide = 0.0
     started = time.perf_counter()
     for _ in range(steps):
@@ -88,19 +91,20 @@ def _control_steps(policy_path: Path, steps: int, precision: Precision) -> tuple
     return wall, decide, f"{policy.model.camera.width}x{policy.model.camera.height}"
 
 
-def _control_rates(cases: dict[str, tuple[Path, Precision]], steps: int) -> dict[str, dict[str, Any]]:
-    """The closed-loop rate of each case. Half the steps in the cases' order, half in reverse order, so that no
-    case always runs first (in a fresh process) or last (after the others)."""
+def _control_rates(cases: dict[str, tuple[Path, Precision]], steps: int, passes: int = 4) -> dict[str, dict[str, Any]]:
+    """The closed-loop rate of each case, its steps spread over `passes` passes over the cases in alternating
+    order, so that no case always runs first or last and a change in this machine's speed (it drifts by up to
+    1.8x within minutes) reaches every case alike."""
     totals = {name: [0.0, 0.0, 0] for name in cases}
     resolution = {}
-    half = max(1, steps // 2)
-    for order in (list(cases), list(reversed(cases))):
-        for name in order:
+    share = max(1, steps // passes)
+    for i in range(passes):
+        for name in list(cases) if i % 2 == 0 else list(reversed(cases)):
             path, precision = cases[name]
-            wall, decide, resolution[name] = _control_steps(path, half, precision)
+            wall, decide, resolution[name] = _control_steps(path, share, precision)
             totals[name][0] += wall
             totals[name][1] += decide
-            totals[name][2] += half
+            totals[name][2] += share
     rates = {}
     for name, (wall, decide, n) in totals.items():
         rates[name] = {
@@ -122,7 +126,9 @@ def _ratio(rates: dict[str, dict[str, Any]], a: str, b: str) -> float:
 def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 50) -> dict[str, Any]:
     """Training steps/s of dd_2d (cached descriptor images) vs e2e_resnet34, and the dd_2d control rate."""
     from ml.policy_ensemble import save_ensemble
+    from server.bench.machine import reference_ms
 
+    reference_start = reference_ms()
     with tempfile.TemporaryDirectory(prefix="vmc-bench-policy-") as tmp:
         root = Path(tmp)
         settings = Settings(data_dir=root / "data", database_url=f"sqlite:///{root / 'bench.db'}")
@@ -171,6 +177,7 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
             f"vmc bench policy --policy-steps {steps} --resnet-steps {resnet_steps} --control-steps {control_steps}"
         ),
         "torch_threads": torch.get_num_threads(),
+        "machine_reference_ms": {"start": reference_start, "end": reference_ms()},
         "training": {
             "dd_2d_cached": dd,
             "e2e_resnet34": e2e,

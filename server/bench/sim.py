@@ -59,6 +59,9 @@ def _mode(
 
 def bench_sim(task: str = "push_box", episodes: int = 2) -> dict[str, Any]:
     """Real-time factors of the station for `task`: no cameras, recording at 640x480 and at the CPU preset's size."""
+    from server.bench.machine import reference_ms
+
+    reference_start = reference_ms()
     modes = [
         _mode(task, episodes, None, record=False),
         _mode(task, episodes, (640, 480), record=True),
@@ -70,6 +73,7 @@ def bench_sim(task: str = "push_box", episodes: int = 2) -> dict[str, Any]:
         "bench": "sim",
         "command": f"vmc bench sim --task {task} --episodes {episodes}",
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+        "machine_reference_ms": {"start": reference_start, "end": reference_ms()},
         "task": task,
         "control_rate_hz": 10.0,
         "modes": modes,
