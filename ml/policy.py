@@ -223,7 +223,8 @@ def int8_descriptor_net(model: PolicyModel) -> Int8DescriptorNet:
         raise PolicyFileError("precision 'int8' runs a frozen descriptor network; this policy has none")
     if model.int8_descriptor is None:
         raise PolicyFileError(
-            "this policy has no int8 descriptor network (it was trained before they were written); retrain it"
+            "this policy has no int8 descriptor network (it was trained with int8_copy false, or before copies "
+            "were written); retrain it"
         )
     path, sha = model.int8_descriptor
     if not path.is_file():

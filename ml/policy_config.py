@@ -130,6 +130,11 @@ class PolicyTrainingConfig(BaseModel):
     ae_pretrain_steps: int = Field(default=1500, ge=1, description="Autoencoder pre-training steps (ae).")
     ae_masked: bool = Field(default=False, description="Masked reconstruction (the paper's AE w/ mask).")
     ae_finetune: bool = Field(default=False, description="Train the autoencoder's encoder with the policy.")
+    int8_copy: bool = Field(
+        default=True,
+        description="Write the int8 copy of a frozen descriptor network beside the policy (for precision int8; "
+        "5-20 s before training starts).",
+    )
     eval_every: int = Field(default=250, ge=1, description="Held-out loss every this many steps.")
     checkpoint_every: int = Field(default=500, ge=1)
     seed: int = Field(default=0, ge=0)

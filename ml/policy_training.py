@@ -276,7 +276,7 @@ def train_policy(
     held_out = _load(eval_paths, cfg, stride, frozen_net, sha, cache_dir, image_size) if eval_paths else None
     hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
     int8 = None
-    if frozen_net is not None:
+    if frozen_net is not None and cfg.int8_copy:
         out_dir.mkdir(parents=True, exist_ok=True)
         int8 = _write_int8(frozen_net, train, out_dir / INT8_FILE)
         hooks.log(f"int8 descriptor network written ({len(train.episodes)} episodes' frames calibrate it)")

@@ -99,3 +99,23 @@ def test_int8_is_refused_for_a_policy_without_a_frozen_descriptor_network(
     assert not (tmp_path / INT8_FILE).exists()
     with pytest.raises(PolicyFileError, match="frozen descriptor network; this policy has none"):
         load_policy(Path(str(result["model_path"])), precision="int8")
+
+
+def test_a_policy_trained_without_the_int8_copy_runs_in_float32_and_refuses_int8(
+    reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
+) -> None:
+    config = PolicyTrainingConfig(
+        representation="dd_2d", descriptor_mode="fixed", steps=2, batch_size=2, int8_copy=False
+    )
+    result = train_policy(
+        config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
+    )
+    path = Path(str(result["model_path"]))
+    assert not (path.parent / INT8_FILE).exists()
+    with pytest.raises(PolicyFileError, match="trained with int8_copy false"):
+        load_policy(path, precision="int8")
+    sim = StationSim(scenario_for_task("reach_tr").with_resolution(160, 120))
+    sim.reset(ObjectConfig(0.0, 0.0, 0.0))
+    obs = sim.observe(render=True)
+    sim.close()
+    assert np.all(np.isfinite(load_policy(path).select_action(obs)))

@@ -287,7 +287,8 @@ def test_an_interrupted_policy_run_resumes_exactly(
 def test_every_representation_trains_and_acts(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path, representation: str, extra: dict[str, Any]
 ) -> None:
-    config = PolicyTrainingConfig(representation=representation, steps=2, batch_size=2, **extra)
+    # The int8 copy has tests of its own (tests/ml/test_descriptor_int8.py); here it would only cost time.
+    config = PolicyTrainingConfig(representation=representation, steps=2, batch_size=2, int8_copy=False, **extra)
     result = train_policy(
         config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
     )
@@ -341,7 +342,7 @@ def test_a_second_cameras_keypoints_follow_the_first_cameras_in_z(
 def test_a_two_camera_run_resumes_exactly(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", steps=6, batch_size=2, second_camera="right")
+    config = PolicyTrainingConfig(representation="dd_2d", steps=6, batch_size=2, second_camera="right", int8_copy=False)
     common: dict[str, Any] = {"descriptor_model_path": descriptor_model_file, "cache_dir": tmp_path / "cache"}
     straight = train_policy(config, reach_episodes[:1], [], tmp_path / "straight", **common)
     saved: dict[str, Any] = {}
@@ -380,7 +381,7 @@ def test_a_second_camera_is_refused_where_it_cannot_work(extra: dict[str, Any], 
 def test_the_descriptor_set_is_sampled_from_the_reference_frame_asked_for(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path, frame: int
 ) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", steps=1, batch_size=2, reference_frame=frame)
+    config = PolicyTrainingConfig(representation="dd_2d", steps=1, batch_size=2, reference_frame=frame, int8_copy=False)
     result = train_policy(
         config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
     )
@@ -396,7 +397,7 @@ def test_the_descriptor_set_is_sampled_from_the_reference_frame_asked_for(
 def test_a_reference_frame_outside_the_episode_is_refused(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", steps=1, reference_frame=100_000)
+    config = PolicyTrainingConfig(representation="dd_2d", steps=1, reference_frame=100_000, int8_copy=False)
     with pytest.raises(ValueError, match="reference_frame 100000 is outside the reference episode"):
         train_policy(
             config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
@@ -412,7 +413,7 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     model = load_descriptor_model(descriptor_model_file)
     model.config = model.config.model_copy(update={"image_size": (80, 60)})
     small = save_descriptor_model(model, tmp_path / "small.pt")
-    config = PolicyTrainingConfig(representation="dd_3d", steps=2, batch_size=2)
+    config = PolicyTrainingConfig(representation="dd_3d", steps=2, batch_size=2, int8_copy=False)
     result = train_policy(config, reach_episodes[:1], [], tmp_path / "dd", descriptor_model_path=small)
     camera = load_policy(Path(str(result["model_path"]))).model.camera
     assert (camera.width, camera.height) == (80, 60)
@@ -463,7 +464,7 @@ def test_the_autoencoder_baseline_reports_progress_through_its_pre_training(
     hooks = TrainingHooks(
         on_metrics=lambda _step, m: progress.append(("ae" if "ae_loss" in m else "policy", m["progress"]))
     )
-    config = PolicyTrainingConfig(representation="ae", steps=50, batch_size=2, ae_pretrain_steps=50)
+    config = PolicyTrainingConfig(representation="ae", steps=25, batch_size=2, ae_pretrain_steps=25)  # one report each
     train_policy(config, reach_episodes[:1], [], tmp_path, hooks=hooks)
     values = [p for _, p in progress]
     assert progress[0][0] == "ae" and 0 < progress[0][1] <= 0.5  # the pre-training moves the bar

@@ -264,6 +264,7 @@ def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, wo
         "held_out_episodes": 1,
         "steps": 3,
         "batch_size": 8,
+        "int8_copy": False,  # tested in tests/ml/test_descriptor_int8.py
     }
     # ... and a job that names another descriptor model with the same set fails, saying why
     _, other_job_id = register_untrained_model(world.db, world.settings.data_dir, world.episode_ids)
