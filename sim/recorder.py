@@ -4,7 +4,8 @@ Keys (per frame):
   time, q, gripper_width_m, o_robot (13), X_WE (4x4), X_WE_cmd (4x4), action (7)
   cameras/<name>/rgb (H,W,3 uint8), depth_mm (H,W uint16), K (3x3), X_WC (4x4)
   ground_truth/X_WO (4x4), ground_truth/object_points_W (N,3),
-  ground_truth/cameras/<name>/object_points_uv (N,2), ground_truth/cameras/<name>/label (H,W int16)
+  ground_truth/cameras/<name>/object_points_uv (N,2), ground_truth/cameras/<name>/label (H,W int16; not
+  recorded when the scenario renders no labels, as in policy rollouts)
 """
 
 from __future__ import annotations
