@@ -1,10 +1,10 @@
-# Quick start: `make run` (install + start the app on ./data) and `make test` (install + lint, types, tests).
+# Quick start: `make run` (install + start the app on ./data) and `make test` (install + lint, types, docs, tests).
 PYTHON ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
-CHECKED := server ml sim tests migrations/env.py
+CHECKED := server ml sim tests migrations/env.py docs/hooks
 
-.PHONY: install run worker test lint typecheck bench-queue clean
+.PHONY: install run worker test lint typecheck docs bench-queue clean
 
 install: $(VENV)/.installed
 
@@ -27,11 +27,16 @@ lint: install
 typecheck: install
 	$(BIN)/mypy server ml sim tests
 
-test: lint typecheck
+# The documentation site (docs/, mkdocs.yml); strict, so a broken link or reference fails the build.
+# NO_MKDOCS_2_WARNING quiets Material's banner on every build (its end of life is 2027-05-05; Zensical follows it).
+docs: install
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -d site
+
+test: lint typecheck docs
 	$(BIN)/pytest -q
 
 bench-queue: install
 	$(BIN)/vmc bench queue
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache site
