@@ -5,9 +5,11 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Literal, cast
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from sim.scenario import ImageSize
 
 if TYPE_CHECKING:  # the network module imports torch; job registration must not
     from ml.descriptor_net import DescriptorNetConfig
@@ -46,6 +48,13 @@ PRESETS: dict[str, dict[str, object]] = {
 }
 
 
+MAX_ROW_ID = 2**31 - 1  # ids of jobs, episodes and artifacts are INTEGER columns (32 bits in PostgreSQL)
+RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
+MAX_STEPS = 10_000_000  # optimizer steps (and intervals counted in steps)
+MAX_EPISODES = 100_000
+MAX_SEED = 2**63 - 1
+
+
 def check_stride(output_stride: int | None, stride8: str | None) -> None:
     """Output stride 4 exists only with the skip head (layer1 joins its top-down path)."""
     if output_stride == 4 and stride8 != "skip":
@@ -55,17 +64,19 @@ def check_stride(output_stride: int | None, stride8: str | None) -> None:
 class DescriptorTrainingConfig(BaseModel):
     """Everything a descriptor-training run needs; `None` fields come from the preset."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     task: str = Field(default="reach_tr", min_length=1, max_length=100, description="Task whose episodes to use.")
     split: Literal["train", "test"] = "train"
-    episode_ids: list[int] | None = Field(default=None, max_length=100_000, description="Default: all complete.")
-    max_episodes: int | None = Field(default=None, ge=2)
-    demos_job_id: int | None = Field(default=None, ge=1, description="Use the episodes this generate_demos job made.")
-    held_out_episodes: int = Field(default=2, ge=1, description="Kept out of training for the quality metrics.")
+    episode_ids: list[RowId] | None = Field(default=None, max_length=MAX_EPISODES, description="Default: all complete.")
+    max_episodes: int | None = Field(default=None, ge=2, le=MAX_EPISODES)
+    demos_job_id: RowId | None = Field(default=None, description="Use the episodes this generate_demos job made.")
+    held_out_episodes: int = Field(
+        default=2, ge=1, le=1000, description="Kept out of training for the quality metrics."
+    )
     preset: Literal["cpu", "paper"] = "cpu"
-    image_size: tuple[int, int] | None = Field(default=None, description="(width, height) the network sees.")
-    steps: int | None = Field(default=None, ge=1, le=10_000_000)
+    image_size: ImageSize | None = Field(default=None, description="(width, height) the network sees, 16..4096 each.")
+    steps: int | None = Field(default=None, ge=1, le=MAX_STEPS)
     backbone: Literal["resnet34", "resnet18"] | None = None
     output_stride: Literal[4, 8, 32] | None = Field(
         default=None, description="Stride of the descriptor map: 8 (the paper), 4 (finer; needs stride8 'skip') or 32."
@@ -80,29 +91,32 @@ class DescriptorTrainingConfig(BaseModel):
     lr: float = Field(default=1e-4, gt=0)
     weight_decay: float = Field(default=1e-4, ge=0)
     lr_decay: float = Field(default=0.9, gt=0, le=1)
-    lr_decay_every: int | None = Field(default=None, ge=1)
-    matches_per_pair: int | None = Field(default=None, ge=1)
-    non_matches_per_match: int = Field(default=150, ge=1)
+    lr_decay_every: int | None = Field(default=None, ge=1, le=MAX_STEPS)
+    matches_per_pair: int | None = Field(default=None, ge=1, le=100_000)
+    non_matches_per_match: int = Field(default=150, ge=1, le=1000)
     non_match_fraction_on_mask: float = Field(default=0.5, ge=0, le=1)
     margin: float = Field(default=0.5, gt=0)
     augment: bool = True
     photometric_max_diff: float | None = Field(default=60.0, gt=0, description="Drop matches whose colours differ.")
     static_scene_pairs: bool = Field(default=False, description="Also pair one camera's frames over time.")
-    crop_size: tuple[int, int] | None = Field(
+    crop_size: ImageSize | None = Field(
         default=None,
         description="(width, height) window around the matches that each training view is cut to: the network "
         "learns at image_size's scale for the cost of the smaller window (it sees whole images after training). "
         "Give image_size itself for whole images.",
     )
-    checkpoint_every: int = Field(default=250, ge=1)
-    eval_pixels_per_pair: int = Field(default=100, ge=1)
-    eval_pairs: int = Field(default=20, ge=1)
-    seed: int = Field(default=0, ge=0)
+    checkpoint_every: int = Field(default=250, ge=1, le=MAX_STEPS)
+    eval_pixels_per_pair: int = Field(default=100, ge=1, le=10_000)
+    eval_pairs: int = Field(default=20, ge=1, le=10_000)
+    seed: int = Field(default=0, ge=0, le=MAX_SEED)
 
     @model_validator(mode="after")
     def _check(self) -> DescriptorTrainingConfig:
         resolved = self.resolve()
         check_stride(resolved.output_stride, resolved.stride8)
+        size, crop = resolved.image_size, resolved.crop_size
+        if size is not None and crop is not None and (crop[0] > size[0] or crop[1] > size[1]):
+            raise ValueError(f"crop_size {tuple(crop)} is larger than image_size {tuple(size)}")
         return self
 
     def resolve(self) -> DescriptorTrainingConfig:

@@ -9,7 +9,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ml.descriptor_config import MAX_EPISODES, MAX_SEED, MAX_STEPS, RowId
 from sim.object_points import POINTS_PER_OBJECT
+from sim.scenario import ImageSize
 
 Representation = Literal["gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e", "e2e_resnet34"]
 DescriptorMode = Literal["fixed", "optimize", "dense", "pretrained_channels"]
@@ -49,7 +51,7 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
 class NoiseConfig(BaseModel):
     """Noise augmentation of the hand pose and gripper width, keeping the global setpoint (PAPER: Table II)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     enabled: bool = True
     translation_m: float = Field(default=0.001, ge=0, description="Standard deviation per axis.")
@@ -67,21 +69,21 @@ class NoiseConfig(BaseModel):
 class PolicyTrainingConfig(BaseModel):
     """Everything a policy-training run needs; `None` fields come from the preset."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     task: str = Field(default="reach_tr", min_length=1, max_length=100, description="Task whose episodes to use.")
     split: Literal["train", "test"] = "train"
-    episode_ids: list[int] | None = Field(default=None, max_length=100_000, description="Default: all complete.")
-    max_episodes: int | None = Field(default=None, ge=1)
-    demos_job_id: int | None = Field(default=None, ge=1, description="Use the episodes this generate_demos job made.")
-    held_out_episodes: int = Field(default=2, ge=0, description="Kept out of training for the held-out loss.")
+    episode_ids: list[RowId] | None = Field(default=None, max_length=MAX_EPISODES, description="Default: all complete.")
+    max_episodes: int | None = Field(default=None, ge=1, le=MAX_EPISODES)
+    demos_job_id: RowId | None = Field(default=None, description="Use the episodes this generate_demos job made.")
+    held_out_episodes: int = Field(default=2, ge=0, le=1000, description="Kept out of training for the held-out loss.")
     representation: Representation = "dd_2d"
     descriptor_mode: DescriptorMode = Field(default="optimize", description="How dd_2d / dd_3d train.")
-    descriptor_job_id: int | None = Field(
-        default=None, ge=1, description="train_descriptors job whose model to use (default: the task's newest)."
+    descriptor_job_id: RowId | None = Field(
+        default=None, description="train_descriptors job whose model to use (default: the task's newest)."
     )
-    descriptor_set_artifact_id: int | None = Field(
-        default=None, ge=1, description="A picked descriptor set (default: sampled from a reference frame)."
+    descriptor_set_artifact_id: RowId | None = Field(
+        default=None, description="A picked descriptor set (default: sampled from a reference frame)."
     )
     descriptor_resolution: Literal["image", "coarse_x2", "coarse"] = Field(
         default="coarse",
@@ -110,24 +112,27 @@ class PolicyTrainingConfig(BaseModel):
         description="A second camera for dd_2d / dd_3d with a fixed or optimized descriptor set: the keypoints of "
         "its own descriptor set (sampled from the same reference frame) follow the first camera's in z.",
     )
-    image_size: tuple[int, int] | None = Field(
-        default=None, description="(width, height) images are resized to for ae / e2e (default: as recorded)."
+    image_size: ImageSize | None = Field(
+        default=None,
+        description="(width, height) images are resized to for ae / e2e, 16..4096 each (default: as recorded).",
     )
     policy: PolicyKind = "mlp"
     preset: Literal["cpu", "paper"] = "cpu"
-    steps: int | None = Field(default=None, ge=1, le=10_000_000)
+    steps: int | None = Field(default=None, ge=1, le=MAX_STEPS)
     lr: float | None = Field(default=None, gt=0)
     lr_decay: float | None = Field(default=None, gt=0, le=1)
-    lr_decay_every: int | None = Field(default=None, ge=1)
+    lr_decay_every: int | None = Field(default=None, ge=1, le=MAX_STEPS)
     batch_size: int | None = Field(default=None, ge=1, le=4096)
     action_scale: tuple[float, float, float] | None = Field(
         default=None, description="Loss weights of translation (1/m), rotation (1/rad), gripper (1/m)."
     )
     noise: NoiseConfig = Field(default_factory=NoiseConfig)
-    lstm_rate_hz: float = Field(default=5.0, gt=0, description="The LSTM's rate (trajectories are downsampled).")
-    sequence_length: int = Field(default=50, ge=2, description="Truncated backprop length of the LSTM.")
+    lstm_rate_hz: float = Field(
+        default=5.0, gt=0, le=1000, description="The LSTM's rate (trajectories are downsampled)."
+    )
+    sequence_length: int = Field(default=50, ge=2, le=1000, description="Truncated backprop length of the LSTM.")
     grad_clip: float | None = Field(default=None, gt=0, description="Default: 1.0 for the LSTM, none for the MLP.")
-    ae_pretrain_steps: int = Field(default=1500, ge=1, description="Autoencoder pre-training steps (ae).")
+    ae_pretrain_steps: int = Field(default=1500, ge=1, le=MAX_STEPS, description="Autoencoder pre-training steps (ae).")
     ae_masked: bool = Field(default=False, description="Masked reconstruction (the paper's AE w/ mask).")
     ae_finetune: bool = Field(default=False, description="Train the autoencoder's encoder with the policy.")
     int8_copy: bool = Field(
@@ -135,9 +140,9 @@ class PolicyTrainingConfig(BaseModel):
         description="Write the int8 copy of a frozen descriptor network beside the policy (for precision int8; "
         "5-20 s before training starts).",
     )
-    eval_every: int = Field(default=250, ge=1, description="Held-out loss every this many steps.")
-    checkpoint_every: int = Field(default=500, ge=1)
-    seed: int = Field(default=0, ge=0)
+    eval_every: int = Field(default=250, ge=1, le=MAX_STEPS, description="Held-out loss every this many steps.")
+    checkpoint_every: int = Field(default=500, ge=1, le=MAX_STEPS)
+    seed: int = Field(default=0, ge=0, le=MAX_SEED)
 
     @model_validator(mode="after")
     def _check(self) -> PolicyTrainingConfig:

@@ -91,12 +91,13 @@ def run_rollouts(
     policy_path: Path,
     task: str,
     configs: Sequence[tuple[int, ObjectConfig, int]],
-    record_dir: Path | None = None,
+    record_path: Callable[[int], Path] | None = None,
     disturbances: bool | None = None,
     on_rollout: Callable[[RolloutRecord], None] | None = None,
     precision: Precision = "float32",
 ) -> list[RolloutRecord]:
-    """Roll the policy out from each (index, configuration, seed); record each as an episode under `record_dir`.
+    """Roll the policy out from each (index, configuration, seed); record rollout i as an episode at
+    `record_path(i)` (the caller owns where episodes live).
     `precision` is how a frozen descriptor network runs (`ml.policy.load_policy`)."""
     policy = load_policy(policy_path, precision=precision)
     scenario = rollout_scenario(policy, task, disturbances)
@@ -105,7 +106,7 @@ def run_rollouts(
     records = []
     try:
         for index, config, seed in configs:
-            path = None if record_dir is None else record_dir / f"rollout_{index:05d}.zarr"
+            path = None if record_path is None else record_path(index)
             if path is not None:
                 remove_leftovers(path)  # a shard killed mid-rollout left it; the rollout is redone from its seed
 

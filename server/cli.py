@@ -91,6 +91,14 @@ def cmd_db_upgrade(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_auth_revoke(args: argparse.Namespace) -> int:
+    from server.services.sessions import revoke_all
+
+    with _db(_settings(args)).write() as s:
+        print(f"revoked {revoke_all(s)} session(s); each browser must open a page with ?token= again")
+    return 0
+
+
 def _print_json(obj: Any) -> None:
     print(json.dumps(obj, indent=2, default=str))
 
@@ -322,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
     db = sub.add_parser("db", help="database maintenance", description="database maintenance")
     db_sub = db.add_subparsers(dest="db_command", required=True, metavar="ACTION")
     add("upgrade", cmd_db_upgrade, "apply migrations up to the newest", db_sub)
+
+    auth = sub.add_parser("auth", help="browser sessions", description="browser sessions")
+    auth_sub = auth.add_subparsers(dest="auth_command", required=True, metavar="ACTION")
+    add("revoke", cmd_auth_revoke, "end every browser session (the token itself stays valid)", auth_sub)
 
     jobs = sub.add_parser("jobs", help="submit and inspect jobs", description="submit and inspect jobs")
     jobs_sub = jobs.add_subparsers(dest="jobs_command", required=True, metavar="ACTION")

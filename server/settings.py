@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
+from typing import Annotated, Any
 
-from pydantic import Field, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 LOOPBACK_NAMES = {"localhost", "localhost.localdomain", "ip6-localhost"}
 
@@ -17,6 +18,14 @@ def is_loopback(host: str) -> bool:
         return True
     try:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def is_wildcard(host: str) -> bool:
+    """True when binding to `host` listens on every address of the machine (0.0.0.0, ::)."""
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_unspecified
     except ValueError:
         return False
 
@@ -35,7 +44,9 @@ class Settings(BaseSettings):
     )
     host: str = Field(default="127.0.0.1", description="Address the HTTP server binds to.")
     port: int = Field(default=8000, ge=0, le=65535)
-    api_token: str | None = Field(default=None, description="Bearer token required by mutating routes.")
+    api_token: str | None = Field(
+        default=None, description="Access token every page, API route and the viser app require; unset: loopback only."
+    )
     workers: int = Field(default=1, ge=0, le=64, description="Local worker processes `vmc serve` starts.")
     worker_lease_seconds: float = Field(default=30.0, gt=0)
     worker_heartbeat_seconds: float = Field(default=5.0, gt=0)
@@ -51,6 +62,26 @@ class Settings(BaseSettings):
         default=(160, 120), description="(width, height) of both cameras in the teleop app (cpu preset's size)."
     )
 
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Host names (comma-separated, no ports) the API and the viser app answer to besides loopback "
+        "names and the bind address; requests naming another host in `Host` get 400. `*`: any (needs a token).",
+    )
+    trust_proxy: bool = Field(
+        default=False,
+        description="Behind a reverse proxy: trust its X-Forwarded-Proto (HTTPS, `Secure` cookies), "
+        "X-Forwarded-Host and X-Forwarded-For (client addresses). Leave off when clients reach the server directly.",
+    )
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            value = value.split(",")
+        if isinstance(value, list | tuple):
+            return [_host_entry(str(v)) for v in value if str(v).strip()]
+        return value
+
     @model_validator(mode="after")
     def _check_safe(self) -> Settings:
         if self.worker_heartbeat_seconds >= self.worker_lease_seconds:
@@ -65,7 +96,19 @@ class Settings(BaseSettings):
             raise ValueError(f"VMC_TELEOP_RESOLUTION must be two sizes in 16..4096, got {self.teleop_resolution}")
         if self.api_token is not None and not self.api_token.strip():
             raise ValueError("VMC_API_TOKEN is set but empty; unset it or give a real token")
+        if "*" in self.allowed_hosts and self.api_token is None:
+            # Without a token, the Host check is what keeps a web page on another site (DNS rebinding) out.
+            raise ValueError("VMC_ALLOWED_HOSTS=* needs VMC_API_TOKEN: without a token only named hosts are answered")
         return self
+
+    def answers_to(self, host: str) -> bool:
+        """Whether a request that names `host` (a lower-case name or address, no port) is served."""
+        return (
+            is_loopback(host)
+            or "*" in self.allowed_hosts
+            or host in self.allowed_hosts
+            or (not is_wildcard(self.host) and host == self.host.strip("[]").lower())
+        )
 
     @property
     def resolved_database_url(self) -> str:
@@ -86,6 +129,18 @@ class Settings(BaseSettings):
         """Create the data folder and its standard subfolders."""
         for sub in ("", "episodes", "jobs", "artifacts"):
             (self.data_dir / sub).mkdir(parents=True, exist_ok=True)
+
+
+def _host_entry(raw: str) -> str:
+    """One VMC_ALLOWED_HOSTS entry, normalized (lower case, no brackets or trailing dot); refuses ports and URLs."""
+    host = raw.strip().lower().rstrip(".")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if host == "*":
+        return host
+    if "/" in host or " " in host or (host.count(":") == 1) or not host:
+        raise ValueError(f"VMC_ALLOWED_HOSTS takes host names or addresses without scheme or port, got {raw!r}")
+    return host
 
 
 class UnsafeBindError(ValueError):

@@ -2,19 +2,65 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
+from typing import Any
+from urllib.parse import unquote_plus
 
 from server.settings import Settings
 
 log = logging.getLogger("vmc.serve")
 
 RESTART_DELAY_S = 2.0
+# A value runs to the next `&` or blank, as the app's query parser reads it (`;` and `#` do not end it there).
+_QUERY_PARAM = re.compile(r"([?&;])([^=&;#\s\"]*)=([^&\s]*)")
+
+
+def redact_tokens(text: str) -> str:
+    """`text` with the value of every `token` query parameter (however its name is encoded) replaced."""
+
+    def redact(match: re.Match[str]) -> str:
+        if unquote_plus(match.group(2)).strip().lower() != "token":
+            return match.group(0)
+        return f"{match.group(1)}{match.group(2)}=<redacted>"
+
+    return _QUERY_PARAM.sub(redact, text)
+
+
+class RedactTokens(logging.Filter):
+    """A log filter that keeps tokens out of log lines: uvicorn's access log prints `GET /?token=...`."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str):
+            record.msg = redact_tokens(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(redact_tokens(a) if isinstance(a, str) else a for a in record.args)
+        return True
+
+
+def redact_tokens_in_logs() -> None:
+    """Put `RedactTokens` on the handlers of the root logger (what this process's own log lines go through)."""
+    for handler in logging.getLogger().handlers:
+        if not any(isinstance(f, RedactTokens) for f in handler.filters):
+            handler.addFilter(RedactTokens())
+
+
+def uvicorn_log_config() -> dict[str, Any]:
+    """uvicorn's logging config with `RedactTokens` on each of its handlers (access and error logs)."""
+    from uvicorn.config import LOGGING_CONFIG
+
+    config = copy.deepcopy(LOGGING_CONFIG)
+    config["filters"] = {"redact_tokens": {"()": RedactTokens}}
+    for handler in config["handlers"].values():
+        handler["filters"] = ["redact_tokens"]
+    return config
 
 
 def settings_env(settings: Settings) -> dict[str, str]:
@@ -82,6 +128,7 @@ def serve(settings: Settings) -> None:
     from server.startup import prepare
 
     settings.check_bind()
+    redact_tokens_in_logs()
     prepare(settings, Database.from_url(settings.resolved_database_url))
     pool = WorkerPool(settings, settings.workers)
     if settings.workers:
@@ -95,6 +142,15 @@ def serve(settings: Settings) -> None:
             f"Visuomotor Correspondence on http://{settings.host}:{settings.port}/ (API docs at /docs)",
             flush=True,
         )
-        uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+        # proxy_headers off: uvicorn would otherwise believe X-Forwarded-* from any local peer; the app reads them
+        # itself, and only with VMC_TRUST_PROXY (server/api/auth.py).
+        uvicorn.run(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_level="info",
+            log_config=uvicorn_log_config(),
+            proxy_headers=False,
+        )
     finally:
         pool.stop()

@@ -7,7 +7,7 @@ Lengths in metres, angles in degrees (`_deg`), rates in Hz.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -19,10 +19,14 @@ Vec3 = tuple[float, float, float]
 D415_FOCAL_PX_AT_640 = 615.0  # RealSense D415 colour stream at 640 x 480, roughly
 CPU_RESOLUTION = (160, 120)  # camera size of fast runs on a laptop or CI machine (teleop, sim benchmarks)
 POLICY_RESOLUTION = (320, 240)  # camera size of the cpu presets' descriptors and visuomotor policies
+MIN_IMAGE_SIDE, MAX_IMAGE_SIDE = 16, 4096  # pixels per side of any image the project renders or trains on
+
+ImageSide = Annotated[int, Field(ge=MIN_IMAGE_SIDE, le=MAX_IMAGE_SIDE)]
+ImageSize = tuple[ImageSide, ImageSide]  # (width, height) in pixels
 
 
 class _Config(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class CameraConfig(_Config):
@@ -31,8 +35,8 @@ class CameraConfig(_Config):
     name: str = Field(pattern=r"^[a-z][a-z0-9_]*$")
     eye_W: Vec3
     target_W: Vec3
-    width: int = Field(default=640, ge=16, le=4096)
-    height: int = Field(default=480, ge=16, le=4096)
+    width: int = Field(default=640, ge=MIN_IMAGE_SIDE, le=MAX_IMAGE_SIDE)
+    height: int = Field(default=480, ge=MIN_IMAGE_SIDE, le=MAX_IMAGE_SIDE)
     focal_px: float | None = Field(default=None, gt=0, description="Default: a D415's focal length, scaled.")
     depth_range_m: tuple[float, float] = (0.1, 3.0)
 
@@ -70,7 +74,7 @@ class Scenario(_Config):
     object_nominal_W: Vec3 = Field(default=(0.6, 0.0, 0.0), description="Table point of configuration (0, 0).")
     q0_deg: tuple[float, float, float, float, float, float, float] = (0.0, 40.0, 0.0, -80.0, 0.0, 60.0, 0.0)
     initial_gripper_width_m: float = Field(default=0.05, ge=0, le=0.11)
-    seed: int = Field(default=0, ge=0)
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
 
     @model_validator(mode="after")
     def _unique_cameras(self) -> Scenario:
@@ -80,8 +84,10 @@ class Scenario(_Config):
         return self
 
     def with_resolution(self, width: int, height: int) -> Scenario:
-        """The same scenario with every camera at `width` x `height` (focal length scaled with width)."""
-        cams = [c.model_copy(update={"width": width, "height": height}) for c in self.cameras]
+        """The same scenario with every camera at `width` x `height` (focal length scaled with width).
+
+        Validated again (not `model_copy`, which checks nothing), so a size outside 16..4096 is refused here."""
+        cams = [CameraConfig.model_validate({**c.model_dump(), "width": width, "height": height}) for c in self.cameras]
         return self.model_copy(update={"cameras": cams})
 
 

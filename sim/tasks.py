@@ -14,7 +14,7 @@ TaskKindName = Literal["reach_t", "reach_tr", "push_box", "push_plate"]
 
 
 class _Config(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class TruncatedGaussian(_Config):
@@ -40,7 +40,7 @@ class Disturbances(_Config):
     enabled: bool = False
     probability_per_s: float = Field(default=0.0, ge=0.0)
     max_force_n: float = Field(default=0.0, ge=0.0)
-    duration_s: float = Field(default=0.1, gt=0.0)
+    duration_s: float = Field(default=0.1, gt=0.0, le=60.0)
     active_until_fraction: float = Field(
         default=0.6, ge=0.0, le=1.0, description="No new pushes after this fraction of the time limit."
     )
@@ -64,7 +64,7 @@ class TaskConfig(_Config):
     success: SuccessCriterion = SuccessCriterion()
     disturbances: Disturbances = Disturbances()
     goal_xy: tuple[float, float] = Field(default=(0.10, 0.0), description="Push goal, from the nominal point.")
-    time_limit_s: float = Field(default=10.0, gt=0.0)
+    time_limit_s: float = Field(default=10.0, gt=0.0, le=600.0, description="Episode length limit (sizes recordings).")
     score_epsilon: float = Field(default=1.0, description="eps of the success map's min(0, eps - error) colour.")
 
 

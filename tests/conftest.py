@@ -17,6 +17,8 @@ from server.settings import Settings
 from server.startup import prepare
 
 PG_ENV = "VMC_TEST_DATABASE_URL"
+# FastAPI's TestClient sends `Host: testserver`; the app answers only to hosts it is told of (server/api/auth.py).
+os.environ.setdefault("VMC_ALLOWED_HOSTS", "testserver")
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

@@ -9,7 +9,7 @@ from pathlib import Path
 from fastapi import APIRouter, Depends, FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from server.api.auth import token_middleware
+from server.api.auth import FailureLimiter, access_middleware
 from server.api.deps import require_token
 from server.api.errors import BodySizeLimit, install_error_handlers
 from server.api.routes import artifacts, episodes, evaluations, health, heatmaps, jobs, tasks
@@ -40,7 +40,8 @@ def create_app(settings: Settings, *, prepare_on_start: bool = True) -> FastAPI:
     app.state.db = db
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-    app.middleware("http")(token_middleware(lambda: app.state.settings.api_token))
+    app.state.auth_limiter = FailureLimiter()  # wrong tokens per client address, for this process
+    app.middleware("http")(access_middleware(app))  # outermost: host, origin, token before anything else
 
     api = APIRouter(prefix="/api/v1", dependencies=[Depends(require_token)])
     for module in (health, tasks, episodes, jobs, evaluations, artifacts, heatmaps):

@@ -7,12 +7,10 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Path, Query, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from server.api.auth import request_authorized
+from server.api.auth import UNAUTHORIZED, authenticate, too_many_attempts
 from server.db.engine import Database
-from server.schemas.common import MAX_PAGE, Pagination
+from server.schemas.common import MAX_ID, MAX_PAGE, Pagination
 from server.settings import Settings
-
-MAX_ID = 2**63 - 1
 
 _bearer = HTTPBearer(
     auto_error=False,
@@ -35,14 +33,15 @@ def require_token(
     _credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
     """With a token configured, every request carries it: `Authorization: Bearer <token>` or the session cookie."""
-    token = get_settings(request).api_token
-    if token is None or request_authorized(request, token):
+    if get_settings(request).api_token is None or getattr(request.state, "authenticated", False):
+        return  # no token, or the access middleware already checked this request
+    verdict = authenticate(request)
+    if verdict.ok:
         return
-    raise HTTPException(
-        status.HTTP_401_UNAUTHORIZED,
-        "missing or wrong token: send 'Authorization: Bearer <token>' or open the page with ?token=",
-        headers={"WWW-Authenticate": "Bearer"},
-    )
+    if verdict.retry_after_s is not None:
+        detail, headers = too_many_attempts(verdict.retry_after_s)
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, detail, headers=headers)
+    raise HTTPException(status.HTTP_401_UNAUTHORIZED, UNAUTHORIZED, headers={"WWW-Authenticate": "Bearer"})
 
 
 def pagination(
@@ -56,3 +55,5 @@ DbDep = Annotated[Database, Depends(get_db)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 PageDep = Annotated[Pagination, Depends(pagination)]
 Id = Annotated[int, Path(ge=1, le=MAX_ID)]
+# A name to filter by (job kind, method, metric): bounded, and without the NUL that PostgreSQL text refuses.
+NameQuery = Annotated[str, Query(min_length=1, max_length=100, pattern=r"^[^\x00]*$")]

@@ -15,12 +15,14 @@ from server.queue.registry import register
 class CountConfig(BaseModel):
     """Count from 0 to `steps`, sleeping `step_seconds` per step."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     steps: int = Field(default=10, ge=0, le=1_000_000)
     step_seconds: float = Field(default=0.0, ge=0, le=60)
-    checkpoint_every: int = Field(default=1, ge=1)
-    fail_at_step: int | None = Field(default=None, ge=0, description="Raise an error at this step (testing).")
+    checkpoint_every: int = Field(default=1, ge=1, le=1_000_000)
+    fail_at_step: int | None = Field(
+        default=None, ge=0, le=1_000_000, description="Raise an error at this step (testing)."
+    )
 
 
 @register("count", CountConfig, "Count to N with checkpoints: a health check for workers and resume.")

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from server.errors import InvalidInputError
 from server.queue.context import JobContext
 from server.queue.registry import register
+from server.schemas.common import DbId
 from server.services import artifacts as artifact_service
 
 FIELD = "config.policy_job_ids"
@@ -23,7 +24,7 @@ class EnsembleConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    policy_job_ids: list[int] = Field(
+    policy_job_ids: list[DbId] = Field(
         min_length=2, max_length=32, description="train_policy jobs whose policies to average (2 to 32, each once)."
     )
     method: str | None = Field(default=None, max_length=100, description="Label in tables (default: derived).")

@@ -10,28 +10,34 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from server.errors import InvalidInputError
+from server.jobs import preflight
 from server.queue.context import JobContext
 from server.queue.registry import register
+from server.schemas.common import MAX_ID, DbId
 from server.schemas.jobs import JobCreate
 from server.services import artifacts as artifact_service
 from server.services import jobs as job_service
 from server.services import policy_evaluations as evals
 
+MAX_SHARDS = 64
+
 
 class EvaluateConfig(BaseModel):
     """Which policy, how many test configurations, how to spread them."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    policy_job_id: int | None = Field(default=None, ge=1, description="train_policy job whose policy to evaluate.")
-    policy_artifact_id: int | None = Field(default=None, ge=1, description="Or the policy artifact itself.")
+    policy_job_id: DbId | None = Field(default=None, description="train_policy job whose policy to evaluate.")
+    policy_artifact_id: DbId | None = Field(default=None, description="Or the policy artifact itself.")
     task: str | None = Field(default=None, max_length=100, description="Default: the task the policy learned.")
     rollouts: int = Field(default=50, ge=1, le=10_000, description="Test configurations (uniform test split).")
-    seed: int = Field(default=1000, ge=0, le=2**31 - 1, description="Configuration i and its pushes use seed + i.")
-    shards: int = Field(default=0, ge=0, le=64, description="Parallel shard jobs (0: one per local worker).")
+    seed: int = Field(
+        default=1000, ge=0, le=MAX_ID - 10_000, description="Configuration i and its pushes use seed + i."
+    )
+    shards: int = Field(default=0, ge=0, le=MAX_SHARDS, description="Parallel shard jobs (0: one per local worker).")
     disturbances: bool | None = Field(default=None, description="Override the task's pushes on/off.")
     record: bool = Field(default=True, description="Record each rollout as an episode for replay.")
     precision: Literal["float32", "bfloat16", "int8"] = Field(
@@ -43,17 +49,25 @@ class EvaluateConfig(BaseModel):
 
 
 class RolloutShardConfig(BaseModel):
+    """Shard `shard` of `shards` of an evaluation's rollouts."""
+
     model_config = ConfigDict(extra="forbid")
 
-    evaluation_id: int = Field(ge=1)
-    shard: int = Field(default=0, ge=0)
-    shards: int = Field(default=1, ge=1)
+    evaluation_id: DbId
+    shard: int = Field(default=0, ge=0, lt=MAX_SHARDS)
+    shards: int = Field(default=1, ge=1, le=MAX_SHARDS)
+
+    @model_validator(mode="after")
+    def _shard_in_range(self) -> RolloutShardConfig:
+        if self.shard >= self.shards:
+            raise ValueError(f"shard {self.shard} is not one of the {self.shards} shards (0..{self.shards - 1})")
+        return self
 
 
 class SummaryConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    evaluation_id: int = Field(ge=1)
+    evaluation_id: DbId
 
 
 def _policy_artifact(config: EvaluateConfig, ctx: JobContext) -> tuple[int, Path, dict[str, Any]]:
@@ -92,6 +106,8 @@ def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
         _check_precision(path, config.precision)
     policy_config = dict(meta.get("config", {}))
     task = config.task or str(policy_config.get("task", ""))
+    if config.record:
+        preflight.before_evaluate(ctx, config.rollouts, task, meta)
     shards = min(config.shards or max(1, Settings().workers), config.rollouts)
     resolved = config.model_copy(update={"task": task, "shards": shards, "policy_artifact_id": artifact_id})
     method = config.method or str(meta.get("method", "policy"))
@@ -135,7 +151,8 @@ def run_shard(config: RolloutShardConfig, ctx: JobContext) -> dict[str, Any]:
         ctx.progress(finished / max(len(todo), 1), f"{finished}/{len(todo)} rollouts")
         ctx.check()
 
-    run_rollouts(plan.policy_path, plan.task, todo, plan.record_dir, plan.disturbances, on_rollout, plan.precision)
+    record_path = plan.record_path if plan.data_dir is not None else None
+    run_rollouts(plan.policy_path, plan.task, todo, record_path, plan.disturbances, on_rollout, plan.precision)
     return {"evaluation_id": config.evaluation_id, "rollouts": finished, "skipped": plan.done}
 
 

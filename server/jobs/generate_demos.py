@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from server.jobs import preflight
 from server.queue.context import JobContext
 from server.queue.registry import register
 from server.services.demos import DemoProgress, GenerateDemosConfig, generate_demos
@@ -12,6 +13,7 @@ from server.services.demos import DemoProgress, GenerateDemosConfig, generate_de
 @register("generate_demos", GenerateDemosConfig, "Record expert demonstrations (episode i from seed + i).")
 def run(config: GenerateDemosConfig, ctx: JobContext) -> dict[str, Any]:
     """Record the episodes; a restarted job skips the complete ones and re-records the cut-short one."""
+    preflight.before_generate_demos(ctx, config)
 
     def report(p: DemoProgress) -> None:
         ctx.progress(p.done / p.total, f"episode {p.done}/{p.total} ({'success' if p.success else 'failure'})")

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from ml.descriptor_config import DescriptorTrainingConfig
+from server.jobs import preflight
 from server.jobs.training_support import job_hooks, split_demonstrations
 from server.queue.context import JobContext
 from server.queue.registry import register
@@ -18,6 +19,7 @@ def run(config: DescriptorTrainingConfig, ctx: JobContext) -> dict[str, Any]:
 
     cfg = config.resolve()
     train, held_out = split_demonstrations(ctx, cfg)
+    preflight.before_train_descriptors(ctx, cfg, train)
     ctx.log(f"training on episodes {[i for i, _ in train]}, evaluating on {[i for i, _ in held_out]}")
     hooks = job_hooks(ctx, cfg.steps or 0, 0.95)
     result = train_descriptors(

@@ -8,6 +8,7 @@ from typing import Any
 
 from ml.policy_config import PolicyTrainingConfig
 from server.errors import InvalidInputError
+from server.jobs import preflight
 from server.jobs.training_support import job_hooks, split_demonstrations
 from server.queue.context import JobContext
 from server.queue.registry import register
@@ -71,6 +72,7 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> dict[str, Any]:
     cfg = config.resolve()
     train, held_out = split_demonstrations(ctx, cfg)
     descriptor_artifact_id, descriptor_path = _descriptor_model(cfg, ctx)
+    preflight.before_train_policy(ctx, cfg, train + held_out, descriptor_artifact_id)
     picked = _descriptor_set(cfg, ctx, descriptor_artifact_id)
     ctx.log(f"training {cfg.method} on episodes {[i for i, _ in train]}, held out {[i for i, _ in held_out]}")
     hooks = job_hooks(ctx, cfg.steps or 0, 0.98)

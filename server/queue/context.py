@@ -11,8 +11,10 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import delete
+from sqlalchemy import delete, select
+from sqlalchemy.dialects import postgresql, sqlite
 
+from server.db.base import utcnow
 from server.db.engine import Database
 from server.db.models import Artifact, Metric
 from server.queue import leases
@@ -26,6 +28,11 @@ class StopReason(StrEnum):
     cancelled = "cancelled"
     shutdown = "shutdown"
     lease_lost = "lease_lost"
+    parent_gone = "parent_gone"
+
+
+# Reasons that give the job back to the queue (after a checkpoint) rather than end it.
+RELEASING = (StopReason.shutdown, StopReason.parent_gone)
 
 
 class JobStopped(Exception):
@@ -49,9 +56,11 @@ class JobContext:
         lease_seconds: float,
         heartbeat_seconds: float,
         on_progress: Callable[[float, str | None], None] | None = None,
+        on_beat: Callable[[JobContext], None] | None = None,
     ) -> None:
         self.db = db
         self._on_progress = on_progress
+        self._on_beat = on_beat
         self.data_dir = data_dir.resolve()
         self.job_id = job_id
         self.worker_id = worker_id
@@ -84,7 +93,10 @@ class JobContext:
             self._wake.set()
 
     def metric(self, step: int, name: str, value: float) -> None:
-        """Record one point of a series (loss curves); buffered and written in batches."""
+        """Record one point of a series (loss curves); buffered and written in batches.
+
+        A point of a step already stored replaces it: a resumed job repeats the steps after its checkpoint.
+        """
         with self._lock:
             self._metrics.append((int(step), name, float(value)))
 
@@ -100,11 +112,11 @@ class JobContext:
         return self._stop
 
     def check(self, checkpoint: Callable[[], Any] | None = None) -> None:
-        """Raise `JobStopped` if the job must stop; on shutdown first save `checkpoint()` when given."""
+        """Raise `JobStopped` if the job must stop; when it goes back to the queue first save `checkpoint()`."""
         reason = self._stop
         if reason is None:
             return
-        if reason is StopReason.shutdown and checkpoint is not None:
+        if reason in RELEASING and checkpoint is not None:
             self.save_checkpoint(-1, checkpoint())
         raise JobStopped(reason)
 
@@ -147,19 +159,24 @@ class JobContext:
         return None
 
     def add_artifact(self, kind: str, path: Path, metadata: dict[str, Any] | None = None) -> int:
-        """Register a file under the data folder as an artifact of this job; returns its id."""
+        """Register a file under the data folder as an artifact of this job; returns its id.
+
+        Registering the same file again (a resumed job repeating its last steps) updates that artifact's row.
+        """
         resolved = path.resolve()
         if not resolved.is_relative_to(self.data_dir):
             raise ValueError(f"artifact {path} is outside the data folder {self.data_dir}")
+        rel = str(resolved.relative_to(self.data_dir))
         with self.db.write() as session:
-            artifact = Artifact(
-                job_id=self.job_id,
-                kind=kind,
-                path=str(resolved.relative_to(self.data_dir)),
-                size_bytes=resolved.stat().st_size,
-                meta=metadata or {},
-            )
-            session.add(artifact)
+            artifact = session.scalars(
+                select(Artifact).where(Artifact.job_id == self.job_id, Artifact.path == rel).order_by(Artifact.id)
+            ).first()
+            if artifact is None:
+                artifact = Artifact(job_id=self.job_id, path=rel)
+                session.add(artifact)
+            artifact.kind = kind
+            artifact.size_bytes = resolved.stat().st_size
+            artifact.meta = metadata or {}
             session.flush()
             return artifact.id
 
@@ -189,8 +206,7 @@ class JobContext:
             progress, message = self._progress, self._message
         self._last_flush = time.monotonic()
         if metrics:
-            with self.db.write() as session:
-                session.add_all(Metric(job_id=self.job_id, step=s, name=n, value=v) for s, n, v in metrics)
+            write_metrics(self.db, self.job_id, metrics)
         beat = leases.heartbeat(self.db, self.job_id, self.worker_id, self._lease_seconds, progress, message)
         if not beat.lease_held:
             self.request_stop(StopReason.lease_lost)
@@ -204,6 +220,26 @@ class JobContext:
             if self._done.is_set():
                 return
             try:
+                if self._on_beat is not None:
+                    self._on_beat(self)
                 self.flush()
             except Exception as exc:  # a database hiccup must not kill the job; the lease decides
                 self.log(f"heartbeat failed: {exc!r}")
+
+
+def write_metrics(db: Database, job_id: int, points: list[tuple[int, str, float]]) -> None:
+    """Store (step, name, value) points of a job, one row per (name, step): a later point replaces an earlier one."""
+    latest = {(step, name): value for step, name, value in points}  # one statement may not touch a row twice
+    now = utcnow()
+    rows = [
+        {"job_id": job_id, "step": step, "name": name, "value": value, "created_at": now}
+        for (step, name), value in latest.items()
+    ]
+    insert = sqlite.insert if db.is_sqlite else postgresql.insert
+    stmt = insert(Metric)
+    upsert = stmt.on_conflict_do_update(
+        index_elements=[Metric.job_id, Metric.name, Metric.step],
+        set_={"value": stmt.excluded.value, "created_at": stmt.excluded.created_at},
+    )
+    with db.write() as session:
+        session.execute(upsert, rows)

@@ -1,7 +1,8 @@
 """A worker process: claim a job, run its handler under a heartbeat lease, record the outcome, repeat.
 
 SIGTERM/SIGINT: the running handler is asked to checkpoint and stop at its next `ctx.check()`, the job goes back
-to the queue for another worker, and the process exits.
+to the queue for another worker, and the process exits. A worker started by `vmc serve` does the same when that
+parent is gone (SIGKILLed, crashed): the heartbeat thread notices it, so a long job does not run on unsupervised.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import os
 import signal
 import socket
 import threading
+import time
 import traceback
 import uuid
 from collections.abc import Callable
@@ -19,11 +21,14 @@ from types import FrameType
 from server.db.engine import Database
 from server.db.models import JobStatus
 from server.queue import leases
-from server.queue.context import JobContext, JobStopped, StopReason
+from server.queue.context import RELEASING, JobContext, JobStopped, StopReason
 from server.queue.registry import get_kind
 from server.settings import Settings
 
 log = logging.getLogger("vmc.worker")
+
+PARENT_ENV = "VMC_WORKER_PARENT_PID"
+EXIT_ABANDONED = 3  # the handler ignored the stop request of an orphaned worker; its job was released anyway
 
 
 def new_worker_id() -> str:
@@ -48,6 +53,9 @@ class Worker:
         self.worker_id = new_worker_id()
         self._stopping = threading.Event()
         self._current: JobContext | None = None
+        parent = os.environ.get(PARENT_ENV)
+        self.parent_pid = int(parent) if parent else None
+        self._orphaned_at: float | None = None
 
     def install_signal_handlers(self) -> None:
         """SIGTERM and SIGINT ask the worker to release its job and exit."""
@@ -64,12 +72,15 @@ class Worker:
         if self._current is not None:
             self._current.request_stop(StopReason.shutdown)
 
+    def parent_gone(self) -> bool:
+        """Whether the `vmc serve` that started this worker has exited (its orphans are adopted by another pid)."""
+        return self.parent_pid is not None and os.getppid() != self.parent_pid
+
     def run_forever(self) -> None:
         """Run jobs until stopped (or until the `vmc serve` that started this worker is gone)."""
-        parent = os.environ.get("VMC_WORKER_PARENT_PID")
         while not self._stopping.is_set():
-            if parent is not None and os.getppid() != int(parent):
-                log.warning("worker %s: parent process %s is gone; exiting", self.worker_id, parent)
+            if self.parent_gone():
+                log.warning("worker %s: parent process %s is gone; exiting", self.worker_id, self.parent_pid)
                 return
             if not self.run_one():
                 self._stopping.wait(self.settings.worker_poll_seconds)
@@ -88,6 +99,7 @@ class Worker:
             self.settings.worker_lease_seconds,
             self.settings.worker_heartbeat_seconds,
             on_progress=self.on_progress,
+            on_beat=self._watch_parent if self.parent_pid is not None else None,
         )
         self._current = ctx
         if self._stopping.is_set():
@@ -120,12 +132,33 @@ class Worker:
             return
         ctx.log(status.value if message == status.value else f"{status.value}: {message}")
 
+    def _watch_parent(self, ctx: JobContext) -> None:
+        """At each heartbeat: once the parent is gone, stop the job; past one lease, release it and exit anyway."""
+        if not self.parent_gone():
+            return
+        self._stopping.set()
+        ctx.request_stop(StopReason.parent_gone)
+        now = time.monotonic()
+        if self._orphaned_at is None:
+            self._orphaned_at = now
+            ctx.log(f"vmc serve (pid {self.parent_pid}) is gone: stopping the job to release it")
+        elif now - self._orphaned_at > self.settings.worker_lease_seconds:
+            # The handler has not reached a `ctx.check()` in a whole lease; give the job back from here so it
+            # resumes elsewhere from its last checkpoint, and end the process with the handler still in it.
+            leases.release(self.db, ctx.job_id, self.worker_id, self._released_message(StopReason.parent_gone))
+            ctx.log("released: vmc serve is gone and the handler did not stop; the worker exits")
+            os._exit(EXIT_ABANDONED)
+
+    def _released_message(self, reason: StopReason) -> str:
+        why = "shutting down" if reason is StopReason.shutdown else f"vmc serve, pid {self.parent_pid}, is gone"
+        return f"released by {self.worker_id} ({why})"
+
     def _stopped(self, claimed: leases.ClaimedJob, ctx: JobContext, reason: StopReason) -> None:
         if reason is StopReason.cancelled:
             leases.finish(self.db, claimed.id, self.worker_id, JobStatus.cancelled, message="cancelled by request")
             ctx.log("cancelled by request")
-        elif reason is StopReason.shutdown:
-            leases.release(self.db, claimed.id, self.worker_id, f"released by {self.worker_id} (shutting down)")
-            ctx.log("released: worker shutting down")
+        elif reason in RELEASING:
+            leases.release(self.db, claimed.id, self.worker_id, self._released_message(reason))
+            ctx.log(f"released: {'worker shutting down' if reason is StopReason.shutdown else 'vmc serve is gone'}")
         else:
             ctx.log("lease lost; another worker owns the job now")

@@ -8,33 +8,29 @@ from typing import Any
 from pydantic import Field
 
 from server.db.models import EpisodeSource, EpisodeSplit, EpisodeStatus
-from server.schemas.common import Orm, Strict
+from server.schemas.common import MAX_ID, Orm, Strict, Submitted
 
 Coordinate = Field(default=None, ge=-100.0, le=100.0, allow_inf_nan=False)
 Yaw = Field(default=None, ge=-360.0, le=360.0, allow_inf_nan=False)
 
 
-class EpisodeCreate(Strict):
-    task_id: int = Field(ge=1, le=2**63 - 1)
+class EpisodeCreate(Submitted):
+    """A new episode row; the server derives its store path (a client never chooses one)."""
+
+    task_id: int = Field(ge=1, le=MAX_ID)
     source: EpisodeSource
     split: EpisodeSplit = EpisodeSplit.train
     status: EpisodeStatus = EpisodeStatus.recording
     success: bool | None = None
     frame_count: int = Field(default=0, ge=0, le=2**31 - 1)
     duration_s: float = Field(default=0.0, ge=0.0, le=1e7, allow_inf_nan=False)
-    store_path: str | None = Field(
-        default=None,
-        min_length=1,
-        max_length=400,
-        description="Relative to the data folder; default is chosen.",
-    )
     object_x: float | None = Coordinate
     object_y: float | None = Coordinate
     object_yaw_deg: float | None = Yaw
-    seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+    seed: int | None = Field(default=None, ge=0, le=MAX_ID)
 
 
-class EpisodeUpdate(Strict):
+class EpisodeUpdate(Submitted):
     status: EpisodeStatus | None = None
     split: EpisodeSplit | None = None
     success: bool | None = None

@@ -7,10 +7,10 @@ from typing import Any
 
 from pydantic import Field
 
-from server.schemas.common import Orm, Strict
+from server.schemas.common import MAX_ID, JsonObject, Orm, Strict, Submitted
 
 
-class RolloutCreate(Strict):
+class RolloutCreate(Submitted):
     index: int = Field(ge=0, le=2**31 - 1)
     object_x: float = Field(ge=-100, le=100, allow_inf_nan=False)
     object_y: float = Field(ge=-100, le=100, allow_inf_nan=False)
@@ -19,7 +19,7 @@ class RolloutCreate(Strict):
     translation_error_m: float | None = Field(default=None, ge=0, le=1e6, allow_inf_nan=False)
     rotation_error_deg: float | None = Field(default=None, ge=0, le=1e6, allow_inf_nan=False)
     termination: str = Field(default="", max_length=64)
-    episode_id: int | None = Field(default=None, ge=1, le=2**63 - 1)
+    episode_id: int | None = Field(default=None, ge=1, le=MAX_ID)
 
 
 class RolloutPublic(Orm):
@@ -36,12 +36,12 @@ class RolloutPublic(Orm):
     episode_id: int | None
 
 
-class EvaluationCreate(Strict):
-    task_id: int = Field(ge=1, le=2**63 - 1)
-    job_id: int | None = Field(default=None, ge=1, le=2**63 - 1)
+class EvaluationCreate(Submitted):
+    task_id: int = Field(ge=1, le=MAX_ID)
+    job_id: int | None = Field(default=None, ge=1, le=MAX_ID)
     method: str = Field(default="", max_length=100)
-    policy_artifact_id: int | None = Field(default=None, ge=1, le=2**63 - 1)
-    config: dict[str, Any] = Field(default_factory=dict)
+    policy_artifact_id: int | None = Field(default=None, ge=1, le=MAX_ID)
+    config: JsonObject = Field(default_factory=dict)
     rollouts: list[RolloutCreate] = Field(default_factory=list, max_length=10_000)
 
 

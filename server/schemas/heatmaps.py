@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from server.schemas.common import Strict
+from server.schemas.common import MAX_ID, Strict, Submitted
 
 
-class ImageRef(Strict):
-    episode_id: int = Field(ge=1, le=2**63 - 1)
+class ImageRef(Submitted):
+    episode_id: int = Field(ge=1, le=MAX_ID)
     frame: int = Field(ge=0, le=10_000_000)
     camera: str = Field(min_length=1, max_length=64)
 
@@ -22,8 +22,8 @@ class HeatmapTarget(ImageRef):
     pass
 
 
-class HeatmapRequest(Strict):
-    model_artifact_id: int = Field(ge=1, le=2**63 - 1, description="A `descriptor_model` artifact.")
+class HeatmapRequest(Submitted):
+    model_artifact_id: int = Field(ge=1, le=MAX_ID, description="A `descriptor_model` artifact.")
     source: HeatmapSource
     targets: list[HeatmapTarget] = Field(min_length=1, max_length=32)
     sigma: float = Field(default=0.5, gt=0, le=100, description="Kernel width of exp(-d^2 / sigma^2).")

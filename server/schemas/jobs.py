@@ -8,15 +8,15 @@ from typing import Any
 from pydantic import Field
 
 from server.db.models import JobStatus
-from server.schemas.common import Orm, Strict
+from server.schemas.common import DbId, JsonObject, Orm, Strict, Submitted
 
 
-class JobCreate(Strict):
+class JobCreate(Submitted):
     kind: str = Field(min_length=1, max_length=64)
-    config: dict[str, Any] = Field(default_factory=dict)
+    config: JsonObject = Field(default_factory=dict)
     priority: int = Field(default=0, ge=-1000, le=1000, description="Higher runs first.")
     max_attempts: int = Field(default=3, ge=1, le=100)
-    depends_on: list[int] = Field(default_factory=list, max_length=100, description="Parent job ids.")
+    depends_on: list[DbId] = Field(default_factory=list, max_length=100, description="Parent job ids.")
 
 
 class JobPublic(Orm):

@@ -8,21 +8,23 @@ from typing import Any
 from pydantic import Field
 
 from server.db.models import TaskKind
-from server.schemas.common import Orm, Strict
+from server.schemas.common import JsonObject, Orm, Submitted
 
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\- ]*$"
 
 
-class TaskCreate(Strict):
+class TaskCreate(Submitted):
     name: str = Field(min_length=1, max_length=100, pattern=NAME_PATTERN)
     kind: TaskKind
-    config: dict[str, Any] = Field(default_factory=dict)
+    config: JsonObject = Field(
+        default_factory=dict, description="The task's definition (sim.tasks.TaskConfig); `kind` defaults to the task's."
+    )
     description: str = Field(default="", max_length=10_000)
 
 
-class TaskUpdate(Strict):
+class TaskUpdate(Submitted):
     name: str | None = Field(default=None, min_length=1, max_length=100, pattern=NAME_PATTERN)
-    config: dict[str, Any] | None = None
+    config: JsonObject | None = Field(default=None, description="Replaces the whole config (validated as on create).")
     description: str | None = Field(default=None, max_length=10_000)
 
 

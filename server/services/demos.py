@@ -17,19 +17,22 @@ from sqlalchemy import select
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
 from server.errors import InvalidInputError
+from server.schemas.common import MAX_ID
+from server.services import store_paths
 from server.services import tasks as task_service
+from sim.scenario import ImageSize
 
 
 class GenerateDemosConfig(BaseModel):
     """Which demonstrations to record."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     task: str = Field(default="reach_tr", min_length=1, max_length=100, description="Task name.")
-    episodes: int = Field(default=10, ge=1, le=100_000)
+    episodes: int = Field(default=10, ge=1, le=10_000)
     split: Literal["train", "test"] = "train"
-    seed: int = Field(default=0, ge=0, le=2**31 - 1, description="Episode i uses seed + i.")
-    resolution: tuple[int, int] | None = Field(default=None, description="(width, height) of both cameras.")
+    seed: int = Field(default=0, ge=0, le=MAX_ID - 10_000, description="Episode i uses seed + i.")
+    resolution: ImageSize | None = Field(default=None, description="(width, height) of both cameras, 16..4096 each.")
     disturbances: bool | None = Field(default=None, description="Override the task's disturbances on/off.")
     render: bool = Field(default=True, description="Record camera images (False: robot and object state only).")
     parallel_render: bool = Field(default=True, description="Render each camera in its own process.")
@@ -74,6 +77,8 @@ def generate_demos(
     """Record `config.episodes` expert episodes under `episodes/<task>/<prefix>/`; returns a summary."""
     from sim.simulation import StationSim
 
+    store_paths.group_name(prefix)  # refused before anything is written
+
     with db.read() as s:
         try:
             task_row = task_service.get_by_name(s, config.task)
@@ -111,7 +116,7 @@ def _record_all(
     for i, object_config in enumerate(configs):
         if should_stop():
             break
-        rel = f"episodes/{config.task}/{prefix}/ep_{i:05d}.zarr"
+        rel = store_paths.expert_episode(config.task, prefix, i)
         episode_id, done = _episode_row(db, task_id, rel, config, i, object_config)
         if done:
             ids.append(episode_id)

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import logging
 import shutil
-import uuid
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus, Task
-from server.errors import ConflictError, InvalidInputError, NotFoundError
+from server.errors import InvalidInputError, NotFoundError
 from server.schemas.episodes import EpisodeCreate, EpisodeUpdate
+from server.services import store_paths
 from server.services.paging import page
+
+log = logging.getLogger("vmc.episodes")
 
 
 def get(session: Session, episode_id: int) -> Episode:
@@ -46,26 +49,12 @@ def list_episodes(
     return page(session, query, offset, limit, Episode.id)
 
 
-def safe_store_path(raw: str) -> str:
-    """A store path relative to the data folder; absolute paths and `..` are refused."""
-    path = PurePosixPath(raw.replace("\\", "/"))
-    if path.is_absolute() or ".." in path.parts or not path.parts or any(p in ("", ".") for p in path.parts):
-        raise InvalidInputError("store_path", "must be a relative path inside the data folder, without '..'")
-    if "\x00" in raw:
-        raise InvalidInputError("store_path", "must not contain NUL")
-    return str(path)
-
-
 def create(session: Session, body: EpisodeCreate) -> Episode:
+    """A new episode row; the server chooses its store path (`store_paths.api_episode`)."""
     task = session.get(Task, body.task_id)
     if task is None:
         raise InvalidInputError("task_id", f"no task with id {body.task_id}")
-    store_path = safe_store_path(body.store_path) if body.store_path else None
-    if store_path is None:
-        store_path = f"episodes/{task.name}/ep_{uuid.uuid4().hex[:12]}.zarr"
-    if session.scalars(select(Episode.id).where(Episode.store_path == store_path)).first() is not None:
-        raise ConflictError(f"an episode already uses store path {store_path!r}")
-    episode = Episode(**body.model_dump(exclude={"store_path"}), store_path=store_path)
+    episode = Episode(**body.model_dump(), store_path=store_paths.api_episode(task.name))
     session.add(episode)
     session.flush()
     return episode
@@ -82,10 +71,26 @@ def update(session: Session, episode_id: int, body: EpisodeUpdate) -> Episode:
 
 
 def delete(session: Session, episode_id: int, data_dir: Path) -> None:
-    """Delete the row and its store folder (the user asked for it explicitly)."""
+    """Delete the row and the one zarr group it owns (the user asked for it explicitly). A row whose store path
+    the server did not derive (`store_paths.owned_store` is None) loses its row only: its files are left alone."""
     episode = get(session, episode_id)
-    store = (data_dir / episode.store_path).resolve()
+    store_path = episode.store_path
     session.delete(episode)
     session.flush()
-    if store.is_relative_to(data_dir.resolve()) and store.exists():
-        shutil.rmtree(store, ignore_errors=True)
+    folder = store_paths.owned_store(data_dir, store_path)
+    if folder is None:
+        log.warning(
+            "episode %d: store path %r is not one the server derives; its files are left", episode_id, store_path
+        )
+        return
+    # Defence in depth: a folder that holds another row's store is never removed.
+    if (
+        session.scalars(
+            select(Episode.id).where(Episode.store_path.startswith(store_path + "/", autoescape=True))
+        ).first()
+        is not None
+    ):
+        log.warning("episode %d: %r holds other episodes; its files are left", episode_id, store_path)
+        return
+    if folder.is_dir():
+        shutil.rmtree(folder, ignore_errors=True)

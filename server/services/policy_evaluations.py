@@ -15,7 +15,7 @@ from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus, Evaluation, Rollout
 from server.errors import InvalidInputError
 from server.services import artifacts as artifact_service
-from server.services import evaluations as evaluation_service
+from server.services import store_paths
 from server.services import tasks as task_service
 
 if TYPE_CHECKING:
@@ -59,9 +59,14 @@ class ShardPlan:
     policy_path: Path
     todo: list[tuple[int, ObjectConfig, int]]  # (index, configuration, seed)
     done: int
-    record_dir: Path | None
+    data_dir: Path | None  # where rollouts are recorded (None: not recorded)
     disturbances: bool | None
     precision: Precision = "float32"
+
+    def record_path(self, index: int) -> Path:
+        """Where rollout `index` is recorded (only when the evaluation records)."""
+        assert self.data_dir is not None
+        return self.data_dir / store_paths.rollout_episode(self.task, self.evaluation_id, index)
 
 
 def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, shards: int) -> ShardPlan:
@@ -85,7 +90,7 @@ def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, sha
     all_configs = configurations(scenario_for_task(task, render=False).task, "test", seed, count)
     mine = [i for i in range(count) if i % shards == shard]
     todo = [(i, all_configs[i], seed + i) for i in mine if i not in done]
-    record_dir = evaluation_service.record_folder(data_dir, task, evaluation_id) if cfg["record"] else None
+    record = bool(cfg["record"])
     return ShardPlan(
         evaluation_id,
         task,
@@ -93,7 +98,7 @@ def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, sha
         policy_path,
         todo,
         len(mine) - len(todo),
-        record_dir,
+        data_dir.resolve() if record else None,
         cfg.get("disturbances"),
         cfg.get("precision", "float32"),
     )
@@ -112,7 +117,7 @@ def store_rollout(db: Database, data_dir: Path, plan: ShardPlan, record: Rollout
                 success=record.success,
                 frame_count=record.steps,
                 duration_s=record.sim_time_s,
-                store_path=str(record.path.resolve().relative_to(data_dir.resolve())),
+                store_path=store_paths.rollout_episode(plan.task, plan.evaluation_id, record.index),
                 object_x=record.config.x,
                 object_y=record.config.y,
                 object_yaw_deg=record.config.yaw_deg,

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.db.models import Episode, Evaluation, Task, TaskKind
-from server.errors import ConflictError, NotFoundError
+from server.errors import ConflictError, InvalidInputError, NotFoundError
 from server.schemas.tasks import TaskCreate, TaskUpdate
 from server.services.paging import page
-from sim.tasks import paper_tasks
+from sim.tasks import TaskConfig, paper_tasks
 
 
 def get(session: Session, task_id: int) -> Task:
@@ -40,9 +43,27 @@ def _check_name_free(session: Session, name: str, task_id: int | None = None) ->
         raise ConflictError(f"a task named {name!r} already exists (id {other})")
 
 
+def resolved_config(kind: TaskKind, config: dict[str, Any]) -> dict[str, Any]:
+    """`config` validated as the task kind's `TaskConfig` (its `kind` defaults to the task's), every default filled
+    in; an invalid one is an input error naming `config.<field>`, so no row ever holds a task the app cannot run.
+    An empty config is the paper's task of that kind."""
+    if not config:
+        paper = next(c for c, _ in paper_tasks().values() if c.kind == kind.value)
+        return paper.model_dump(mode="json")
+    given = config.get("kind", kind.value)
+    if given != kind.value:
+        raise InvalidInputError("config.kind", f"is {given!r} but the task's kind is {kind.value!r}")
+    try:
+        return TaskConfig.model_validate({**config, "kind": kind.value}).model_dump(mode="json")
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise InvalidInputError(".".join(str(p) for p in ("config", *first["loc"])), first["msg"]) from None
+
+
 def create(session: Session, body: TaskCreate) -> Task:
+    config = resolved_config(body.kind, body.config)
     _check_name_free(session, body.name)
-    task = Task(name=body.name, kind=body.kind, config=body.config, description=body.description)
+    task = Task(name=body.name, kind=body.kind, config=config, description=body.description)
     session.add(task)
     try:
         session.flush()
@@ -53,11 +74,12 @@ def create(session: Session, body: TaskCreate) -> Task:
 
 def update(session: Session, task_id: int, body: TaskUpdate) -> Task:
     task = get(session, task_id)
+    config = None if body.config is None else resolved_config(task.kind, body.config)
     if body.name is not None:
         _check_name_free(session, body.name, task_id)
         task.name = body.name
-    if body.config is not None:
-        task.config = body.config
+    if config is not None:
+        task.config = config
     if body.description is not None:
         task.description = body.description
     session.flush()

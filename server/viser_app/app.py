@@ -1,6 +1,9 @@
 """The viser app: one ViserServer, a token gate per client, and tools that each add a tab.
 
 Every scene node and GUI element is client-scoped, so that a client that has not passed the gate sees nothing.
+Before the gate, the websocket handshake itself is checked like an API request (server/api/auth.py): a `Host` the
+server does not answer to gets 400, an `Origin` of another site 403, so a page elsewhere cannot drive the arm.
+Wrong tokens at the gate are counted per client address, as on the API.
 A tool (teleop today; the correspondence explorer, rollout replay and job launcher later) implements `Tool`:
 `attach` builds its tab for a client that passed the gate, `detach` forgets a client that left.
 """
@@ -8,12 +11,17 @@ A tool (teleop today; the correspondence explorer, rollout replay and job launch
 from __future__ import annotations
 
 import logging
-import secrets
 import threading
-from typing import Protocol
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any, Protocol
 
 import viser
+import websockets.asyncio.server
+from websockets.asyncio.server import ServerConnection
+from websockets.http11 import Request, Response
 
+from server.api.auth import FailureLimiter, check_token, client_address, refusal
 from server.settings import Settings
 
 log = logging.getLogger("vmc.viser")
@@ -36,6 +44,40 @@ class Tool(Protocol):
         """Stop background work."""
 
 
+Handshake = Callable[[ServerConnection, Request], Response | None]
+
+
+@contextmanager
+def handshake_check(check: Handshake) -> Iterator[list[bool]]:
+    """While a ViserServer starts inside this block, its websockets server runs `check` first on every request.
+
+    viser offers no hook for the opening handshake: it calls `websockets.asyncio.server.serve` itself, passing its
+    own `process_request` (which serves its static files). For as long as the server takes to start, that name
+    is a wrapper that chains `check` in front of viser's hook; the server keeps the chained hook for its life.
+    `check` answers a Response to refuse the request, None to let viser handle it. The list yielded is non-empty
+    once the wrapper was used (a viser that starts its server another way must be refused, not trusted).
+    """
+    original = websockets.asyncio.server.serve
+    installed: list[bool] = []
+
+    def serve(*args: Any, process_request: Any = None, **kwargs: Any) -> Any:
+        installed.append(True)
+
+        def chained(connection: ServerConnection, request: Request) -> Any:
+            refused = check(connection, request)
+            if refused is not None or process_request is None:
+                return refused
+            return process_request(connection, request)
+
+        return original(*args, process_request=chained, **kwargs)
+
+    setattr(websockets.asyncio.server, "serve", serve)  # noqa: B010  (mypy: a class is not assignable)
+    try:
+        yield installed
+    finally:
+        setattr(websockets.asyncio.server, "serve", original)  # noqa: B010
+
+
 class ViserApp:
     """The ViserServer and the tools it shows to clients that passed the token gate."""
 
@@ -45,15 +87,40 @@ class ViserApp:
         self._token = settings.api_token
         self._lock = threading.Lock()
         self._admitted: set[int] = set()
-        self.server = viser.ViserServer(
-            host=settings.host, port=settings.viser_port if port is None else port, label=TITLE, verbose=False
-        )
+        self._limiter = FailureLimiter()
+        with handshake_check(self._handshake) as installed:
+            self.server = viser.ViserServer(
+                host=settings.host, port=settings.viser_port if port is None else port, label=TITLE, verbose=False
+            )
+        if not installed:
+            self.server.stop()
+            raise RuntimeError(
+                f"viser {viser.__version__} did not start its server through websockets.asyncio.server.serve, so "
+                "its handshake cannot be checked (Host, Origin): use the viser version the project pins"
+            )
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
 
     @property
     def port(self) -> int:
         return int(self.server.get_port())
+
+    def _handshake(self, connection: ServerConnection, request: Request) -> Response | None:
+        """Refuse a request naming a host this server does not answer to, or a websocket opened by another site."""
+        upgrade = request.headers.get("Upgrade", "").lower() == "websocket"
+        refused = refusal(request.headers, self.settings, scheme="http", check_origin=upgrade)  # viser: plain HTTP
+        if refused is None:
+            return None
+        log.warning("viser refused a %s: %s", "websocket" if upgrade else "request", refused[1])
+        return connection.respond(refused[0], refused[1] + "\n")
+
+    def _client_address(self, client: viser.ClientHandle) -> str:
+        """The address of `client`'s websocket peer (viser keeps the connections privately, by client id)."""
+        connection = self.server._websock_server._live_connections.get(client.client_id)
+        if connection is None:
+            return "unknown"  # shared by every client it happens to: stricter, never looser
+        peer = connection.remote_address[0] if connection.remote_address else None
+        return client_address(peer, connection.request.headers if connection.request else {}, self.settings.trust_proxy)
 
     def _connect(self, client: viser.ClientHandle) -> None:
         if self._token is None:
@@ -70,10 +137,15 @@ class ViserApp:
         @unlock.on_click
         def _(_event: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
             assert self._token is not None
-            if secrets.compare_digest(field.value.encode(), self._token.encode()):
+            verdict = check_token(self._limiter, self._client_address(client), field.value, self._token)
+            if verdict.ok:
                 for handle in (notice, field, unlock):
                     handle.remove()
                 self._admit(client)
+            elif verdict.retry_after_s is not None:
+                wait = f"too many wrong tokens: try again in {verdict.retry_after_s:.0f} s"
+                log.warning("viser client %d is locked out after wrong tokens (%s)", client.client_id, wait)
+                client.add_notification(wait, "", color="red", auto_close_seconds=4.0)
             else:
                 log.warning("viser client %d gave a wrong token", client.client_id)
                 client.add_notification("wrong token", "", color="red", auto_close_seconds=4.0)

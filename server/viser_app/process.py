@@ -16,15 +16,21 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal
 
 from server.settings import Settings
-from server.supervisor import settings_env
+from server.supervisor import redact_tokens_in_logs, settings_env
 
 log = logging.getLogger("vmc.viser")
 
 PARENT_ENV = "VMC_VISER_PARENT_PID"
 RESTART_DELAY_S = 2.0
 MAX_RESTART_DELAY_S = 60.0
+MAX_START_FAILURES = 5  # exits in a row, each before the child stayed up MAX_RESTART_DELAY_S: given up
+STDERR_LINES_KEPT = 40
+MAX_ERROR_CHARS = 1000
 DEFAULT_TASK = "reach_tr"
 
 
@@ -40,6 +46,8 @@ def viser_env(settings: Settings) -> dict[str, str]:
     env["VMC_VISER_PORT"] = str(settings.viser_port)
     env["VMC_TELEOP_HOLD_AFTER_S"] = str(settings.teleop_hold_after_s)
     env["VMC_TELEOP_RESOLUTION"] = json.dumps(list(settings.teleop_resolution))
+    env["VMC_ALLOWED_HOSTS"] = ",".join(settings.allowed_hosts)
+    env["VMC_TRUST_PROXY"] = str(settings.trust_proxy).lower()
     if settings.api_token is not None:
         env["VMC_API_TOKEN"] = settings.api_token
     else:
@@ -72,6 +80,7 @@ def run_viser_app(settings: Settings) -> int:
     from server.viser_app.teleop_tool import TeleopTool
 
     settings.check_bind()
+    redact_tokens_in_logs()
     port = settings.viser_port
     check_port_free(settings.host, port)
     db = Database.from_url(settings.resolved_database_url)
@@ -114,43 +123,103 @@ def run_viser_app(settings: Settings) -> int:
     return code
 
 
-class ViserProcess:
-    """The viser app as a child of `vmc serve`, started again (with growing delays) whenever it exits."""
+@dataclass(frozen=True)
+class ViserState:
+    """How the supervised viser child is doing: `running`, `restarting` (down, back-off) or `failed` (gave up)."""
 
-    def __init__(self, settings: Settings) -> None:
+    status: Literal["running", "restarting", "failed"]
+    error: str | None = None  # why it last exited, from its exit code and the end of its stderr
+    restarts: int = 0
+
+
+_supervised: ViserProcess | None = None  # the one viser child this process supervises (`vmc serve`), if any
+
+
+def supervised_viser() -> ViserState | None:
+    """The state of the viser child this process supervises, or None when it supervises none."""
+    return _supervised.state if _supervised is not None else None
+
+
+class ViserProcess:
+    """The viser app as a child of `vmc serve`, started again (with growing delays) whenever it exits.
+
+    A child that keeps exiting soon after its start (a broken task config, a port taken by someone else) is given
+    up after `max_start_failures` tries in a row: retrying will not fix it, and /health says why it is down.
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        restart_delay_s: float = RESTART_DELAY_S,
+        max_start_failures: int = MAX_START_FAILURES,
+    ) -> None:
         self.settings = settings
+        self.restart_delay_s = restart_delay_s
+        self.max_start_failures = max_start_failures
         self.proc: subprocess.Popen[bytes] | None = None
+        self.state = ViserState("running")
+        self._stderr_tail: deque[str] = deque(maxlen=STDERR_LINES_KEPT)
+        self._reader: threading.Thread | None = None
         self._stopping = threading.Event()
         self._monitor: threading.Thread | None = None
 
     def _spawn(self) -> subprocess.Popen[bytes]:
-        return subprocess.Popen([sys.executable, "-m", "server.cli", "viser"], env=viser_env(self.settings))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "server.cli", "viser"], env=viser_env(self.settings), stderr=subprocess.PIPE
+        )
+        self._stderr_tail = deque(maxlen=STDERR_LINES_KEPT)
+        self._reader = threading.Thread(
+            target=_forward_stderr, args=(proc, self._stderr_tail), name="viser-stderr", daemon=True
+        )
+        self._reader.start()
+        return proc
 
     def start(self) -> None:
+        global _supervised
         self.proc = self._spawn()
+        _supervised = self
         log.info("started the viser app (pid %d) on port %d", self.proc.pid, self.settings.viser_port)
         self._monitor = threading.Thread(target=self._watch, name="viser-supervisor", daemon=True)
         self._monitor.start()
 
+    def _exit_reason(self, proc: subprocess.Popen[bytes]) -> str:
+        if self._reader is not None:
+            self._reader.join(timeout=5)  # the last lines of a child that just exited may still be in the pipe
+        reason = f"the viser app exited with code {proc.returncode}: {summarize_stderr(list(self._stderr_tail))}"
+        token = self.settings.api_token
+        return reason.replace(token, "<redacted>") if token else reason  # /health shows it to anyone
+
     def _watch(self) -> None:
-        delay = RESTART_DELAY_S
+        delay = self.restart_delay_s
+        failures = 0
         started = time.monotonic()
         while not self._stopping.wait(0.5):
             assert self.proc is not None
             if self.proc.poll() is None:
                 if time.monotonic() - started > MAX_RESTART_DELAY_S:
-                    delay = RESTART_DELAY_S  # it stayed up: a later crash restarts quickly again
+                    delay, failures = self.restart_delay_s, 0  # it stayed up: a later crash restarts quickly again
                 continue
-            log.warning("the viser app exited with %s; starting it again in %.0f s", self.proc.returncode, delay)
+            error = self._exit_reason(self.proc)
+            failures += 1
+            if failures >= self.max_start_failures:
+                self.state = ViserState("failed", f"{error} (gave up after {failures} tries)", self.state.restarts)
+                log.error("%s; gave up after %d tries: fix it and restart vmc serve", error, failures)
+                return
+            self.state = ViserState("restarting", error, self.state.restarts)
+            log.warning("%s; starting it again in %.0f s", error, delay)
             if self._stopping.wait(delay):
                 return
             self.proc = self._spawn()
+            self.state = ViserState("running", error, self.state.restarts + 1)
             started = time.monotonic()
             delay = min(2 * delay, MAX_RESTART_DELAY_S)
 
     def stop(self) -> None:
         """SIGTERM the app, kill it if it hangs (an unsaved recording is recovered at the next start)."""
+        global _supervised
         self._stopping.set()
+        if _supervised is self:
+            _supervised = None
         if self._monitor is not None:
             self._monitor.join()
         if self.proc is not None and self.proc.poll() is None:
@@ -160,3 +229,24 @@ class ViserProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+
+
+def _forward_stderr(proc: subprocess.Popen[bytes], tail: deque[str]) -> None:
+    """Copy the child's stderr to ours line by line (its logs stay visible) and keep the last lines."""
+    assert proc.stderr is not None
+    for raw in iter(proc.stderr.readline, b""):
+        line = raw.decode(errors="replace")
+        sys.stderr.write(line)
+        sys.stderr.flush()
+        if line.strip():
+            tail.append(line.rstrip())
+    proc.stderr.close()
+
+
+def summarize_stderr(lines: list[str]) -> str:
+    """Why a child exited, from the end of its stderr: the `vmc: error:` message, or the traceback's last line."""
+    for i in range(len(lines) - 1, -1, -1):
+        if lines[i].startswith("vmc: error:"):
+            message = " ".join(line.strip() for line in lines[i:] if "errors.pydantic.dev" not in line)
+            return message[:MAX_ERROR_CHARS]
+    return lines[-1][:MAX_ERROR_CHARS] if lines else "no output"

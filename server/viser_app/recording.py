@@ -9,15 +9,14 @@ both. A crash leaves the `.partial` group and its `recording` row, which start-u
 from __future__ import annotations
 
 import time
-import uuid
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
+from server.services import store_paths
 from server.services import tasks as task_service
 from sim.episode_store import EpisodeWriter
 from sim.recorder import camera_attrs
@@ -86,8 +85,7 @@ class TeleopRecorder:
             raise RuntimeError("save or discard the current recording first")
         if task.task_id is None:
             raise RuntimeError("recording needs a database task row")
-        stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
-        rel = f"episodes/{task.name}/teleop/ep_{stamp}_{uuid.uuid4().hex[:6]}.zarr"
+        rel = store_paths.teleop_episode(task.name)
         with self.db.write() as s:
             row = Episode(
                 task_id=task.task_id,

@@ -430,7 +430,10 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     record_dir = tmp_path / "rollouts"
     (record_dir / "rollout_00000.zarr.partial").mkdir(parents=True)
     records = run_rollouts(
-        Path(str(result["model_path"])), "reach_tr", [(0, ObjectConfig(0.0, 0.0, 0.0), 0)], record_dir=record_dir
+        Path(str(result["model_path"])),
+        "reach_tr",
+        [(0, ObjectConfig(0.0, 0.0, 0.0), 0)],
+        record_path=lambda i: record_dir / f"rollout_{i:05d}.zarr",
     )
     assert len(records) == 1 and records[0].steps == 100
     assert records[0].path == record_dir / "rollout_00000.zarr" and len(EpisodeReader(records[0].path)) == 100

@@ -49,11 +49,12 @@ def _write_rollout_episode(data_dir: Path, rel: str, frames: int = 3) -> None:
         w.finalize()
 
 
-def _episode(client: TestClient, settings: Settings, rel: str) -> int:
-    _write_rollout_episode(settings.data_dir, rel)
-    body = {"task_id": _task_id(client), "source": "policy", "status": "complete", "frame_count": 3, "store_path": rel}
+def _episode(client: TestClient, settings: Settings) -> int:
+    """A policy episode row (its store path chosen by the server) and its recording there."""
+    body = {"task_id": _task_id(client), "source": "policy", "status": "complete", "frame_count": 3}
     response = client.post("/api/v1/episodes", json=body)
     assert response.status_code == 201, response.text
+    _write_rollout_episode(settings.data_dir, response.json()["store_path"])
     return int(response.json()["id"])
 
 
@@ -86,7 +87,7 @@ def test_opening_the_page_with_the_token_sets_a_session_cookie(settings: Setting
         assert response.status_code == 303 and response.headers["location"] == "/?x=1"
         cookie = response.headers["set-cookie"]
         assert cookie.startswith(f"{COOKIE_NAME}=") and "HttpOnly" in cookie and "SameSite=strict" in cookie
-        assert TOKEN not in cookie  # a digest, never the token itself
+        assert TOKEN not in cookie  # a random session key, never the token itself
         # The client keeps the cookie: pages, reads and writes work without a header.
         assert c.get("/").status_code == 200 and "Visuomotor Correspondence" in c.get("/").text
         assert c.get("/api/v1/tasks").status_code == 200
@@ -100,7 +101,7 @@ def test_without_a_token_everything_is_open_on_loopback(client: TestClient) -> N
 
 
 def test_episode_image_and_thumbnail(client: TestClient, settings: Settings) -> None:
-    episode_id = _episode(client, settings, "episodes/reach_tr/test/rollout_0.zarr")
+    episode_id = _episode(client, settings)
     full = client.get(f"/api/v1/episodes/{episode_id}/image", params={"camera": "left", "frame": 2})
     assert full.status_code == 200 and full.headers["content-type"] == "image/png"
     image = np.asarray(Image.open(io.BytesIO(full.content)))
@@ -122,7 +123,7 @@ def test_episode_image_and_thumbnail(client: TestClient, settings: Settings) -> 
 
 
 def test_episode_replay_projects_the_policy_keypoints(client: TestClient, settings: Settings) -> None:
-    episode_id = _episode(client, settings, "episodes/reach_tr/test/rollout_1.zarr")
+    episode_id = _episode(client, settings)
     replay = client.get(f"/api/v1/episodes/{episode_id}/replay").json()
     assert replay["frame_count"] == 3 and replay["time_s"] == [0.0, 0.1, 0.2]
     assert replay["cameras"] == [{"name": "left", "width": W, "height": H}]
@@ -135,7 +136,9 @@ def test_episode_replay_projects_the_policy_keypoints(client: TestClient, settin
 
 def test_two_cameras_2d_keypoints_are_drawn_each_on_its_own_camera(client: TestClient, settings: Settings) -> None:
     """A two-camera rollout records 2P image keypoints: the first P are the left camera's, the rest the right's."""
-    rel = "episodes/reach_tr/test/rollout_2.zarr"
+    body = {"task_id": _task_id(client), "source": "policy", "status": "complete", "frame_count": 2}
+    created = client.post("/api/v1/episodes", json=body).json()
+    rel, episode_id = created["store_path"], created["id"]
     attrs = {"task": "reach_tr", "source": "rollout", "keypoint_cameras": ["left", "right"]}
     with EpisodeWriter.create(settings.data_dir / rel, attrs) as w:
         for t in range(2):
@@ -146,8 +149,6 @@ def test_two_cameras_2d_keypoints_are_drawn_each_on_its_own_camera(client: TestC
             frame["policy/keypoints"] = np.array([[0, 0], [-1, -1], [1, 1], [0, 0]], np.float32)
             w.append(frame)
         w.finalize()
-    body = {"task_id": _task_id(client), "source": "policy", "status": "complete", "frame_count": 2, "store_path": rel}
-    episode_id = client.post("/api/v1/episodes", json=body).json()["id"]
     keypoints = client.get(f"/api/v1/episodes/{episode_id}/replay").json()["keypoints"]
     assert keypoints["left"][1] == [[W / 2 - 0.5, H / 2 - 0.5], [-0.5, -0.5]]
     assert keypoints["right"][1] == [[W - 0.5, H - 0.5], [W / 2 - 0.5, H / 2 - 0.5]]
@@ -175,7 +176,7 @@ def _evaluation(client: TestClient, episode_id: int | None) -> dict[str, object]
 
 
 def test_success_map_and_comparison(client: TestClient, settings: Settings) -> None:
-    episode_id = _episode(client, settings, "episodes/reach_tr/test/rollout_2.zarr")
+    episode_id = _episode(client, settings)
     evaluation = _evaluation(client, episode_id)
     data = client.get(f"/api/v1/evaluations/{evaluation['id']}/success-map").json()
     assert data["task"] == "reach_tr" and data["axes"]["x"]["key"] == "yaw_deg"

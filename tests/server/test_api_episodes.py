@@ -53,15 +53,12 @@ def test_episode_errors(client: TestClient) -> None:
     response = client.post("/api/v1/episodes", json={"task_id": 9999, "source": "teleop"})
     assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "task_id"]
     reach = _task_id(client, "reach_t")
-    for bad in ("/etc/passwd", "../outside.zarr", "episodes/../../x.zarr"):
-        response = client.post("/api/v1/episodes", json={"task_id": reach, "source": "teleop", "store_path": bad})
-        assert response.status_code == 422, bad
+    # The server derives every store path: a client may not name one, not even a harmless one.
+    for chosen in ("episodes/a.zarr", "episodes", "/etc/passwd"):
+        response = client.post("/api/v1/episodes", json={"task_id": reach, "source": "teleop", "store_path": chosen})
+        assert response.status_code == 422, chosen
         assert response.json()["detail"][0]["loc"] == ["body", "store_path"]
-    ok = client.post("/api/v1/episodes", json={"task_id": reach, "source": "teleop", "store_path": "episodes/a.zarr"})
+    ok = client.post("/api/v1/episodes", json={"task_id": reach, "source": "teleop"})
     assert ok.status_code == 201
-    again = client.post(
-        "/api/v1/episodes", json={"task_id": reach, "source": "teleop", "store_path": "episodes/a.zarr"}
-    )
-    assert again.status_code == 409
     assert client.patch(f"/api/v1/episodes/{ok.json()['id']}", json={"status": None}).status_code == 422
     assert client.patch("/api/v1/episodes/424242", json={"success": False}).status_code == 404

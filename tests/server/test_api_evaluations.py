@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from fastapi.testclient import TestClient
 
+from ml.rollouts import RolloutRecord
+from server.db.engine import Database
+from server.db.models import Rollout
+from server.services.policy_evaluations import ShardPlan, store_rollout
 from server.settings import Settings
+from sim.task_runtime import ObjectConfig
 
 
 def test_evaluation_with_rollouts(client: TestClient) -> None:
@@ -45,22 +52,31 @@ def test_evaluation_errors_name_the_field(client: TestClient) -> None:
     assert response.json()["detail"][0]["loc"] == ["body", "rollouts", "0", "episode_id"]
 
 
-def test_deleting_an_evaluation_deletes_the_episodes_its_rollouts_recorded(
-    client: TestClient, settings: Settings
+def _record_rollout(app_db: Database, data_dir: Path, evaluation_id: int, task: str, task_id: int, index: int) -> int:
+    """What a rollout shard stores for one recorded rollout (the recording, its episode row, the rollout row)."""
+    record = RolloutRecord(index, ObjectConfig(0.0, 0.0, 0.0), index, True, 1.0, 0.0, 0.0, "time_limit", 1, 0.1, 0.1)
+    plan = ShardPlan(evaluation_id, task, task_id, data_dir / "policy.pt", [], 0, data_dir, None)
+    record.path = plan.record_path(index)
+    record.path.mkdir(parents=True)
+    rollout_id = store_rollout(app_db, data_dir, plan, record)
+    with app_db.read() as s:
+        rollout = s.get(Rollout, rollout_id)
+        assert rollout is not None and rollout.episode_id is not None
+        return rollout.episode_id
+
+
+def test_deleting_an_evaluation_deletes_the_episodes_its_shards_recorded(
+    client: TestClient, app_db: Database, settings: Settings
 ) -> None:
     task = client.get("/api/v1/tasks", params={"kind": "reach_tr"}).json()["data"][0]
-    folder = settings.data_dir / "episodes" / "reach_tr" / "rollouts" / "evaluation_1"
-    (folder / "rollout_00001.zarr.partial").mkdir(parents=True)  # a shard killed mid-rollout
-    store = "episodes/reach_tr/rollouts/evaluation_1/rollout_00000.zarr"
-    (settings.data_dir / store).mkdir()
-    body = {"task_id": task["id"], "source": "policy", "split": "test", "status": "complete", "store_path": store}
-    episode = client.post("/api/v1/episodes", json=body).json()
-    kept = client.post("/api/v1/episodes", json={"task_id": task["id"], "source": "expert"}).json()
-    row = {"index": 0, "object_x": 0, "object_y": 0, "object_yaw_deg": 0, "success": True, "episode_id": episode["id"]}
-    evaluation = client.post("/api/v1/evaluations", json={"task_id": task["id"], "rollouts": [row]}).json()
+    evaluation = client.post("/api/v1/evaluations", json={"task_id": task["id"], "rollouts": []}).json()
     assert evaluation["id"] == 1
+    folder = settings.data_dir / "episodes" / "reach_tr" / "rollouts" / "evaluation_1"
+    recorded = _record_rollout(app_db, settings.data_dir, 1, task["name"], task["id"], 0)
+    (folder / "rollout_00001.zarr.partial").mkdir(parents=True)  # a shard killed mid-rollout
+    kept = client.post("/api/v1/episodes", json={"task_id": task["id"], "source": "expert"}).json()
     assert client.delete(f"/api/v1/evaluations/{evaluation['id']}").status_code == 204
-    assert client.get(f"/api/v1/episodes/{episode['id']}").status_code == 404
+    assert client.get(f"/api/v1/episodes/{recorded}").status_code == 404
     assert not folder.exists()
     assert client.get(f"/api/v1/episodes/{kept['id']}").status_code == 200  # other episodes stay
     # An evaluation whose only recording was cut off: its folder goes too.
@@ -69,3 +85,22 @@ def test_deleting_an_evaluation_deletes_the_episodes_its_rollouts_recorded(
     (partial / "rollout_00000.zarr.partial").mkdir(parents=True)
     assert client.delete(f"/api/v1/evaluations/{evaluation['id']}").status_code == 204
     assert not partial.exists()
+
+
+def test_an_evaluation_cannot_claim_a_demonstration(client: TestClient, settings: Settings) -> None:
+    """A rollout may not name a demonstration; a policy episode it names but did not record survives its delete."""
+    task = client.get("/api/v1/tasks", params={"kind": "reach_tr"}).json()["data"][0]
+    demo = client.post("/api/v1/episodes", json={"task_id": task["id"], "source": "expert"}).json()
+    (settings.data_dir / demo["store_path"]).mkdir(parents=True)
+    row = {"index": 0, "object_x": 0, "object_y": 0, "object_yaw_deg": 0, "success": True, "episode_id": demo["id"]}
+    response = client.post("/api/v1/evaluations", json={"task_id": task["id"], "rollouts": [row]})
+    assert response.status_code == 422
+    assert response.json()["detail"][0]["loc"] == ["body", "rollouts", "0", "episode_id"]
+    other = client.post("/api/v1/episodes", json={"task_id": task["id"], "source": "policy"}).json()
+    (settings.data_dir / other["store_path"]).mkdir(parents=True)
+    row["episode_id"] = other["id"]
+    evaluation = client.post("/api/v1/evaluations", json={"task_id": task["id"], "rollouts": [row]}).json()
+    assert client.delete(f"/api/v1/evaluations/{evaluation['id']}").status_code == 204
+    for episode in (demo, other):
+        assert client.get(f"/api/v1/episodes/{episode['id']}").status_code == 200
+        assert (settings.data_dir / episode["store_path"]).is_dir()

@@ -28,7 +28,7 @@ def test_the_four_paper_tasks_exist_after_first_start(client: TestClient) -> Non
 
 
 def test_task_crud(client: TestClient) -> None:
-    created = client.post("/api/v1/tasks", json={"name": "my reach", "kind": "reach_t", "config": {"a": 1}})
+    created = client.post("/api/v1/tasks", json={"name": "my reach", "kind": "reach_t", "config": {"object": "plate"}})
     assert created.status_code == 201, created.text
     task = created.json()
     assert client.get(f"/api/v1/tasks/{task['id']}").json()["name"] == "my reach"

@@ -75,7 +75,7 @@ def test_the_sqlite_rebuild_keeps_every_row_and_link_and_stops_reusing_ids(tmp_p
     with db.write() as s:  # at 0001, SQLite hands the highest id out again once its row is gone
         s.execute(delete(Job).where(Job.id == ids[2]))
 
-    upgrade(db.engine)
+    upgrade(db.engine, "0002")
 
     assert current_revision(db.engine) == "0002"
     with db.read() as s:

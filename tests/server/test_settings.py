@@ -60,3 +60,34 @@ def test_serve_refuses_public_bind_without_token(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert "refusing to bind to '0.0.0.0' without a token" in proc.stderr
     assert not (tmp_path / "vmc.db").exists()
+
+
+def test_allowed_hosts_are_a_comma_list_of_names_and_refuse_ports_and_a_tokenless_wildcard(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("VMC_ALLOWED_HOSTS", " Lab.Example., [fd00::5],10.0.0.7 ")
+    monkeypatch.setenv("VMC_TRUST_PROXY", "true")
+    settings = Settings()
+    assert settings.allowed_hosts == ["lab.example", "fd00::5", "10.0.0.7"] and settings.trust_proxy
+    assert settings.answers_to("lab.example") and settings.answers_to("localhost") and settings.answers_to("::1")
+    assert not settings.answers_to("evil.example")
+    monkeypatch.setenv("VMC_ALLOWED_HOSTS", "")
+    assert Settings().allowed_hosts == [] and not Settings().answers_to("lab.example")
+    for bad in ("lab.example:8000", "http://lab.example"):
+        monkeypatch.setenv("VMC_ALLOWED_HOSTS", bad)
+        with pytest.raises(ValidationError, match="VMC_ALLOWED_HOSTS takes host names"):
+            Settings()
+    monkeypatch.setenv("VMC_ALLOWED_HOSTS", "*")
+    with pytest.raises(ValidationError, match="VMC_ALLOWED_HOSTS=\\* needs VMC_API_TOKEN"):
+        Settings()
+    assert Settings(api_token="s3cret").answers_to("anything.example")
+
+
+def test_the_viser_child_gets_the_allowed_hosts_and_the_proxy_setting(monkeypatch: pytest.MonkeyPatch) -> None:
+    from server.viser_app.process import viser_env
+
+    given = Settings(api_token="s3cret", allowed_hosts=["lab.example", "10.0.0.7"], trust_proxy=True)
+    for key, value in viser_env(given).items():
+        monkeypatch.setenv(key, value)
+    child = Settings()
+    assert (child.allowed_hosts, child.trust_proxy) == (given.allowed_hosts, True)

@@ -6,10 +6,11 @@ from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
 from server.api.deps import DbDep, Id, SettingsDep
+from server.api.errors import DECLARED_QUERY_ONLY, ERROR_RESPONSES
 from server.schemas.jobs import ArtifactPublic
 from server.services import artifacts
 
-router = APIRouter(prefix="/artifacts", tags=["artifacts"])
+router = APIRouter(prefix="/artifacts", tags=["artifacts"], responses=ERROR_RESPONSES, dependencies=DECLARED_QUERY_ONLY)
 
 
 @router.get("/{artifact_id}")

@@ -7,12 +7,13 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response, status
 
 from server.api.deps import DbDep, Id, PageDep, SettingsDep
+from server.api.errors import DECLARED_QUERY_ONLY, ERROR_RESPONSES
 from server.db.models import EpisodeSource, EpisodeSplit, EpisodeStatus
 from server.schemas.common import Page
 from server.schemas.episodes import EpisodeCreate, EpisodePublic, EpisodeReplay, EpisodeUpdate
 from server.services import episode_media, episodes
 
-router = APIRouter(prefix="/episodes", tags=["episodes"])
+router = APIRouter(prefix="/episodes", tags=["episodes"], responses=ERROR_RESPONSES, dependencies=DECLARED_QUERY_ONLY)
 
 
 @router.get("")

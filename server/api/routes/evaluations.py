@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from server.api.deps import DbDep, Id, PageDep, SettingsDep
+from server.api.deps import DbDep, Id, NameQuery, PageDep, SettingsDep
+from server.api.errors import DECLARED_QUERY_ONLY, ERROR_RESPONSES
 from server.schemas.common import Page
 from server.schemas.evaluations import (
     ComparisonPublic,
@@ -15,12 +16,15 @@ from server.schemas.evaluations import (
 )
 from server.services import evaluation_views, evaluations
 
-router = APIRouter(prefix="/evaluations", tags=["evaluations"])
+# `:int` keeps `/evaluations/comparison` from reaching the `/{evaluation_id}` routes (a DELETE there is a 405).
+router = APIRouter(
+    prefix="/evaluations", tags=["evaluations"], responses=ERROR_RESPONSES, dependencies=DECLARED_QUERY_ONLY
+)
 
 
 @router.get("")
 def list_evaluations(
-    db: DbDep, paging: PageDep, task_id: Id | None = None, method: str | None = None
+    db: DbDep, paging: PageDep, task_id: Id | None = None, method: NameQuery | None = None
 ) -> Page[EvaluationPublic]:
     with db.read() as s:
         rows, count = evaluations.list_evaluations(s, paging.offset, paging.limit, task_id=task_id, method=method)
@@ -40,20 +44,20 @@ def compare_methods(db: DbDep, task_id: Id | None = None) -> ComparisonPublic:
         return ComparisonPublic.model_validate(evaluation_views.comparison(s, task_id))
 
 
-@router.get("/{evaluation_id}")
+@router.get("/{evaluation_id:int}")
 def get_evaluation(db: DbDep, evaluation_id: Id) -> EvaluationPublic:
     with db.read() as s:
         return EvaluationPublic.model_validate(evaluations.get(s, evaluation_id))
 
 
-@router.get("/{evaluation_id}/rollouts")
+@router.get("/{evaluation_id:int}/rollouts")
 def list_rollouts(db: DbDep, evaluation_id: Id, paging: PageDep) -> Page[RolloutPublic]:
     with db.read() as s:
         rows, count = evaluations.rollouts(s, evaluation_id, paging.offset, paging.limit)
         return Page(data=[RolloutPublic.model_validate(r) for r in rows], count=count)
 
 
-@router.delete("/{evaluation_id}", status_code=status.HTTP_204_NO_CONTENT)
+@router.delete("/{evaluation_id:int}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_evaluation(db: DbDep, settings: SettingsDep, evaluation_id: Id) -> Response:
     """Delete the evaluation, its rollouts and the episodes they recorded."""
     with db.write() as s:
@@ -61,7 +65,7 @@ def delete_evaluation(db: DbDep, settings: SettingsDep, evaluation_id: Id) -> Re
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.get("/{evaluation_id}/success-map")
+@router.get("/{evaluation_id:int}/success-map")
 def success_map(db: DbDep, evaluation_id: Id) -> SuccessMapPublic:
     """One point per rollout (configuration, success, errors, rollout and episode ids), training configurations
     and their convex hull; computed from the rollouts stored so far."""

@@ -6,10 +6,12 @@ from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
 from server.api.deps import DbDep, SettingsDep
+from server.api.errors import DECLARED_QUERY_ONLY, ERROR_RESPONSES
+from server.schemas.common import MAX_ID
 from server.schemas.heatmaps import HeatmapRequest, HeatmapResponse, ImageRef
 from server.services.heatmaps import service_for
 
-router = APIRouter(tags=["correspondence"])
+router = APIRouter(tags=["correspondence"], responses=ERROR_RESPONSES, dependencies=DECLARED_QUERY_ONLY)
 
 
 @router.post("/heatmaps")
@@ -22,8 +24,8 @@ def heatmaps(db: DbDep, settings: SettingsDep, body: HeatmapRequest) -> HeatmapR
 def descriptor_image(
     db: DbDep,
     settings: SettingsDep,
-    model_artifact_id: int = Query(ge=1, le=2**63 - 1),
-    episode_id: int = Query(ge=1, le=2**63 - 1),
+    model_artifact_id: int = Query(ge=1, le=MAX_ID),
+    episode_id: int = Query(ge=1, le=MAX_ID),
     frame: int = Query(ge=0, le=10_000_000),
     camera: str = Query(min_length=1, max_length=64),
 ) -> Response:

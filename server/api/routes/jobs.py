@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Response, status
 from fastapi.responses import PlainTextResponse
 
-from server.api.deps import DbDep, Id, PageDep, SettingsDep
+from server.api.deps import DbDep, Id, NameQuery, PageDep, SettingsDep
+from server.api.errors import DECLARED_QUERY_ONLY, ERROR_RESPONSES
 from server.db.models import JobStatus
 from server.queue.registry import all_kinds
 from server.schemas.common import Page
 from server.schemas.jobs import ArtifactPublic, JobCreate, JobKindPublic, JobLineage, JobPublic, MetricPublic
 from server.services import job_lineage, jobs
 
-router = APIRouter(tags=["jobs"])
+router = APIRouter(tags=["jobs"], responses=ERROR_RESPONSES, dependencies=DECLARED_QUERY_ONLY)
 
 
 @router.get("/job-kinds")
@@ -25,7 +26,9 @@ def list_job_kinds() -> list[JobKindPublic]:
 
 
 @router.get("/jobs")
-def list_jobs(db: DbDep, paging: PageDep, kind: str | None = None, status: JobStatus | None = None) -> Page[JobPublic]:
+def list_jobs(
+    db: DbDep, paging: PageDep, kind: NameQuery | None = None, status: JobStatus | None = None
+) -> Page[JobPublic]:
     with db.read() as s:
         rows, count = jobs.list_jobs(s, paging.offset, paging.limit, kind=kind, status=status)
         return Page(data=jobs.to_public(s, rows), count=count)
@@ -50,7 +53,7 @@ def cancel_job(db: DbDep, job_id: Id) -> JobPublic:
 
 
 @router.get("/jobs/{job_id}/metrics")
-def job_metrics(db: DbDep, job_id: Id, paging: PageDep, name: str | None = None) -> Page[MetricPublic]:
+def job_metrics(db: DbDep, job_id: Id, paging: PageDep, name: NameQuery | None = None) -> Page[MetricPublic]:
     with db.read() as s:
         rows, count = jobs.metrics(s, job_id, name, paging.offset, paging.limit)
         return Page(data=[MetricPublic.model_validate(m) for m in rows], count=count)
@@ -63,13 +66,17 @@ def job_artifacts(db: DbDep, job_id: Id, paging: PageDep) -> Page[ArtifactPublic
         return Page(data=[ArtifactPublic.model_validate(a) for a in rows], count=count)
 
 
-@router.get("/jobs/{job_id}/log", response_class=PlainTextResponse)
-def job_log(db: DbDep, settings: SettingsDep, job_id: Id) -> str:
+@router.get(
+    "/jobs/{job_id}/log",
+    response_class=Response,  # errors stay JSON, as documented
+    responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}},
+)
+def job_log(db: DbDep, settings: SettingsDep, job_id: Id) -> Response:
     """The job's log text (empty before it first ran)."""
     with db.read() as s:
         jobs.get(s, job_id)
     path = settings.data_dir / "jobs" / str(job_id) / "log.txt"
-    return path.read_text(encoding="utf-8", errors="replace") if path.exists() else ""
+    return PlainTextResponse(path.read_text(encoding="utf-8", errors="replace") if path.exists() else "")
 
 
 @router.get("/jobs/{job_id}/lineage")

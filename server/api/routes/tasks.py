@@ -5,12 +5,13 @@ from __future__ import annotations
 from fastapi import APIRouter, Response, status
 
 from server.api.deps import DbDep, Id, PageDep
+from server.api.errors import DECLARED_QUERY_ONLY, ERROR_RESPONSES
 from server.db.models import TaskKind
 from server.schemas.common import Page
 from server.schemas.tasks import TaskCreate, TaskPublic, TaskUpdate
 from server.services import tasks
 
-router = APIRouter(prefix="/tasks", tags=["tasks"])
+router = APIRouter(prefix="/tasks", tags=["tasks"], responses=ERROR_RESPONSES, dependencies=DECLARED_QUERY_ONLY)
 
 
 @router.get("")

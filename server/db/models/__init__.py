@@ -14,10 +14,12 @@ from server.db.models.job import Job
 from server.db.models.job_dependency import JobDependency
 from server.db.models.metric import Metric
 from server.db.models.rollout import Rollout
+from server.db.models.session import BrowserSession
 from server.db.models.task import Task
 
 __all__ = [
     "Artifact",
+    "BrowserSession",
     "Episode",
     "EpisodeSource",
     "EpisodeSplit",

@@ -1,4 +1,4 @@
-"""`metrics`: scalar series a job reports (loss curves), one row per (step, name)."""
+"""`metrics`: scalar series a job reports (loss curves), one row per (job, name, step)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from server.db.base import NEVER_REUSE_IDS, Base, utcnow
 
 class Metric(Base):
     __tablename__ = "metrics"
-    __table_args__ = (Index("ix_metrics_series", "job_id", "name", "step"), NEVER_REUSE_IDS)
+    # Unique: a resumed job repeats the steps after its last checkpoint, and their points replace the first ones.
+    __table_args__ = (Index("uq_metrics_series", "job_id", "name", "step", unique=True), NEVER_REUSE_IDS)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
