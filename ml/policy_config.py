@@ -39,11 +39,13 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
         "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.05, "reference_erosion": 1, "exclude_robot": True},
     },
     # PAPER.md: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
-    # 200k steps.
+    # 200k steps. The loss weights are the cpu preset's: the paper's (1 m = 0.1 rad = 1 m) on our 10 Hz per-step
+    # actions leave a 2 mm translation error ~7500 times lighter than 1 degree of rotation, and a push_plate gt_3d
+    # MLP trained with them reached 0/20 (ml/behavior_cloning.py).
     "paper": {
         "mlp": {"steps": 75_000, "lr": 1e-4, "lr_decay_every": 10_000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 200_000, "lr": 2e-3, "lr_decay_every": 40_000, "lr_decay": 0.75, "batch_size": 8},
-        "common": {"action_scale": (1.0, 10.0, 1.0), "eta": 0.02, "reference_erosion": 0, "exclude_robot": False},
+        "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.02, "reference_erosion": 0, "exclude_robot": False},
     },
 }
 

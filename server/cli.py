@@ -183,6 +183,38 @@ def cmd_jobs_cancel(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demos_check_expert(args: argparse.Namespace) -> int:
+    """Print the expert's success on the test configurations, run as `vmc eval` runs a policy, as JSON."""
+    from ml.success_map import wilson_interval
+    from server.services.demos import GenerateDemosConfig, task_scenario
+    from sim.expert_check import expert_as_policy
+
+    settings = _settings(args)
+    config = GenerateDemosConfig(task=args.task, episodes=args.rollouts, disturbances=args.disturbances, render=False)
+    scenario = task_scenario(_db(settings), config)
+    rollouts = expert_as_policy(scenario, args.seed, args.rollouts)
+    successes = sum(r.success for r in rollouts)
+    failed = [
+        {"index": r.index, "translation_error_m": r.translation_error_m, "rotation_error_deg": r.rotation_error_deg}
+        for r in rollouts
+        if not r.success
+    ]
+    summary = {
+        "task": args.task,
+        "method": "expert",
+        "rollouts": len(rollouts),
+        "successes": successes,
+        "success_rate": successes / len(rollouts),
+        "ci95": list(wilson_interval(successes, len(rollouts))),
+        "seed": args.seed,
+        "disturbances": scenario.task.disturbances.enabled,
+        "pushes": sum(r.pushes for r in rollouts),
+        "failed": failed,
+    }
+    print(json.dumps(summary))
+    return 0
+
+
 def cmd_demos_generate(args: argparse.Namespace) -> int:
     from datetime import UTC, datetime
 
@@ -367,6 +399,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--hold-after-done", type=float, default=2.0, metavar="SECONDS", help="keep recording once the expert is done"
     )
     p.add_argument("--prefix", help="folder under episodes/<task>/ (re-using one resumes it)")
+    p = add(
+        "check-expert",
+        cmd_demos_check_expert,
+        "run the expert as a policy is evaluated (test configurations, never stopped, pushed throughout)",
+        demos_sub,
+    )
+    p.add_argument("--task", default="reach_tr", help="task name (default reach_tr)")
+    p.add_argument("--rollouts", type=int, default=50, help="test configurations")
+    p.add_argument("--seed", type=int, default=1000, help="configuration i and its pushes use seed + i (as vmc eval)")
+    p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
 
     train = sub.add_parser("train", help="train models here, as jobs", description="train models here, as jobs")
     train_sub = train.add_subparsers(dest="train_command", required=True, metavar="WHAT")

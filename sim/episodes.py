@@ -54,6 +54,11 @@ def run_episode(
     `frame_extras`, called right after each action is chosen, adds keys to that step's frame (a policy's
     keypoints, say). With `stop_when_done`, the episode goes on for `hold_after_done_s` after the controller is
     done, so that a demonstration also shows holding still at the goal (within the time limit).
+
+    Pushes come as in an evaluation whether or not the controller is done, and a demonstration lasts at least
+    until they stop: a policy is evaluated through the whole disturbance window, so its demonstrations must show
+    how to recover when the object is knocked off the goal after reaching it (without that, push_plate policies
+    pushed the plate onto the goal and then did not know what to do once it was pushed away).
     """
     task = sim.scenario.task
     started = time.perf_counter()
@@ -103,8 +108,7 @@ def run_episode(
             action = controller.select_action(obs)
             sim.apply_action(action)
             waiting.append((obs, sim.X_WE_cmd, sim.width_cmd, frame_extras() if frame_extras is not None else {}))
-            quiet = obs.time_s >= quiet_after or controller.done  # no pushes after the task is done
-            push = None if quiet else disturber.maybe_push(obs.time_s, dt)
+            push = None if obs.time_s >= quiet_after else disturber.maybe_push(obs.time_s, dt)
             if push is not None:
                 sim.set_object_wrench(push.wrench_W())
                 sim.advance(push.duration_s)
@@ -116,7 +120,8 @@ def run_episode(
             write_ready(keep=lag)
             obs = sim.observe(render=False)
             done_steps = done_steps + 1 if controller.done else 0
-            if stop_when_done and controller.done and done_steps > hold_steps:
+            pushes_over = not task.disturbances.enabled or obs.time_s >= quiet_after
+            if stop_when_done and controller.done and done_steps > hold_steps and pushes_over:
                 termination = "expert_done"
                 break
         write_ready(keep=0)

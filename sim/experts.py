@@ -116,7 +116,7 @@ class PushBoxExpert:
       steady bias. If the hand is off its place (the box was pushed sideways), it first backs off and re-centres:
       pushing off-centre would turn the box the wrong way;
     - retreat, once the box has been `BOX_FINISH_MARGIN_M` past the line and square for `SETTLE_STEPS` steps:
-      back off and up (approach again if disturbed meanwhile); `done` after `BOX_RETREAT_STEPS` steps.
+      back off and up for `BOX_RETREAT_STEPS` steps, then hold there, `done` (approach again if disturbed).
     """
 
     uses_images = False
@@ -135,6 +135,7 @@ class PushBoxExpert:
         self._last_time_s: float | None = None
         self._finished_steps = 0
         self._retreat_steps = 0
+        self._retreat_goal = np.zeros(3)
 
     def place(self, p_box_W: np.ndarray, box_yaw: float) -> np.ndarray:
         """The hand's (x, y) touching the box: the leading finger 4.5 mm inside the leading back corner.
@@ -191,8 +192,10 @@ class PushBoxExpert:
                 x = hand[0] + min(gap + step, max(step, gap - BOX_PUSH_STEP_M))
             goal = np.array([x, place[1], PUSH_HEIGHT_M])
         if self.phase == "retreat":
-            goal = np.array([hand[0] - BOX_RETREAT_STEP_M, hand[1], hand[2] + BOX_RETREAT_STEP_M])
-            self._retreat_steps += 1
+            if self._retreat_steps < BOX_RETREAT_STEPS:  # back off and up, then hold there (a pose to imitate)
+                self._retreat_goal = np.array([hand[0] - BOX_RETREAT_STEP_M, hand[1], hand[2] + BOX_RETREAT_STEP_M])
+                self._retreat_steps += 1
+            goal = self._retreat_goal
             self.done = self._retreat_steps >= BOX_RETREAT_STEPS
         self._last_time_s = obs.time_s
         return action_from_setpoint(obs.X_WE, down_pose(goal, yaw), BOX_FINGER_WIDTH_M)

@@ -66,6 +66,20 @@ def _scenario(config: GenerateDemosConfig, task_config: dict[str, Any]) -> Any:
     return scenario
 
 
+def _task_row(db: Database, name: str) -> tuple[int, dict[str, Any]]:
+    with db.read() as s:
+        try:
+            task_row = task_service.get_by_name(s, name)
+        except Exception:
+            raise InvalidInputError("config.task", f"no task named {name!r}") from None
+        return task_row.id, dict(task_row.config)
+
+
+def task_scenario(db: Database, config: GenerateDemosConfig) -> Any:
+    """The scenario demonstrations of `config` are recorded in (the task row's config, its overrides)."""
+    return _scenario(config, _task_row(db, config.task)[1])
+
+
 def generate_demos(
     db: Database,
     data_dir: Path,
@@ -78,13 +92,7 @@ def generate_demos(
     from sim.simulation import StationSim
 
     store_paths.group_name(prefix)  # refused before anything is written
-
-    with db.read() as s:
-        try:
-            task_row = task_service.get_by_name(s, config.task)
-        except Exception:
-            raise InvalidInputError("config.task", f"no task named {config.task!r}") from None
-        task_id, task_config = task_row.id, dict(task_row.config)
+    task_id, task_config = _task_row(db, config.task)
     scenario = _scenario(config, task_config)
     sim = StationSim(scenario, parallel_render=config.parallel_render)
     try:

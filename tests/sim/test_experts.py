@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sim.episodes import run_episode
-from sim.experts import PushPlateExpert, expert_for
+from sim.experts import Controller, PushPlateExpert, expert_for
 from sim.scenario import Scenario, scenario_for_task
 from sim.simulation import Observation, StationSim
 from sim.task_runtime import configurations
@@ -21,7 +21,7 @@ class Recorder:
 
     uses_images = False
 
-    def __init__(self, inner: PushPlateExpert) -> None:
+    def __init__(self, inner: Controller) -> None:
         self.inner = inner
         self.seen: list[tuple[Observation, np.ndarray]] = []
 
@@ -86,3 +86,51 @@ def test_disturbances_move_the_object(task: str) -> None:
     start = StationSim(base).object_pose_for(config).translation()
     assert np.linalg.norm(final[False][:2] - start[:2]) < 1e-3  # untouched without pushes
     assert np.linalg.norm(final[True][:2] - final[False][:2]) > 0.01
+
+
+class DoneAtOnce:
+    """Holds the hand still and says it is done from the first step."""
+
+    uses_images = False
+    done = True
+
+    def reset(self) -> None:
+        pass
+
+    def select_action(self, obs: Observation) -> np.ndarray:
+        return np.zeros(7)
+
+
+def test_a_demonstration_goes_on_through_the_disturbance_window() -> None:
+    """Pushes come whether or not the controller is done, and the episode lasts until they stop: an evaluation
+    pushes a policy through the whole window, so demonstrations must show recovering after the goal."""
+    base = scenario_for_task("push_plate", render=False)
+    pushes = base.task.disturbances.model_copy(update={"probability_per_s": 20.0, "active_until_fraction": 0.6})
+    scenario = base.model_copy(
+        update={"task": base.task.model_copy(update={"disturbances": pushes, "time_limit_s": 2.0})}
+    )
+    config = configurations(scenario.task, "train", seed=0, count=1)[0]
+    result = run_episode(StationSim(scenario), config, DoneAtOnce(), seed=0)
+    assert result.pushes, "no push after the controller was done"
+    assert result.termination == "expert_done" and result.sim_time_s >= 0.6 * 2.0
+    # Without pushes a done controller still stops at once (reach tasks keep their short demonstrations).
+    quiet = scenario.model_copy(
+        update={"task": scenario.task.model_copy(update={"disturbances": pushes.model_copy(update={"enabled": False})})}
+    )
+    assert run_episode(StationSim(quiet), config, DoneAtOnce(), seed=0).steps == 1
+
+
+def test_the_box_expert_holds_still_after_its_retreat() -> None:
+    """Run as a policy is evaluated (never stopped when done), the box expert ends its retreat and holds there
+    instead of backing off to the workspace's edge; the box stays a success."""
+    scenario = scenario_for_task("push_box", render=False)
+    task = scenario.task.model_copy(
+        update={"disturbances": scenario.task.disturbances.model_copy(update={"enabled": False})}
+    )
+    scenario = scenario.model_copy(update={"task": task})
+    config = configurations(scenario.task, "train", seed=0, count=1)[0]
+    recorder = Recorder(expert_for(scenario.task, scenario.object_nominal_W))
+    result = run_episode(StationSim(scenario), config, recorder, seed=0, stop_when_done=False)
+    assert result.outcome.success and result.termination == "time_limit"
+    hands = np.array([obs.X_WE.translation() for obs, _ in recorder.seen[-30:]])
+    assert np.ptp(hands, axis=0).max() < 0.005, "the hand keeps moving after the retreat"
