@@ -220,7 +220,8 @@ def cmd_demos_generate(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from server.services.demos import GenerateDemosConfig, generate_demos
+    from server.jobs.preflight import check_generate_demos
+    from server.services.demos import GenerateDemosConfig, generate_demos, task_row
 
     settings = _settings(args)
     config = GenerateDemosConfig(
@@ -233,6 +234,7 @@ def cmd_demos_generate(args: argparse.Namespace) -> int:
         render=not args.no_render,
         hold_after_done_s=args.hold_after_done,
     )
+    check_generate_demos(config, task_row(_db(settings), config.task)[1], settings.data_dir)  # as the job does
     prefix = args.prefix or f"cli_{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
     with tqdm(total=config.episodes, desc=f"{config.task} demos", unit="episode") as bar:
 
@@ -315,6 +317,13 @@ def cmd_experiment_compare(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     return run(settings, _db(settings), args, _parse_set)
+
+
+def cmd_experiment_table1(args: argparse.Namespace) -> int:
+    from server.cli_policy import cmd_experiment_table1 as run
+
+    settings = _settings(args)
+    return run(settings, _db(settings), args)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -478,7 +487,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ablation", choices=["noise"], help="noise: each method with and without noise augmentation")
     p.add_argument("--rollouts", type=int, default=50)
     p.add_argument("--shards", type=int, help="parallel rollout jobs per evaluation (default: VMC_WORKERS)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and the policies")
+    p.add_argument("--test-seed", type=int, default=1000, help="test configuration i uses test seed + i")
+    table1_help = "the paper's Table I: every (task, method, seed) cell as jobs, reusing finished ones, then a page"
+    p = add("table1", cmd_experiment_table1, table1_help, experiment_sub)
+    p.add_argument("--tasks", help="comma-separated tasks (default reach_t,reach_tr,push_box,push_plate)")
+    p.add_argument("--methods", help="comma-separated methods (default gt_3d,gt_2d,dd_2d,dd_3d,ae,e2e)")
+    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
+    p.add_argument("--seeds", type=int, default=1, help="policy seeds per cell (demo seed .. demo seed + N - 1)")
+    p.add_argument("--rollouts", type=int, default=50, help="test configurations per policy")
+    p.add_argument("--demos", type=int, default=50, help="demonstrations per task")
+    p.add_argument("--demo-seed", type=int, default=0, help="demonstration i uses demo seed + i")
+    p.add_argument("--test-seed", type=int, default=1000, help="test configuration i uses test seed + i")
+    p.add_argument("--steps", type=int, help="policy training steps (default: the preset's)")
+    p.add_argument("--shards", type=int, help="parallel rollout jobs per evaluation (default: VMC_WORKERS)")
+    p.add_argument("--results", help="results page to write (default docs/results/<date>-table1.md)")
 
     p = add("bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
     p.add_argument("name", choices=["queue", "sim", "descriptors", "policy", "teleop"], help="benchmark name")

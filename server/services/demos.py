@@ -66,7 +66,8 @@ def _scenario(config: GenerateDemosConfig, task_config: dict[str, Any]) -> Any:
     return scenario
 
 
-def _task_row(db: Database, name: str) -> tuple[int, dict[str, Any]]:
+def task_row(db: Database, name: str) -> tuple[int, dict[str, Any]]:
+    """The id and config of the task named `name` (422 naming `config.task` when there is none)."""
     with db.read() as s:
         try:
             task_row = task_service.get_by_name(s, name)
@@ -77,7 +78,7 @@ def _task_row(db: Database, name: str) -> tuple[int, dict[str, Any]]:
 
 def task_scenario(db: Database, config: GenerateDemosConfig) -> Any:
     """The scenario demonstrations of `config` are recorded in (the task row's config, its overrides)."""
-    return _scenario(config, _task_row(db, config.task)[1])
+    return _scenario(config, task_row(db, config.task)[1])
 
 
 def generate_demos(
@@ -92,7 +93,7 @@ def generate_demos(
     from sim.simulation import StationSim
 
     store_paths.group_name(prefix)  # refused before anything is written
-    task_id, task_config = _task_row(db, config.task)
+    task_id, task_config = task_row(db, config.task)
     scenario = _scenario(config, task_config)
     sim = StationSim(scenario, parallel_render=config.parallel_render)
     try:

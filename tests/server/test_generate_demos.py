@@ -90,3 +90,16 @@ def test_a_killed_worker_neither_duplicates_nor_loses_episodes(settings: Setting
         assert len(EpisodeReader(settings.data_dir / row.store_path)) == row.frame_count
     leftovers = list((settings.data_dir / "episodes").rglob("*.partial"))
     assert leftovers == []
+
+
+def test_vmc_demos_generate_refuses_what_the_disk_cannot_hold(
+    settings: Settings, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The command checks free space as the job does, before it records anything."""
+    from server.cli import main
+
+    common = ["--data-dir", str(settings.data_dir), "--database-url", settings.resolved_database_url]
+    args = ["demos", "generate", *common, "--task", "reach_t", "--episodes", "10000", "--resolution", "4096", "4096"]
+    assert main(args) == 2
+    assert "config.episodes" in capsys.readouterr().err
+    assert not (settings.data_dir / "episodes" / "reach_t").exists()
