@@ -1,4 +1,5 @@
-"""`vmc train policy`, `vmc eval` and `vmc experiment compare`: policy jobs run from the command line."""
+"""`vmc train policy`, `vmc eval`, `vmc experiment compare` and `vmc experiment table1`: policy jobs run from the
+command line."""
 
 from __future__ import annotations
 
@@ -141,7 +142,12 @@ def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Name
             cfg["descriptor_job_id"] = descriptor_job
             parents.append(descriptor_job)
         policy_job = _submit(db, "train_policy", cfg, parents)
-        eval_cfg = {"policy_job_id": policy_job, "rollouts": args.rollouts, "shards": args.shards or settings.workers}
+        eval_cfg = {
+            "policy_job_id": policy_job,
+            "rollouts": args.rollouts,
+            "seed": args.test_seed,
+            "shards": args.shards or settings.workers,
+        }
         evaluations.append((variant, policy_job, _submit(db, "evaluate", eval_cfg, [policy_job])))
     # Only what this command queued (a given demos or descriptor job may have other descendants).
     roots = [demos_job] if args.demos_job is None else []
@@ -150,6 +156,8 @@ def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Name
     jobs = _bar(settings, db, roots, max(0, (args.shards or settings.workers) - 1))
     table = compare_table(db, args.task, evaluations, jobs)
     table.update(demos_job_id=demos_job, descriptor_job_id=descriptor_job, preset=args.preset, policy=args.policy)
+    table.update(seed=args.seed, test_seed=args.test_seed)
+    table["markdown"] += f"\n\nseed {args.seed} (demonstrations, policies), test seed {args.test_seed} (evaluations)"
     stored = store_table(db, settings.data_dir, table)
     print(table["markdown"])
     print(json.dumps({**{k: v for k, v in table.items() if k != "markdown"}, "stored": stored}, default=str))
@@ -240,3 +248,198 @@ def store_table(db: Database, data_dir: Path, table: dict[str, Any]) -> dict[str
             s.flush()
             ids[fmt] = artifact.id
     return {"artifact_ids": ids, "paths": {k: str(v) for k, v in paths.items()}}
+
+
+# Fields that change how an evaluation is spread over workers, not what it measures: a finished cell is reused
+# whatever number of shards it ran in.
+_NOT_IDENTITY = {"evaluate": frozenset({"shards"})}
+
+
+def _identity(kind: str, config: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in _NOT_IDENTITY.get(kind, frozenset())}
+
+
+def _evaluation_alive(session: Any, job: Any) -> bool:
+    """An evaluate job whose shards and summary have not failed (done, or still on their way)."""
+    from server.db.models import Job, JobStatus
+
+    result = job.result or {}
+    children = [*result.get("shard_job_ids", []), result.get("summary_job_id")]
+    for child_id in children:
+        child = session.get(Job, child_id) if child_id is not None else None
+        if child is None or child.status in (JobStatus.failed, JobStatus.cancelled):
+            return False
+    return True
+
+
+def reuse_or_submit(
+    db: Database, kind: str, config: dict[str, Any], depends_on: list[int], counts: dict[str, int]
+) -> int:
+    """The newest job of `kind` with this resolved config that succeeded (or is still on its way), else a new one."""
+    from sqlalchemy import select
+
+    from server.db.models import Job, JobStatus
+    from server.queue.registry import get_kind
+
+    wanted = _identity(kind, get_kind(kind).validate_config(config).model_dump(mode="json"))
+    with db.read() as s:
+        same = [
+            j
+            for j in s.scalars(select(Job).where(Job.kind == kind).order_by(Job.id.desc()))
+            if _identity(kind, j.config) == wanted
+        ]
+        alive = [j for j in same if j.status not in (JobStatus.failed, JobStatus.cancelled)]
+        if kind == "evaluate":
+            alive = [j for j in alive if j.status is not JobStatus.succeeded or _evaluation_alive(s, j)]
+        found = next((j for j in alive if j.status is JobStatus.succeeded), alive[0] if alive else None)
+        if found is not None:
+            counts["reused"] += 1
+            return found.id
+    counts["queued"] += 1
+    return _submit(db, kind, config, depends_on)
+
+
+def _table1_command(args: argparse.Namespace, tasks: list[str], methods: list[str]) -> str:
+    """The command line that reproduces (or resumes) this run."""
+    parts = [
+        "vmc experiment table1",
+        f"--tasks {','.join(tasks)}",
+        f"--methods {','.join(methods)}",
+        f"--preset {args.preset}",
+        f"--seeds {args.seeds}",
+        f"--rollouts {args.rollouts}",
+        f"--demos {args.demos}",
+        f"--demo-seed {args.demo_seed}",
+        f"--test-seed {args.test_seed}",
+    ]
+    if args.steps is not None:
+        parts.append(f"--steps {args.steps}")
+    return " ".join(parts)
+
+
+def _commit() -> str:
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def _requeue_lost(db: Database) -> None:
+    """Put back in the queue the jobs of a run that was killed (lease expired), so that this run takes them up."""
+    from server.db.base import utcnow
+    from server.queue.leases import requeue_expired
+
+    with db.write() as s:
+        requeue_expired(db, s, utcnow())
+
+
+def load_cells(db: Database, plan: list[tuple[str, str, int, int, int, int]]) -> list[Any]:
+    """Each planned (task, method, seed, demos job, policy job, evaluate job) as a CellRun from its rows."""
+    from server.db.models import Evaluation, Job
+    from server.services.experiment_table import cell_run
+
+    runs = []
+    with db.read() as s:
+        for task, method, seed, demos_id, policy_id, evaluate_id in plan:
+            evaluate = s.get(Job, evaluate_id)
+            evaluation_id = ((evaluate.result if evaluate else None) or {}).get("evaluation_id")
+            evaluation = s.get(Evaluation, evaluation_id) if evaluation_id is not None else None
+            result = (evaluate.result if evaluate else None) or {}
+            children = [s.get(Job, i) for i in [*result.get("shard_job_ids", []), result.get("summary_job_id")] if i]
+            runs.append(
+                cell_run(
+                    task,
+                    method,
+                    seed,
+                    s.get(Job, demos_id),
+                    s.get(Job, policy_id),
+                    evaluate,
+                    evaluation,
+                    [c for c in children if c is not None],
+                )
+            )
+    return runs
+
+
+def _roots(db: Database, shared: list[int], plan: list[tuple[str, str, int, int, int, int]]) -> list[int]:
+    """The jobs to run: every evaluation (its shards may be waiting) and each unfinished job of the plan; a finished
+    demos, descriptor or policy job is left out, for its other dependants are not this table's."""
+    from server.db.models import Job
+    from server.job_runner import FINISHED
+
+    ids = {*shared, *(row[4] for row in plan)}
+    with db.read() as s:
+        jobs = [s.get(Job, i) for i in sorted(ids)]
+        unfinished = [j.id for j in jobs if j is not None and j.status not in FINISHED]
+    return sorted({*unfinished, *(row[5] for row in plan)})
+
+
+def cmd_experiment_table1(settings: Settings, db: Database, args: argparse.Namespace) -> int:
+    """Every Table I cell as dependent jobs (reusing finished ones), run to the end, then the results page."""
+    from server.bench.machine import reference_ms
+    from server.services import experiment_table as et
+
+    tasks = et.parse_names(args.tasks, et.TASKS, "--tasks")
+    methods = et.parse_names(args.methods, et.METHODS, "--methods")
+    if args.seeds < 1:
+        raise SystemExit("--seeds must be at least 1")
+    reference_start = reference_ms()
+    _requeue_lost(db)
+    shards = args.shards or settings.workers
+    counts = {"reused": 0, "queued": 0}
+    plan: list[tuple[str, str, int, int, int, int]] = []
+    shared: list[int] = []  # demos and descriptor jobs
+    for task in tasks:
+        demos_cfg = et.demos_config(task, methods, args.preset, args.demos, args.demo_seed)
+        demos_job = reuse_or_submit(db, "generate_demos", demos_cfg, [], counts)
+        descriptor_job = None
+        if any(m in et.DESCRIPTOR_METHODS for m in methods):
+            descriptor_cfg = et.descriptor_config(task, args.preset, demos_job)
+            descriptor_job = reuse_or_submit(db, "train_descriptors", descriptor_cfg, [demos_job], counts)
+        shared += [demos_job] + ([descriptor_job] if descriptor_job is not None else [])
+        for method in methods:
+            parents = [demos_job] + ([descriptor_job] if method in et.DESCRIPTOR_METHODS and descriptor_job else [])
+            for i in range(args.seeds):
+                seed = args.demo_seed + i
+                policy_cfg = et.policy_config(
+                    task, method, args.preset, seed, args.steps, args.demos, demos_job, descriptor_job
+                )
+                policy_job = reuse_or_submit(db, "train_policy", policy_cfg, parents, counts)
+                eval_cfg = et.evaluate_config(policy_job, args.rollouts, args.test_seed, shards)
+                evaluate_job = reuse_or_submit(db, "evaluate", eval_cfg, [policy_job], counts)
+                plan.append((task, method, seed, demos_job, policy_job, evaluate_job))
+    print(f"table1: {len(plan)} cells; {counts['reused']} jobs reused, {counts['queued']} queued", flush=True)
+    roots = _roots(db, shared, plan)
+    _bar(settings, db, roots, max(0, shards - 1))
+    runs = load_cells(db, plan)
+    meta = {
+        "command": _table1_command(args, tasks, methods),
+        "commit": _commit(),
+        "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "preset": args.preset,
+        "steps": args.steps,
+        "demo_seed": args.demo_seed,
+        "seeds": [args.demo_seed + i for i in range(args.seeds)],
+        "test_seed": args.test_seed,
+        "rollouts": args.rollouts,
+        "machine_reference_ms": {"start": reference_start, "end": reference_ms()},
+    }
+    page = et.render_page(runs, tasks, methods, meta)
+    path = Path(args.results or f"docs/results/{datetime.now(UTC).strftime('%Y-%m-%d')}-table1.md")
+    from sim.atomic_io import atomic_write_bytes
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, page.encode())
+    print(et.table_markdown(runs, tasks, methods))
+    cells = [vars(r) for r in runs]
+    print(json.dumps({**meta, "page": str(path), "jobs": counts, "cells": cells}, default=str))
+    return 0 if all(r.success_rate is not None for r in runs) else 1

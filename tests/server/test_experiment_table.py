@@ -1,0 +1,200 @@
+"""`vmc experiment table1`: every cell of the paper's Table I as jobs, a resumed run reuses finished cells and
+queues failed ones again, and the results page says what each cell gave and how it was made."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from server.cli_policy import load_cells, reuse_or_submit
+from server.db.engine import Database
+from server.db.models import Evaluation, Job, JobStatus, Task
+from server.services import experiment_table as et
+from server.settings import Settings
+from tests.conftest import worker_env
+
+SQLITE = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # rows only, no SQL of its own
+
+META = {
+    "command": "vmc experiment table1 --tasks reach_tr,push_box --methods gt_2d --seeds 2 --test-seed 2000",
+    "commit": "abc1234",
+    "date": "2026-01-02 03:04 UTC",
+    "preset": "cpu",
+    "demo_seed": 7,
+    "seeds": [7, 8],
+    "test_seed": 2000,
+    "rollouts": 50,
+    "machine_reference_ms": {"start": 61.5, "end": 63.25},
+}
+
+
+def _job(db: Database, kind: str, status: JobStatus, result: dict[str, Any] | None = None, error: str = "") -> int:
+    with db.write() as s:
+        job = Job(kind=kind, config={}, status=status, result=result, error=error or None)
+        s.add(job)
+        s.flush()
+        return job.id
+
+
+def _evaluation(db: Database, task: str, successes: int, rollouts: int, map_artifact: int) -> int:
+    with db.write() as s:
+        task_id = s.scalars(select(Task.id).where(Task.name == task)).one()
+        evaluation = Evaluation(
+            task_id=task_id,
+            method="gt_2d/mlp",
+            config={"seed": 2000, "success_map_png_artifact_id": map_artifact},
+            rollout_count=rollouts,
+            success_count=successes,
+            success_rate=successes / rollouts,
+        )
+        s.add(evaluation)
+        s.flush()
+        return evaluation.id
+
+
+def _cell(db: Database, task: str, successes: int | None, map_artifact: int = 0) -> tuple[int, int]:
+    """A train_policy job and its evaluate job (with shards and summary), succeeded or with a failed shard."""
+    ok = JobStatus.succeeded
+    policy = _job(db, "train_policy", ok, {"steps": 20000})
+    if successes is None:
+        shard = _job(db, "evaluate_rollouts", JobStatus.failed, error="rollout crashed\ntraceback")
+        return policy, _job(db, "evaluate", ok, {"evaluation_id": None, "shard_job_ids": [shard]})
+    evaluation_id = _evaluation(db, task, successes, 50, map_artifact)
+    shard, summary = _job(db, "evaluate_rollouts", ok), _job(db, "summarize_evaluation", ok)
+    result = {"evaluation_id": evaluation_id, "shard_job_ids": [shard], "summary_job_id": summary}
+    return policy, _job(db, "evaluate", ok, result)
+
+
+@SQLITE
+def test_the_page_shows_each_cell_beside_the_paper_and_how_it_was_made(db: Database) -> None:
+    demos = _job(db, "generate_demos", JobStatus.succeeded, {"episodes": 50})
+    plan = []
+    for seed, successes, artifact in ((7, 48, 11), (8, 45, 12)):
+        policy, evaluate = _cell(db, "reach_tr", successes, artifact)
+        plan.append(("reach_tr", "gt_2d", seed, demos, policy, evaluate))
+    policy, evaluate = _cell(db, "push_box", None)
+    plan.append(("push_box", "gt_2d", 7, demos, policy, evaluate))
+
+    runs = load_cells(db, plan)
+    page = et.render_page(runs, ["reach_tr", "push_box"], ["gt_2d"], META)
+
+    # Two seeds pooled: 93/100 with its Wilson interval, both success maps linked, the paper's 95.6 beside it.
+    row = next(line for line in page.splitlines() if line.startswith("| GT 2D image coords"))
+    cells = [c.strip() for c in row.split("|")[2:-1]]
+    assert cells[0] == (
+        "**93.0** [86.3-96.6] · 93/100 · 50 demos · [map s7](/api/v1/artifacts/11/download) · "
+        "[map s8](/api/v1/artifacts/12/download) · paper 95.6"
+    )
+    assert cells[1] == "**failed** · paper 100.0"
+    assert "| method | Reach T+R (`reach_tr`) | Push box (`push_box`) |" in page
+    for text in (
+        f"command: `{META['command']}`",
+        "commit: `abc1234`",
+        "2026-01-02 03:04 UTC",
+        "demonstration seed: 7",
+        "policy seeds: 7, 8",
+        "test seed: 2000",
+        "machine_reference_ms: 61.5 at start, 63.25 at end",
+        "| push_box | gt_2d | lstm | 7 | 50 | 20000 | - |",  # the paper's policy type for push_box
+        "rollout crashed",
+    ):
+        assert text in page, text
+    assert "traceback" not in page  # an error's first line only
+
+
+def test_an_unknown_task_or_method_is_refused_naming_the_flag() -> None:
+    from server.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="reach_x"):
+        et.parse_names("reach_t,reach_x", et.TASKS, "--tasks")
+    assert et.parse_names(None, et.METHODS, "--methods") == list(et.METHODS)
+
+
+def test_only_gt_3d_records_no_images_and_push_box_trains_an_lstm() -> None:
+    assert et.demos_config("reach_t", ["gt_3d"], "cpu", 50, 0)["render"] is False
+    assert et.demos_config("reach_t", ["gt_3d", "dd_2d"], "cpu", 50, 0)["render"] is True
+    assert et.policy_config("push_box", "gt_3d", "cpu", 0, None, 50, 1, None)["policy"] == "lstm"
+    assert et.policy_config("push_plate", "dd_2d", "paper", 0, None, 50, 1, 2)["policy"] == "mlp"
+
+
+@SQLITE
+def test_a_failed_job_is_queued_again_and_a_finished_one_reused(db: Database) -> None:
+    demos = _job(db, "generate_demos", JobStatus.succeeded, {"episodes": 2})
+    config = et.policy_config("reach_t", "gt_3d", "cpu", 0, 20, 2, demos, None)
+    counts = {"reused": 0, "queued": 0}
+    first = reuse_or_submit(db, "train_policy", config, [demos], counts)
+    assert reuse_or_submit(db, "train_policy", config, [demos], counts) == first  # queued: on its way
+    with db.write() as s:
+        job = s.get(Job, first)
+        assert job is not None
+        job.status = JobStatus.failed
+    again = reuse_or_submit(db, "train_policy", config, [demos], counts)
+    assert again != first
+    with db.write() as s:
+        job = s.get(Job, again)
+        assert job is not None
+        job.status = JobStatus.succeeded
+    assert reuse_or_submit(db, "train_policy", {**config, "seed": 1}, [demos], counts) not in (first, again)
+    assert reuse_or_submit(db, "train_policy", config, [demos], counts) == again
+    assert counts == {"reused": 2, "queued": 3}
+
+
+def _table1(settings: Settings, results: Path) -> dict[str, Any]:
+    # Two reach tasks: their rollouts last 10 s of simulation, a push task's 20 s (the page is the same code).
+    args = ["--tasks", "reach_t,reach_tr", "--methods", "gt_3d", "--seeds", "1", "--demos", "2"]
+    args += ["--steps", "20", "--rollouts", "2", "--test-seed", "1500", "--shards", "1", "--results", str(results)]
+    run = subprocess.run(
+        [sys.executable, "-m", "server.cli", "experiment", "table1", *args],
+        env=worker_env(settings),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    summary: dict[str, Any] = json.loads(run.stdout.strip().splitlines()[-1])
+    return summary
+
+
+@pytest.mark.slow
+@SQLITE
+def test_table1_runs_every_cell_as_jobs_and_a_second_run_reuses_them(
+    settings: Settings, db: Database, client: TestClient, tmp_path: Path
+) -> None:
+    page_path = tmp_path / "results" / "table1.md"
+    first = _table1(settings, page_path)
+    assert [(c["task"], c["method"], c["rollouts"]) for c in first["cells"]] == [
+        ("reach_t", "gt_3d", 2),
+        ("reach_tr", "gt_3d", 2),
+    ]
+    assert all(c["success_rate"] is not None and not c["errors"] for c in first["cells"])
+    with db.read() as s:
+        demos = s.scalars(select(Job).where(Job.kind == "generate_demos")).all()
+        evaluations = s.scalars(select(Evaluation)).all()
+        assert {j.config["render"] for j in demos} == {False}  # gt_3d needs no images
+        assert {e.config["seed"] for e in evaluations} == {1500}
+        policies = s.scalar(select(func.count()).select_from(Job).where(Job.kind == "train_policy"))
+    assert policies == 2
+
+    second = _table1(settings, page_path)
+    assert second["jobs"] == {"reused": 6, "queued": 0}
+    with db.read() as s:
+        assert s.scalar(select(func.count()).select_from(Job).where(Job.kind == "train_policy")) == 2
+    assert [c["evaluation_id"] for c in second["cells"]] == [c["evaluation_id"] for c in first["cells"]]
+
+    page = page_path.read_text()
+    row = next(line for line in page.splitlines() if line.startswith("| GT 3D points (`gt_3d`)"))
+    assert row.count("paper 100.0") == 2 and row.count("2 demos") == 2
+    assert "test seed: 1500" in page and "demonstration seed: 0" in page
+    links = re.findall(r"\(/api/v1/artifacts/(\d+)/download\)", row)
+    assert len(links) == 2
+    for artifact_id in links:  # each cell's success map is served by the API
+        response = client.get(f"/api/v1/artifacts/{artifact_id}/download")
+        assert response.status_code == 200 and response.content.startswith(b"\x89PNG")
