@@ -121,7 +121,8 @@ def run_rollouts(
                 policy,
                 seed=seed,
                 record_to=path,
-                attrs={"source": "rollout", "policy": str(policy_path), KEYPOINT_CAMERAS_ATTR: keypoint_cameras},
+                # The file's name only: an episode is shown to viewers, the folders of the server are not.
+                attrs={"source": "rollout", "policy": policy_path.name, KEYPOINT_CAMERAS_ATTR: keypoint_cameras},
                 stop_when_done=False,
                 frame_extras=extras if path is not None else None,
             )

@@ -159,6 +159,21 @@ def reject_undeclared_query(request: Request) -> None:
 
 
 DECLARED_QUERY_ONLY = [Depends(reject_undeclared_query)]  # every router's dependencies
+BODILESS_METHODS = frozenset({"GET", "HEAD", "DELETE", "OPTIONS"})
+
+
+def error_location(request: Request, exc: InvalidInputError) -> list[str | int]:
+    """Where the invalid value was sent. A service names fields as its own model does ("source.frame" of an image
+    reference) and says "body" by default; a request without a body sent that value as a query parameter, so the
+    location becomes the query parameter the field ends in (`["query", "frame"]`)."""
+    parts: list[str | int] = list(exc.field.split("."))
+    if exc.location != "body" or request.method not in BODILESS_METHODS:
+        return [exc.location, *parts]
+    declared = set().union(*(d.queries.get(request.method, frozenset()) for d in _declared_for(request)))
+    for i, part in enumerate(parts):
+        if part in declared:
+            return ["query", *parts[i:]]
+    return [exc.location, *parts]
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -193,8 +208,8 @@ def install_error_handlers(app: FastAPI) -> None:
         return _answer({"detail": str(exc)}, 409)
 
     @app.exception_handler(InvalidInputError)
-    async def invalid(_request: Request, exc: InvalidInputError) -> JSONResponse:
-        loc = [exc.location, *exc.field.split(".")]
+    async def invalid(request: Request, exc: InvalidInputError) -> JSONResponse:
+        loc = error_location(request, exc)
         return _answer({"detail": [{"loc": loc, "msg": exc.message, "type": "value_error"}]}, 422)
 
     @app.exception_handler(IntegrityError)

@@ -2,7 +2,9 @@
 
 `evaluate` creates the evaluation row and queues one shard job per worker (each rolls out every `shards`-th test
 configuration) and a `summarize_evaluation` job that depends on all of them. Shards write one rollout row as each
-rollout ends, so a shard restarted after its worker died skips the rollouts already done.
+rollout ends, so a shard restarted after its worker died skips the rollouts already done. An `evaluate` job run
+again (its worker died after it created the evaluation) takes up the evaluation that carries its id, and the shard
+jobs it queued for it, instead of starting a second one.
 """
 
 from __future__ import annotations
@@ -11,7 +13,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from sqlalchemy import select
 
+from server.db.models import Evaluation, Job, JobDependency
 from server.errors import InvalidInputError
 from server.jobs import preflight
 from server.queue.context import JobContext
@@ -113,7 +117,54 @@ def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
     method = config.method or str(meta.get("method", "policy"))
     if config.method is None and config.precision != "float32":
         method += f"[{config.precision}]"
-    evaluation_id = evals.create_evaluation(ctx.db, ctx.job_id, task, method, artifact_id, resolved, meta)
+    own = _own_evaluation(ctx)
+    if own is None:
+        evaluation_id = evals.create_evaluation(ctx.db, ctx.job_id, task, method, artifact_id, resolved, meta)
+    else:
+        evaluation_id, shards = own  # the shards split the rollouts as the evaluation recorded it
+        ctx.log(f"taking up evaluation {evaluation_id}, created by an earlier attempt")
+    queued = _queued_jobs(ctx)
+    if queued is None:
+        queued = _queue_shards(ctx, evaluation_id, shards)
+    shard_ids, summary_id = queued
+    ctx.log(f"evaluation {evaluation_id}: {config.rollouts} rollouts in {len(shard_ids)} shard job(s) {shard_ids}")
+    return {"evaluation_id": evaluation_id, "shard_job_ids": shard_ids, "summary_job_id": summary_id}
+
+
+def _own_evaluation(ctx: JobContext) -> tuple[int, int] | None:
+    """The evaluation an earlier attempt of this job created, if any, and its number of shards."""
+    with ctx.db.read() as s:
+        evaluation = s.scalars(
+            select(Evaluation).where(Evaluation.job_id == ctx.job_id).order_by(Evaluation.id).limit(1)
+        ).first()
+        return None if evaluation is None else (evaluation.id, int(evaluation.config["shards"]))
+
+
+def _queued_jobs(ctx: JobContext) -> tuple[list[int], int] | None:
+    """The shard jobs and summary job an earlier attempt of this job queued (all or none: one transaction)."""
+    with ctx.db.read() as s:
+        shard_ids = list(
+            s.scalars(
+                select(Job.id)
+                .join(JobDependency, JobDependency.job_id == Job.id)
+                .where(JobDependency.parent_id == ctx.job_id, Job.kind == "evaluate_rollouts")
+                .order_by(Job.id)
+            )
+        )
+        if not shard_ids:
+            return None
+        summary_id = s.scalar(
+            select(Job.id)
+            .join(JobDependency, JobDependency.job_id == Job.id)
+            .where(JobDependency.parent_id == shard_ids[0], Job.kind == "summarize_evaluation")
+            .order_by(Job.id)
+            .limit(1)
+        )
+    return (shard_ids, summary_id) if summary_id is not None else None
+
+
+def _queue_shards(ctx: JobContext, evaluation_id: int, shards: int) -> tuple[list[int], int]:
+    """Queue the shard jobs (after this one) and the summary job (after them), in one transaction."""
     with ctx.db.write() as s:
         shard_ids = [
             job_service.submit(
@@ -129,9 +180,7 @@ def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
         summary = job_service.submit(
             s, JobCreate(kind="summarize_evaluation", config={"evaluation_id": evaluation_id}, depends_on=shard_ids)
         )
-        summary_id = summary.id
-    ctx.log(f"evaluation {evaluation_id}: {config.rollouts} rollouts in {shards} shard job(s) {shard_ids}")
-    return {"evaluation_id": evaluation_id, "shard_job_ids": shard_ids, "summary_job_id": summary_id}
+        return shard_ids, summary.id
 
 
 @register("evaluate_rollouts", RolloutShardConfig, "One shard of an evaluation's rollouts (queued by evaluate).")

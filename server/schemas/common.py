@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated, Any, Generic, TypeVar
+from typing import Annotated, Any, Generic, TypeVar, get_args
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic.fields import FieldInfo
 
 T = TypeVar("T")
 
@@ -102,10 +103,28 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def _scalar_types(annotation: Any) -> set[Any]:
+    """The plain types inside an annotation (`int | None` -> {int, NoneType}; Annotated and unions unwrapped)."""
+    args = get_args(annotation)
+    if not args:
+        return {annotation}
+    return set().union(*(_scalar_types(a) for a in args if not isinstance(a, FieldInfo)))
+
+
 class Submitted(Strict):
     """Base of request bodies: unknown fields, NaN / Infinity and text with a NUL or a lone surrogate are errors."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
+        # pydantic's lax mode reads true / false as 1 / 0; a JSON client that sends a boolean for a number erred.
+        if isinstance(value, bool) and info.field_name is not None:
+            kinds = _scalar_types(cls.model_fields[info.field_name].annotation)
+            if kinds & {int, float} and bool not in kinds:
+                raise ValueError("a number is expected, not a boolean")
+        return value
 
     @field_validator("*", mode="after")
     @classmethod

@@ -77,3 +77,7 @@ class EpisodeReplay(Strict):
     has_keypoints: bool
     complete: bool
     attrs: dict[str, Any]
+    evaluation_id: int | None = Field(default=None, description="The evaluation whose rollout this episode is.")
+    policy_artifact_id: int | None = Field(
+        default=None, description="The policy that drove the rollout (download: /artifacts/{id}/download)."
+    )

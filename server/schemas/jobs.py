@@ -19,6 +19,18 @@ class JobCreate(Submitted):
     depends_on: list[DbId] = Field(default_factory=list, max_length=100, description="Parent job ids.")
 
 
+class WorkPublic(Strict):
+    """The jobs a job queued while it ran (an `evaluate` job's shards and summary) and how far they are."""
+
+    status: JobStatus = Field(
+        description="succeeded once every queued job has; failed or cancelled if one was; queued while all wait."
+    )
+    progress: float = Field(description="Mean progress of the queued jobs, 0..1.")
+    summary: str = Field(description='In words, e.g. "1/3 done, 1 running, 1 queued".')
+    job_ids: list[int]
+    counts: dict[str, int] = Field(description="How many of the queued jobs are in each status.")
+
+
 class JobPublic(Orm):
     id: int
     kind: str
@@ -36,6 +48,20 @@ class JobPublic(Orm):
     error: str | None
     result: dict[str, Any] | None
     depends_on: list[int] = Field(default_factory=list)
+    state: JobStatus | None = Field(
+        default=None,
+        description="What the job's work has reached: its status, or for a job that queued others (`evaluate`) "
+        "the status of that work (`work`): an evaluation is succeeded only once its summary is.",
+    )
+    work: WorkPublic | None = Field(default=None, description="The jobs it queued, when it queued any.")
+    resolved_config: dict[str, Any] | None = Field(
+        default=None,
+        description="For kinds with presets, in one job's answer (not in lists): the config as it runs, the "
+        "preset's values in place of nulls (the stored `config` is unchanged).",
+    )
+    preset_values: dict[str, Any] = Field(
+        default_factory=dict, description="What the preset gives each field it decides (compare with the config)."
+    )
     started_at: datetime | None
     finished_at: datetime | None
     created_at: datetime
@@ -54,6 +80,26 @@ class MetricPublic(Orm):
     value: float
 
 
+class MetricNamePublic(Strict):
+    name: str
+    count: int = Field(description="Rows stored for this name over the whole run.")
+    first_step: int
+    last_step: int
+
+
+class MetricSeriesPublic(Strict):
+    """One metric over the whole run, in at most `points` points: per bucket of steps its first, lowest, highest
+    and last point, so spikes stay visible and the curve ends at the last step."""
+
+    name: str
+    count: int = Field(description="Rows stored for this name (the whole run); more than `steps` when downsampled.")
+    first_step: int | None
+    last_step: int | None
+    downsampled: bool
+    steps: list[int]
+    values: list[float]
+
+
 class ArtifactPublic(Orm):
     id: int
     job_id: int | None
@@ -68,6 +114,7 @@ class LineageNode(Strict):
     id: int
     kind: str
     status: JobStatus
+    state: JobStatus = Field(description="As `JobPublic.state`: the status of the work the job started.")
     progress: float
     message: str
 

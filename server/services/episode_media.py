@@ -2,7 +2,8 @@
 
 The arrays come from the episode store; nothing here writes. Policy keypoints recorded under `policy/keypoints`
 are either (P, 2) in [-1, 1] over the policy camera's image (2D representations) or (P, 3) world points
-(3D representations); both are turned into (u, v) pixels of the recorded cameras for drawing.
+(3D representations); both are turned into (u, v) pixels of the recorded cameras for drawing. The policy of a
+rollout is named by its artifact id (from the rollout's evaluation), never by the file path the episode recorded.
 """
 
 from __future__ import annotations
@@ -13,8 +14,12 @@ from typing import Any
 
 import numpy as np
 from PIL import Image
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
+from server.db.models import Evaluation, Rollout
 from server.errors import InvalidInputError, NotFoundError
+from server.services.jobs import hide_server_paths, server_roots
 from sim.episode_store import EpisodeFormatError, EpisodeReader, partial_path_for
 
 KEYPOINTS_KEY = "policy/keypoints"  # as written by ml.rollouts (not imported: it pulls in torch)
@@ -29,9 +34,8 @@ SUMMARY_ATTRS = (
     "translation_error_m",
     "rotation_error_deg",
     "object_config",
-    "policy",
     "control_rate_hz",
-)
+)  # not "policy": older rollouts recorded the policy file's absolute path there
 
 
 def open_episode(data_dir: Path, store_path: str) -> EpisodeReader:
@@ -136,8 +140,20 @@ def keypoints_unit(reader: EpisodeReader) -> list[Any] | None:
     return rounded
 
 
-def replay(reader: EpisodeReader) -> dict[str, Any]:
-    """What the in-page replay needs: frame count, times, cameras and their sizes, keypoints in pixels, outcome."""
+def rollout_of(session: Session, episode_id: int) -> dict[str, int | None]:
+    """The evaluation and policy artifact of the rollout that recorded `episode_id` (None for other episodes)."""
+    row = session.execute(
+        select(Rollout.evaluation_id, Evaluation.policy_artifact_id)
+        .join(Evaluation, Evaluation.id == Rollout.evaluation_id)
+        .where(Rollout.episode_id == episode_id)
+        .limit(1)
+    ).first()
+    return {"evaluation_id": row[0] if row else None, "policy_artifact_id": row[1] if row else None}
+
+
+def replay(reader: EpisodeReader, data_dir: Path) -> dict[str, Any]:
+    """What the in-page replay needs: frame count, times, cameras and their sizes, keypoints in pixels, outcome
+    (attrs with no server path in them)."""
     sizes = {c: _camera_size(reader, c) for c in reader.camera_names() if _has(reader, f"cameras/{c}/rgb")}
     cameras = {c: size for c, size in sizes.items() if size is not None}
     times = reader.array("time").astype(float).ravel().tolist() if _has(reader, "time") else []
@@ -150,5 +166,5 @@ def replay(reader: EpisodeReader) -> dict[str, Any]:
         "keypoints_unit": keypoints_unit(reader) if not cameras else None,
         "has_keypoints": _has(reader, KEYPOINTS_KEY),
         "complete": bool(attrs.get("complete", False)),
-        "attrs": {k: attrs[k] for k in SUMMARY_ATTRS if k in attrs},
+        "attrs": hide_server_paths({k: attrs[k] for k in SUMMARY_ATTRS if k in attrs}, server_roots(data_dir)),
     }

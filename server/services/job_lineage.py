@@ -16,7 +16,6 @@ from server.db.models import Evaluation, Job, JobDependency
 from server.services import jobs
 
 MAX_NODES = 200
-SPAWN_FIELDS = ("shard_job_ids", "summary_job_id")
 
 
 def _config_parents(session: Session, job: Job) -> list[tuple[int, str]]:
@@ -31,16 +30,6 @@ def _config_parents(session: Session, job: Job) -> list[tuple[int, str]]:
     return out
 
 
-def _spawned(job: Job) -> list[int]:
-    result = job.result or {}
-    out: list[int] = []
-    for key in SPAWN_FIELDS:
-        value = result.get(key)
-        values = value if isinstance(value, list) else [value]
-        out += [v for v in values if isinstance(v, int)]
-    return out
-
-
 def _edges_of(session: Session, job: Job) -> set[tuple[int, int, str]]:
     """Every (parent, child, via) edge touching `job` that can be found from it."""
     edges = {
@@ -52,7 +41,7 @@ def _edges_of(session: Session, job: Job) -> set[tuple[int, int, str]]:
         )
     }
     edges |= {(parent_id, job.id, via) for parent_id, via in _config_parents(session, job)}
-    edges |= {(job.id, child_id, "queued") for child_id in _spawned(job)}
+    edges |= {(job.id, child_id, "queued") for child_id in jobs.spawned_ids(job)}
     return edges
 
 
@@ -76,7 +65,7 @@ def _walk(session: Session, start: Job, upward: bool, seen: dict[int, Job], edge
 
 
 def lineage(session: Session, job_id: int) -> dict[str, Any]:
-    """Ancestors and descendants of `job_id`: nodes (id, kind, status, progress, message) and edges
+    """Ancestors and descendants of `job_id`: nodes (id, kind, status, state, progress, message) and edges
     (parent, child, via)."""
     job = jobs.get(session, job_id)
     seen: dict[int, Job] = {job_id: job}
@@ -85,9 +74,18 @@ def lineage(session: Session, job_id: int) -> dict[str, Any]:
     _walk(session, job, False, seen, edges)
     for other in list(seen.values()):  # edges between the nodes found that the walks did not follow
         edges |= _edges_of(session, other)
+    found = sorted(seen.values(), key=lambda j: j.id)
+    work = jobs.work_of(session, found)
     nodes = [
-        {"id": j.id, "kind": j.kind, "status": j.status.value, "progress": j.progress, "message": j.message}
-        for j in sorted(seen.values(), key=lambda j: j.id)
+        {
+            "id": j.id,
+            "kind": j.kind,
+            "status": j.status.value,
+            "state": jobs.state_of(j, work.get(j.id)).value,
+            "progress": j.progress,
+            "message": j.message,
+        }
+        for j in found
     ]
     kept = sorted((p, c, v) for p, c, v in edges if p in seen and c in seen)
     return {

@@ -1,9 +1,20 @@
-"""Jobs: submit (validated by the kind's config model), list, show, cancel, metrics, artifacts."""
+"""Jobs: submit (validated by the kind's config model), list, show, cancel, metrics, artifacts.
+
+What viewers see of a job (`to_public`) is what its work has reached (`state`: an `evaluate` job that queued its
+shards is not succeeded until they and the summary are), its config as it runs (the preset's values beside the
+stored nulls) and no path of the server's file system (paths inside the data folder become relative to it).
+"""
 
 from __future__ import annotations
 
-from collections import defaultdict
+import re
+import sys
+import sysconfig
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any
 
+from pydantic import BaseModel, ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -12,8 +23,14 @@ from server.db.models import Artifact, Job, JobDependency, JobStatus, Metric
 from server.errors import ConflictError, InvalidInputError, NotFoundError
 from server.queue.leases import fail_dependents
 from server.queue.registry import get_kind
-from server.schemas.jobs import JobCreate, JobPublic
+from server.schemas.jobs import JobCreate, JobPublic, WorkPublic
 from server.services.paging import page
+
+SPAWN_FIELDS = ("shard_job_ids", "summary_job_id")  # result fields naming the jobs a handler queued
+REPO_ROOT = Path(__file__).resolve().parents[2]
+# An absolute path in text: "/" after a space, quote or start, then two or more components ("1/2" and URLs are
+# not paths: a word character or ":" comes before their slash).
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.:/~-])/(?:[^\s\"'<>|:;,()\[\]{}/]+/)+[^\s\"'<>|:;,()\[\]{}/]*")
 
 
 def get(session: Session, job_id: int) -> Job:
@@ -37,10 +54,135 @@ def parents_of(session: Session, job_ids: list[int]) -> dict[int, list[int]]:
     return parents
 
 
-def to_public(session: Session, jobs: list[Job]) -> list[JobPublic]:
-    """Public views of `jobs` with their parent ids."""
+def spawned_ids(job: Job) -> list[int]:
+    """Ids of the jobs `job`'s handler queued (named in its result)."""
+    result = job.result or {}
+    out: list[int] = []
+    for key in SPAWN_FIELDS:
+        value = result.get(key)
+        values = value if isinstance(value, list) else [value]
+        out += [v for v in values if isinstance(v, int) and not isinstance(v, bool)]
+    return out
+
+
+def work_of(session: Session, jobs: list[Job]) -> dict[int, WorkPublic]:
+    """For each job of `jobs` that queued others, the state of that work."""
+    spawned = {j.id: spawned_ids(j) for j in jobs}
+    wanted = sorted({i for ids in spawned.values() for i in ids})
+    children = {c.id: c for c in session.scalars(select(Job).where(Job.id.in_(wanted)))} if wanted else {}
+    out = {}
+    for job in jobs:
+        mine = [children[i] for i in spawned[job.id] if i in children]
+        if mine:
+            out[job.id] = _work([c.id for c in mine], [c.status for c in mine], [c.progress for c in mine])
+    return out
+
+
+def _work(job_ids: list[int], statuses: list[JobStatus], progress: list[float]) -> WorkPublic:
+    counts = Counter(s.value for s in statuses)
+    if counts["failed"]:
+        status = JobStatus.failed
+    elif counts["cancelled"]:
+        status = JobStatus.cancelled
+    elif counts["succeeded"] == len(statuses):
+        status = JobStatus.succeeded
+    elif counts["queued"] == len(statuses):
+        status = JobStatus.queued
+    else:
+        status = JobStatus.running  # some done or running, the rest waiting for them
+    words = [f"{counts['succeeded']}/{len(statuses)} done"]
+    words += [f"{counts[s]} {s}" for s in ("running", "queued", "failed", "cancelled") if counts[s]]
+    return WorkPublic(
+        status=status,
+        progress=sum(progress) / len(progress),
+        summary=", ".join(words),
+        job_ids=job_ids,
+        counts=dict(counts),
+    )
+
+
+def state_of(job: Job, work: WorkPublic | None) -> JobStatus:
+    """What `job`'s work has reached: its own status until it has done its part, then that of the jobs it queued."""
+    return work.status if work is not None and job.status is JobStatus.succeeded else job.status
+
+
+def preset_view(kind: str, config: dict[str, Any]) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """For a kind whose config has presets (`resolve()`): the config as it runs, and what the preset gives each
+    field it decides. (None, {}) for other kinds, or a stored config the current model no longer reads."""
+    try:
+        model = get_kind(kind).config_model.model_validate(config)
+    except (InvalidInputError, ValidationError):
+        return None, {}
+    if not callable(getattr(model, "resolve", None)):
+        return None, {}
+    resolved: BaseModel = model.resolve()  # type: ignore[attr-defined]
+    preset: dict[str, Any] = {}
+    for name, info in type(model).model_fields.items():
+        if info.default is not None:
+            continue  # a field with a value of its own: no preset decides it
+        try:
+            # The preset's value: what resolve() gives this field when the job left it null (others as they are).
+            base = model.model_copy(update={name: None}).resolve()  # type: ignore[attr-defined]
+        except Exception:  # a field resolve() cannot do without is not one the preset decides
+            continue
+        if getattr(base, name) is not None:
+            preset[name] = base.model_dump(mode="json", include={name})[name]
+    return resolved.model_dump(mode="json"), preset
+
+
+def server_roots(data_dir: Path) -> list[str]:
+    """The folders a server path may start with, longest first: the data folder (a path inside it becomes what
+    artifact `path`s are: relative to it), Python's library folders and the code's own folder."""
+    roots = [data_dir.resolve(), REPO_ROOT, Path(sys.prefix).resolve()]
+    roots += [Path(sysconfig.get_paths()[name]).resolve() for name in ("purelib", "platlib", "stdlib")]
+    return sorted({str(p).rstrip("/") + "/" for p in roots if str(p) != "/"}, key=len, reverse=True)
+
+
+def hide_server_paths(value: Any, roots: list[str]) -> Any:
+    """`value` (JSON or text) with every absolute path made relative to the longest root it is under
+    (`server_roots`), else cut to its file name: viewers of the API see no layout of the server's file system."""
+    if isinstance(value, str):
+        return _ABSOLUTE_PATH.sub(lambda m: _relative(m.group(0), roots), value)
+    if isinstance(value, dict):
+        return {k: hide_server_paths(v, roots) for k, v in value.items()}
+    if isinstance(value, list):
+        return [hide_server_paths(v, roots) for v in value]
+    return value
+
+
+def _relative(path: str, roots: list[str]) -> str:
+    for root in roots:
+        if path.startswith(root):
+            return path[len(root) :]
+    return path.rstrip("/").rsplit("/", 1)[-1]
+
+
+def to_public(
+    session: Session, jobs: list[Job], data_dir: Path | None = None, *, presets: bool = False
+) -> list[JobPublic]:
+    """Public views of `jobs`: parent ids, the state of their work; with `presets` (one job's page) the config as
+    it runs; with `data_dir` (the API) server paths in config, result, message and error hidden
+    (`hide_server_paths`)."""
     parents = parents_of(session, [j.id for j in jobs])
-    return [JobPublic.model_validate(j).model_copy(update={"depends_on": parents.get(j.id, [])}) for j in jobs]
+    work = work_of(session, jobs)
+    roots = server_roots(data_dir) if data_dir is not None else None
+    out = []
+    for job in jobs:
+        public = JobPublic.model_validate(job)
+        resolved, preset = preset_view(job.kind, job.config) if presets else (None, {})
+        mine = work.get(job.id)
+        update: dict[str, Any] = {
+            "depends_on": parents.get(job.id, []),
+            "work": mine,
+            "state": state_of(job, mine),
+            "resolved_config": resolved,
+            "preset_values": preset,
+        }
+        if roots is not None:
+            for name in ("config", "result", "message", "error", "resolved_config"):
+                update[name] = hide_server_paths(update.get(name, getattr(public, name)), roots)
+        out.append(public.model_copy(update=update))
+    return out
 
 
 def submit(session: Session, body: JobCreate) -> Job:

@@ -33,7 +33,7 @@ def test_launcher_queues_a_job_and_shows_it_finish(live_server: LiveServer, page
     expect(page).to_have_url(re.compile(r"#/jobs/\d+$"))
     expect(page.locator("#job h2")).to_contain_text("succeeded", timeout=60_000)
     expect(page.locator("#job-config")).to_contain_text('"steps": 6')
-    expect(page.locator("#job-metrics polyline[data-metric='count']")).to_have_count(1)
+    expect(page.locator("#job-metrics .chart[data-series='count']")).to_have_attribute("data-last-x", "5")
     expect(page.locator("#job-log")).to_contain_text("succeeded")
     expect(page.locator("#job-lineage li")).to_have_count(1)
     screenshot(page, screenshot_dir, "job-finished")
@@ -124,6 +124,8 @@ def test_success_map_hover_and_click_opens_the_replay(
     expect(info).to_contain_text("configuration")
     expect(info).to_contain_text("translation error")
     expect(info).to_contain_text("recorded")  # the policy keypoints
+    expect(page.locator("#replay-policy")).to_have_attribute("href", re.compile(r"^/api/v1/artifacts/\d+/download$"))
+    expect(info).not_to_contain_text(str(evaluated_server.server.data_dir.resolve()))  # no server path
     canvas = page.locator("canvas.frame").first
     expect(canvas).not_to_have_attribute("data-keypoints", "0")  # the gt_2d policy's 16 points, drawn
     page.locator("#replay-slider").fill("20")

@@ -212,3 +212,52 @@ def test_job_lineage(client: TestClient, app_db: Database) -> None:
     assert (policy, evaluate, "config.policy_job_id") in edges
     assert [n["id"] for n in client.get(f"/api/v1/jobs/{unrelated}/lineage").json()["nodes"]] == [unrelated]
     assert client.get("/api/v1/jobs/999/lineage").status_code == 404
+
+
+def test_the_replay_names_the_policy_by_artifact_never_by_server_path(
+    client: TestClient, settings: Settings, app_db: Database
+) -> None:
+    """Rollouts recorded the policy file's absolute path in their attrs; viewers get its artifact and evaluation."""
+    from server.db.models import Artifact
+
+    body = {"task_id": _task_id(client), "source": "policy", "status": "complete", "frame_count": 1}
+    created = client.post("/api/v1/episodes", json=body).json()
+    policy_file = settings.data_dir.resolve() / "jobs" / "3" / "policy.pt"
+    attrs = {"task": "reach_tr", "source": "rollout", "policy": str(policy_file), "seed": 4}
+    with EpisodeWriter.create(settings.data_dir / created["store_path"], attrs) as w:
+        w.append({"time": np.float64(0.0), "cameras/left/rgb": np.zeros((H, W, 3), np.uint8)})
+        w.finalize()
+    with app_db.write() as s:
+        artifact = Artifact(kind="policy", path="jobs/3/policy.pt")
+        s.add(artifact)
+        s.flush()
+        artifact_id = artifact.id
+    rollout = {"index": 0, "object_x": 0.0, "object_y": 0.0, "object_yaw_deg": 0.0, "success": True,
+               "episode_id": created["id"]}  # fmt: skip
+    evaluation = client.post(
+        "/api/v1/evaluations",
+        json={"task_id": _task_id(client), "method": "m", "policy_artifact_id": artifact_id, "rollouts": [rollout]},
+    ).json()
+    response = client.get(f"/api/v1/episodes/{created['id']}/replay")
+    replay = response.json()
+    assert replay["policy_artifact_id"] == artifact_id and replay["evaluation_id"] == evaluation["id"]
+    assert replay["attrs"]["seed"] == 4 and "policy" not in replay["attrs"]
+    assert str(settings.data_dir.resolve()) not in response.text
+    demo = _episode(client, settings)  # not a rollout of any evaluation
+    assert client.get(f"/api/v1/episodes/{demo}/replay").json()["policy_artifact_id"] is None
+
+
+def test_an_invalid_query_parameter_is_located_in_the_query(client: TestClient, settings: Settings) -> None:
+    """`GET /descriptor-images` checks its parameters as one image reference; the error names the parameter."""
+    params = {"model_artifact_id": 5, "episode_id": 424242, "frame": 0, "camera": "left"}
+    missing = client.get("/api/v1/descriptor-images", params=params)
+    assert missing.status_code == 422, missing.text
+    assert missing.json()["detail"][0]["loc"] == ["query", "episode_id"]
+    episode_id = _episode(client, settings)
+    frame = client.get("/api/v1/descriptor-images", params={**params, "episode_id": episode_id, "frame": 9})
+    assert frame.status_code == 422 and frame.json()["detail"][0]["loc"] == ["query", "frame"]
+    camera = client.get("/api/v1/descriptor-images", params={**params, "episode_id": episode_id, "camera": "top"})
+    assert camera.json()["detail"][0]["loc"] == ["query", "camera"]
+    # A body's field keeps its location.
+    body = client.post("/api/v1/jobs", json={"kind": "count", "depends_on": [424242]})
+    assert body.json()["detail"][0]["loc"] == ["body", "depends_on", "0"]

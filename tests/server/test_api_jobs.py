@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from fastapi.testclient import TestClient
 
 from server.db.engine import Database
@@ -105,3 +107,160 @@ def test_routes_require_the_token_when_set(settings: Settings) -> None:
         assert c.post("/api/v1/jobs", json={"kind": "count"}, headers=wrong).status_code == 401
         right = {"Authorization": "Bearer s3cret"}
         assert c.post("/api/v1/jobs", json={"kind": "count"}, headers=right).status_code == 201
+
+
+def _policy_artifact(settings: Settings, db: Database) -> int:
+    """A policy artifact as train_policy registers one (the file is not read until a shard rolls it out)."""
+    from server.db.models import Artifact
+
+    path = settings.data_dir / "jobs" / "900" / "policy.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"policy bytes")
+    with db.write() as s:
+        artifact = Artifact(
+            kind="policy",
+            path="jobs/900/policy.pt",
+            size_bytes=12,
+            meta={"config": {"task": "reach_tr"}, "method": "m"},
+        )
+        s.add(artifact)
+        s.flush()
+        return artifact.id
+
+
+def _evaluate(client: TestClient, settings: Settings, db: Database, shards: int = 2) -> dict:
+    config = {"policy_artifact_id": _policy_artifact(settings, db), "rollouts": 4, "shards": shards, "record": False}
+    return _submit(client, kind="evaluate", config=config)
+
+
+def test_an_evaluate_job_is_succeeded_only_when_its_shards_and_summary_are(
+    client: TestClient, settings: Settings
+) -> None:
+    from server.db.models import JobStatus
+    from server.queue import leases
+
+    db: Database = client.app.state.db  # type: ignore[attr-defined]
+    job = _evaluate(client, settings, db)
+    assert Worker(settings, db).run_one(job["id"])
+    shown = client.get(f"/api/v1/jobs/{job['id']}").json()
+    shard_ids, summary_id = shown["result"]["shard_job_ids"], shown["result"]["summary_job_id"]
+    # Its own part (the evaluation row, the queued shards) is done; the work it started has not begun.
+    assert shown["status"] == "succeeded" and shown["state"] == "queued"
+    assert shown["work"]["job_ids"] == [*shard_ids, summary_id] and shown["work"]["summary"] == "0/3 done, 3 queued"
+    listed = client.get("/api/v1/jobs", params={"kind": "evaluate"}).json()["data"][0]
+    assert listed["state"] == "queued"
+
+    first = leases.claim_next(db, "w", 30.0, job_id=shard_ids[0])
+    assert first is not None
+    assert client.get(f"/api/v1/jobs/{job['id']}").json()["state"] == "running"
+    assert leases.finish(db, first.id, "w", JobStatus.succeeded, result={})
+    running = client.get(f"/api/v1/jobs/{job['id']}").json()
+    assert running["state"] == "running" and running["work"]["summary"] == "1/3 done, 2 queued"
+    lineage = client.get(f"/api/v1/jobs/{job['id']}/lineage").json()
+    assert next(n for n in lineage["nodes"] if n["id"] == job["id"])["state"] == "running"
+
+    for child in (shard_ids[1], summary_id):
+        claimed = leases.claim_next(db, "w", 30.0, job_id=child)
+        assert claimed is not None and leases.finish(db, claimed.id, "w", JobStatus.succeeded, result={})
+    done = client.get(f"/api/v1/jobs/{job['id']}").json()
+    assert done["state"] == "succeeded" and done["work"]["progress"] == 1.0
+
+
+def test_an_evaluate_job_whose_shard_failed_reads_failed(client: TestClient, settings: Settings) -> None:
+    db: Database = client.app.state.db  # type: ignore[attr-defined]
+    job = _evaluate(client, settings, db, shards=1)
+    assert Worker(settings, db).run_one(job["id"])
+    shard_id = client.get(f"/api/v1/jobs/{job['id']}").json()["result"]["shard_job_ids"][0]
+    assert client.post(f"/api/v1/jobs/{shard_id}/cancel").status_code == 200
+    shown = client.get(f"/api/v1/jobs/{job['id']}").json()
+    assert shown["status"] == "succeeded" and shown["state"] == "failed"  # the summary never runs
+    assert shown["work"]["counts"] == {"cancelled": 1, "failed": 1}
+
+
+def test_a_resumed_evaluate_job_takes_up_its_own_evaluation(client: TestClient, settings: Settings) -> None:
+    """A worker that died after the handler queued the shards, before the job was marked done: the job runs again
+    and must not start a second evaluation with a second set of shards."""
+    from datetime import timedelta
+
+    from sqlalchemy import func, select
+
+    from server.db.base import utcnow
+    from server.db.models import Evaluation, Job, JobStatus
+
+    db: Database = client.app.state.db  # type: ignore[attr-defined]
+    job = _evaluate(client, settings, db)
+    assert Worker(settings, db).run_one(job["id"])
+    first = client.get(f"/api/v1/jobs/{job['id']}").json()["result"]
+    with db.write() as s:
+        row = s.get(Job, job["id"])
+        assert row is not None
+        row.status, row.worker_id, row.lease_expires_at = JobStatus.running, "gone", utcnow() - timedelta(seconds=1)
+    assert Worker(settings, db).run_one(job["id"])  # the expired lease puts it back in the queue; it runs again
+    again = client.get(f"/api/v1/jobs/{job['id']}").json()
+    assert again["status"] == "succeeded" and again["attempts"] == 2
+    assert again["result"] == first
+    with db.read() as s:
+        assert s.scalar(select(func.count()).select_from(Evaluation)) == 1
+        assert s.scalar(select(func.count()).where(Job.kind == "evaluate_rollouts")) == 2
+        assert s.scalar(select(func.count()).where(Job.kind == "summarize_evaluation")) == 1
+
+
+def test_a_job_that_died_between_evaluation_and_shards_queues_them_once(client: TestClient, settings: Settings) -> None:
+    from sqlalchemy import func, select
+
+    from server.db.models import Evaluation, Job
+    from server.jobs.evaluate import EvaluateConfig
+    from server.services import policy_evaluations
+
+    db: Database = client.app.state.db  # type: ignore[attr-defined]
+    job = _evaluate(client, settings, db, shards=2)
+    config = EvaluateConfig.model_validate({**job["config"], "task": "reach_tr"})
+    artifact_id = int(job["config"]["policy_artifact_id"])
+    own = policy_evaluations.create_evaluation(db, job["id"], "reach_tr", "m", artifact_id, config, {})
+    assert Worker(settings, db).run_one(job["id"])
+    result = client.get(f"/api/v1/jobs/{job['id']}").json()["result"]
+    assert result["evaluation_id"] == own and len(result["shard_job_ids"]) == 2
+    with db.read() as s:
+        assert s.scalar(select(func.count()).select_from(Evaluation)) == 1
+        assert s.scalar(select(func.count()).where(Job.kind == "evaluate_rollouts")) == 2
+
+
+def test_the_job_shows_its_config_as_it_runs_and_what_differs_from_the_preset(client: TestClient) -> None:
+    from ml.policy_config import PRESETS
+
+    job = _submit(client, kind="train_policy", config={"steps": 100, "representation": "gt_2d", "lr": 0.001})
+    assert job["config"]["batch_size"] is None  # what is stored is unchanged: the preset decides at run time
+    resolved, preset = job["resolved_config"], job["preset_values"]
+    cpu = PRESETS["cpu"]["mlp"]
+    assert resolved["steps"] == 100 and resolved["batch_size"] == cpu["batch_size"] and resolved["lr"] == 0.001
+    assert preset["steps"] == cpu["steps"] and preset["batch_size"] == cpu["batch_size"] and preset["lr"] == cpu["lr"]
+    assert "representation" not in preset and "seed" not in preset  # fields with a value of their own
+    assert resolved["exclude_robot"] is False  # gt_2d has no descriptor cells to leave out
+    descriptors = _submit(client, kind="train_descriptors", config={"preset": "paper"})
+    assert descriptors["resolved_config"]["backbone"] == descriptors["preset_values"]["backbone"] != None  # noqa: E711
+    assert _submit(client)["resolved_config"] is None  # a kind without presets
+
+
+def test_api_answers_hold_no_server_path(client: TestClient, settings: Settings) -> None:
+    """Results, errors and logs name files relative to the data folder (as artifact paths do), or by name."""
+    from server.db.models import Job, JobStatus
+
+    db: Database = client.app.state.db  # type: ignore[attr-defined]
+    job = _submit(client, config={"steps": 1})
+    data = settings.data_dir.resolve()
+    with db.write() as s:
+        row = s.get(Job, job["id"])
+        assert row is not None
+        row.status = JobStatus.failed
+        row.result = {"model_path": str(data / "jobs" / "1" / "policy.pt"), "other": ["/opt/elsewhere/x.pt"]}
+        row.error = f'Traceback:\n  File "{Path(__file__).resolve()}", line 3\nOSError: {data}/jobs/1/ckpt.pkl'
+    (settings.data_dir / "jobs" / str(job["id"])).mkdir(parents=True, exist_ok=True)
+    (settings.data_dir / "jobs" / str(job["id"]) / "log.txt").write_text(f"wrote {data}/jobs/1/policy.pt\n")
+    shown = client.get(f"/api/v1/jobs/{job['id']}")
+    assert shown.json()["result"] == {"model_path": "jobs/1/policy.pt", "other": ["x.pt"]}
+    assert 'File "tests/server/test_api_jobs.py", line 3' in shown.json()["error"]
+    assert "OSError: jobs/1/ckpt.pkl" in shown.json()["error"]
+    log = client.get(f"/api/v1/jobs/{job['id']}/log").text
+    assert log == "wrote jobs/1/policy.pt\n"
+    for text in (shown.text, client.get("/api/v1/jobs").text, log):
+        assert str(data) not in text and str(Path(__file__).parent) not in text

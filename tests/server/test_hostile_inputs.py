@@ -108,6 +108,14 @@ CASES = [
     Case("1e400 duration", "POST", "/episodes", episode('"duration_s": 1e400'), loc=("body", "duration_s")),
     Case("NaN in an update", "PATCH", "/episodes/1", '{"duration_s": NaN}', loc=("body", "duration_s")),
     Case("seed past int64", "POST", "/episodes", episode(f'"seed": {BIG_INT}'), loc=("body", "seed")),
+    Case("a boolean for a number", "POST", "/episodes", episode('"seed": false'), loc=("body", "seed")),
+    Case(
+        "an id past PostgreSQL's INTEGER",
+        "POST",
+        "/episodes",
+        '{"task_id": 2147483648, "source": "expert"}',
+        loc=("body", "task_id"),
+    ),
     Case(
         "task id 2**70", "POST", "/episodes", f'{{"task_id": {BIG_INT}, "source": "expert"}}', loc=("body", "task_id")
     ),

@@ -30,10 +30,16 @@ function info(attrs, replay) {
     ["rotation error", attrs.rotation_error_deg === undefined ? "–" : `${fmt(attrs.rotation_error_deg, 2)}°`],
     ["frames", `${replay.frame_count}${replay.time_s.length ? ` (${fmt(replay.time_s.at(-1), 1)} s)` : ""}`],
     ["policy keypoints", replay.has_keypoints ? "recorded" : "none"],
-    ["policy", attrs.policy],
+    // The policy by its artifact (a download link), never by where the server keeps the file.
+    ["policy", replay.policy_artifact_id === null || replay.policy_artifact_id === undefined ? null
+      : el("a", { id: "replay-policy", href: `/api/v1/artifacts/${replay.policy_artifact_id}/download` },
+        `artifact #${replay.policy_artifact_id} (download)`)],
+    ["evaluation", replay.evaluation_id === null || replay.evaluation_id === undefined ? null
+      : el("a", { href: `#/evaluations/${replay.evaluation_id}` }, `evaluation #${replay.evaluation_id}`)],
   ];
   return el("table", { class: "kv", id: "replay-info" }, el("tbody", {},
-    rows.filter(([, v]) => v !== undefined && v !== null).map(([k, v]) => el("tr", {}, el("th", {}, k), el("td", {}, String(v))))));
+    rows.filter(([, v]) => v !== undefined && v !== null).map(([k, v]) => el("tr", {}, el("th", {}, k),
+      el("td", {}, v instanceof Node ? v : String(v))))));
 }
 
 export async function replayPage(episodeId, evaluationId) {

@@ -84,8 +84,10 @@ def episode_image(
 
 @router.get("/{episode_id}/replay")
 def episode_replay(db: DbDep, settings: SettingsDep, episode_id: Id) -> EpisodeReplay:
-    """Frame count, times, cameras, policy keypoints in pixels and the recorded outcome, for the replay view."""
+    """Frame count, times, cameras, policy keypoints in pixels, the recorded outcome and, for a rollout, its
+    evaluation and policy artifact, for the replay view."""
     with db.read() as s:
         store_path = episodes.get(s, episode_id).store_path
+        rollout = episode_media.rollout_of(s, episode_id)
     reader = episode_media.open_episode(settings.data_dir, store_path)
-    return EpisodeReplay.model_validate(episode_media.replay(reader))
+    return EpisodeReplay.model_validate({**episode_media.replay(reader, settings.data_dir), **rollout})
