@@ -55,10 +55,9 @@ def run_episode(
     keypoints, say). With `stop_when_done`, the episode goes on for `hold_after_done_s` after the controller is
     done, so that a demonstration also shows holding still at the goal (within the time limit).
 
-    Pushes come as in an evaluation whether or not the controller is done, and a demonstration lasts at least
-    until they stop: a policy is evaluated through the whole disturbance window, so its demonstrations must show
-    how to recover when the object is knocked off the goal after reaching it (without that, push_plate policies
-    pushed the plate onto the goal and then did not know what to do once it was pushed away).
+    Pushes stop once a demonstration's controller is done (it is about to stop). An episode run to the time
+    limit (`stop_when_done=False`: a policy's evaluation, or the expert run as one) is pushed through the whole
+    disturbance window whatever the controller says, as a policy is.
     """
     task = sim.scenario.task
     started = time.perf_counter()
@@ -108,7 +107,8 @@ def run_episode(
             action = controller.select_action(obs)
             sim.apply_action(action)
             waiting.append((obs, sim.X_WE_cmd, sim.width_cmd, frame_extras() if frame_extras is not None else {}))
-            push = None if obs.time_s >= quiet_after else disturber.maybe_push(obs.time_s, dt)
+            quiet = obs.time_s >= quiet_after or (stop_when_done and controller.done)
+            push = None if quiet else disturber.maybe_push(obs.time_s, dt)
             if push is not None:
                 sim.set_object_wrench(push.wrench_W())
                 sim.advance(push.duration_s)
@@ -120,8 +120,7 @@ def run_episode(
             write_ready(keep=lag)
             obs = sim.observe(render=False)
             done_steps = done_steps + 1 if controller.done else 0
-            pushes_over = not task.disturbances.enabled or obs.time_s >= quiet_after
-            if stop_when_done and controller.done and done_steps > hold_steps and pushes_over:
+            if stop_when_done and controller.done and done_steps > hold_steps:
                 termination = "expert_done"
                 break
         write_ready(keep=0)

@@ -101,23 +101,18 @@ class DoneAtOnce:
         return np.zeros(7)
 
 
-def test_a_demonstration_goes_on_through_the_disturbance_window() -> None:
-    """Pushes come whether or not the controller is done, and the episode lasts until they stop: an evaluation
-    pushes a policy through the whole window, so demonstrations must show recovering after the goal."""
+def test_an_episode_run_to_the_time_limit_is_pushed_whatever_the_controller_says() -> None:
+    """An evaluation (and the expert run as one) is pushed through the whole disturbance window even once the
+    controller says it is done; a demonstration that stops when done gets no push after that."""
     base = scenario_for_task("push_plate", render=False)
     pushes = base.task.disturbances.model_copy(update={"probability_per_s": 20.0, "active_until_fraction": 0.6})
-    scenario = base.model_copy(
-        update={"task": base.task.model_copy(update={"disturbances": pushes, "time_limit_s": 2.0})}
-    )
+    task = base.task.model_copy(update={"disturbances": pushes, "time_limit_s": 2.0})
+    scenario = base.model_copy(update={"task": task})
     config = configurations(scenario.task, "train", seed=0, count=1)[0]
-    result = run_episode(StationSim(scenario), config, DoneAtOnce(), seed=0)
-    assert result.pushes, "no push after the controller was done"
-    assert result.termination == "expert_done" and result.sim_time_s >= 0.6 * 2.0
-    # Without pushes a done controller still stops at once (reach tasks keep their short demonstrations).
-    quiet = scenario.model_copy(
-        update={"task": scenario.task.model_copy(update={"disturbances": pushes.model_copy(update={"enabled": False})})}
-    )
-    assert run_episode(StationSim(quiet), config, DoneAtOnce(), seed=0).steps == 1
+    evaluated = run_episode(StationSim(scenario), config, DoneAtOnce(), seed=0, stop_when_done=False)
+    assert evaluated.pushes and all(p.start_s < 0.6 * 2.0 for p in evaluated.pushes)
+    demonstrated = run_episode(StationSim(scenario), config, DoneAtOnce(), seed=0, hold_after_done_s=1.0)
+    assert not demonstrated.pushes and demonstrated.termination == "expert_done"
 
 
 def test_the_box_expert_holds_still_after_its_retreat() -> None:
