@@ -43,13 +43,17 @@ class Settings(BaseSettings):
         default=None, description="SQLAlchemy URL; default is a SQLite file in the data folder."
     )
     host: str = Field(default="127.0.0.1", description="Address the HTTP server binds to.")
-    port: int = Field(default=8000, ge=0, le=65535)
+    port: int = Field(default=8000, ge=0, le=65535, description="Port the HTTP server (API and pages) listens on.")
     api_token: str | None = Field(
         default=None, description="Access token every page, API route and the viser app require; unset: loopback only."
     )
     workers: int = Field(default=1, ge=0, le=64, description="Local worker processes `vmc serve` starts.")
-    worker_lease_seconds: float = Field(default=30.0, gt=0)
-    worker_heartbeat_seconds: float = Field(default=5.0, gt=0)
+    worker_lease_seconds: float = Field(
+        default=30.0, gt=0, description="A running job's lease; a job whose worker stops heartbeating is retried after."
+    )
+    worker_heartbeat_seconds: float = Field(
+        default=5.0, gt=0, description="Heartbeat period (shorter than the lease); a worker whose parent is gone stops."
+    )
     worker_poll_seconds: float = Field(default=1.0, gt=0, description="Idle wait between claim attempts.")
     max_body_bytes: int = Field(default=1_048_576, gt=0, description="Larger request bodies get 413.")
     viser_port: int = Field(
