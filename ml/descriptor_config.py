@@ -114,9 +114,8 @@ class DescriptorTrainingConfig(BaseModel):
     def _check(self) -> DescriptorTrainingConfig:
         resolved = self.resolve()
         check_stride(resolved.output_stride, resolved.stride8)
-        size, crop = resolved.image_size, resolved.crop_size
-        if size is not None and crop is not None and (crop[0] > size[0] or crop[1] > size[1]):
-            raise ValueError(f"crop_size {tuple(crop)} is larger than image_size {tuple(size)}")
+        # A crop larger than the images is refused where pairs are built (ml/correspondence_pairs), not here:
+        # configs stored beside trained models must keep loading.
         return self
 
     def resolve(self) -> DescriptorTrainingConfig:

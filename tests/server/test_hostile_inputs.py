@@ -281,13 +281,6 @@ CASES = [
         loc=config("crop_size", "0"),
     ),
     Case(
-        "crop beyond the image",
-        "POST",
-        "/jobs",
-        job("train_descriptors", '{"image_size": [320, 240], "crop_size": [400, 240]}'),
-        loc=config(),
-    ),
-    Case(
         "1e9 non-matches",
         "POST",
         "/jobs",
