@@ -98,15 +98,7 @@ def job_metric_series(
     bucket's first, lowest, highest and last value (spikes stay visible, the curve ends at the last step)."""
     with db.read() as s:
         found = metrics.series(s, job_id, name, points)
-    return MetricSeriesPublic(
-        name=found.name,
-        count=found.count,
-        first_step=found.first_step,
-        last_step=found.last_step,
-        downsampled=found.downsampled,
-        steps=found.steps,
-        values=found.values,
-    )
+    return MetricSeriesPublic.model_validate(found, from_attributes=True)
 
 
 @router.get("/jobs/{job_id}/artifacts")
