@@ -336,6 +336,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         result = bench_teleop(task=task, steps=args.teleop_steps)
     else:
         result = run_bench(args.name, _settings(args), args)
+    if args.store:
+        from server.bench.machine import source_commit
+        from server.services import bench_runs
+
+        with _db(_settings(args)).write() as session:
+            bench_runs.record(session, args.name, result, source_commit())
     print(json.dumps(result))
     return 0
 
@@ -513,6 +519,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resnet-steps", type=int, default=10, help="e2e_resnet34 training steps (policy)")
     p.add_argument("--control-steps", type=int, default=50, help="closed-loop steps timed (policy)")
     p.add_argument("--teleop-steps", type=int, default=60, help="loop steps timed per resolution (teleop)")
+    p.add_argument(
+        "--store",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="keep the figures in the database for the dashboard's Benchmarks page",
+    )
     return parser
 
 

@@ -317,22 +317,6 @@ def _table1_command(args: argparse.Namespace, tasks: list[str], methods: list[st
     return " ".join(parts)
 
 
-def _commit() -> str:
-    import subprocess
-
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
-
-
 def _requeue_lost(db: Database) -> None:
     """Put back in the queue the jobs of a run that was killed (lease expired), so that this run takes them up."""
     from server.db.base import utcnow
@@ -385,7 +369,7 @@ def _roots(db: Database, shared: list[int], plan: list[tuple[str, str, int, int,
 
 def cmd_experiment_table1(settings: Settings, db: Database, args: argparse.Namespace) -> int:
     """Every Table I cell as dependent jobs (reusing finished ones), run to the end, then the results page."""
-    from server.bench.machine import reference_ms
+    from server.bench.machine import reference_ms, source_commit
     from server.services import experiment_table as et
 
     tasks = et.parse_names(args.tasks, et.TASKS, "--tasks")
@@ -423,7 +407,7 @@ def cmd_experiment_table1(settings: Settings, db: Database, args: argparse.Names
     runs = load_cells(db, plan)
     meta = {
         "command": _table1_command(args, tasks, methods),
-        "commit": _commit(),
+        "commit": source_commit(),
         "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "preset": args.preset,
         "steps": args.steps,

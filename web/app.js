@@ -7,6 +7,7 @@ import { jobsPage, jobPage } from "./pages/jobs.js";
 import { launchPage } from "./pages/launch.js";
 import { evaluationsPage, evaluationPage } from "./pages/evaluations.js";
 import { replayPage } from "./pages/replay.js";
+import { benchmarksPage } from "./pages/benchmarks.js";
 
 const ROUTES = [
   [/^#?\/?$/, () => tasksPage()],
@@ -17,6 +18,7 @@ const ROUTES = [
   [/^#\/launch$/, () => launchPage()],
   [/^#\/evaluations$/, () => evaluationsPage()],
   [/^#\/evaluations\/(\d+)$/, (m) => evaluationPage(Number(m[1]))],
+  [/^#\/benchmarks$/, () => benchmarksPage()],
   [/^#\/episodes\/(\d+)\/replay(?:\/(\d+))?$/, (m) => replayPage(Number(m[1]), m[2] ? Number(m[2]) : null)],
 ];
 

@@ -24,3 +24,21 @@ def reference_ms(repeats: int = 15) -> float:
         torch.mm(a, b)
         times.append(time.perf_counter() - started)
     return round(1000 * statistics.median(times), 2)
+
+
+def source_commit() -> str:
+    """The short commit of the checkout this code runs from ("unknown" outside a git checkout)."""
+    import subprocess
+    from pathlib import Path
+
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"

@@ -9,6 +9,7 @@ from alembic.config import Config
 from sqlalchemy import Connection, Engine
 
 MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
+MIGRATION_LOCK_KEY = 0x766D63  # "vmc": the PostgreSQL advisory lock that migrations take
 
 
 def alembic_config(url: str) -> Config:
@@ -26,14 +27,19 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
 
     On SQLite, foreign keys are off while the migrations run (a migration that rebuilds a table drops it, which
     would cascade into its children) and checked before the transaction commits.
+    Commands started at once on a fresh database (two `vmc` commands, the server and its workers) migrate one
+    after the other: the transaction holds SQLite's write lock from its BEGIN, or a PostgreSQL advisory lock, so
+    the second one finds the first one's revision instead of creating the same tables.
     """
     cfg = alembic_config(engine.url.render_as_string(hide_password=False))
-    with engine.connect() as conn:
+    with engine.execution_options(vmc_write=True).connect() as conn:
         sqlite = conn.dialect.name == "sqlite"
         if sqlite:  # the pragma is a no-op inside a transaction: set it on the driver's connection, before BEGIN
             _sqlite_pragma(conn, "PRAGMA foreign_keys=OFF")
         try:
             with conn.begin():
+                if conn.dialect.name == "postgresql":
+                    conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({MIGRATION_LOCK_KEY})")
                 cfg.attributes["connection"] = conn
                 command.upgrade(cfg, revision)
                 if sqlite:

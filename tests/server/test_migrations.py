@@ -102,3 +102,30 @@ def test_the_sqlite_rebuild_keeps_every_row_and_link_and_stops_reusing_ids(tmp_p
     with db.read() as s:
         assert s.scalar(select(func.count()).select_from(JobDependency)) == 0
         assert s.scalars(select(Artifact.job_id)).all() == [None]
+
+
+def test_commands_started_at_once_on_a_fresh_database_all_migrate_it(database_url: str) -> None:
+    """`vmc` commands started together (two `vmc demos ...`, a server and its workers) each bring a fresh database
+    to the newest revision: they take turns instead of failing on a locked database or a table made twice."""
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import sys, time\n"
+        "from server.db.engine import Database\n"
+        "from server.db.migrate import upgrade\n"
+        "time.sleep(max(0.0, float(sys.argv[2]) - time.time()))\n"
+        "upgrade(Database.from_url(sys.argv[1]).engine)\n"
+    )
+    start_at = str(time.time() + 4.0)
+    procs = [
+        subprocess.Popen([sys.executable, "-c", script, database_url, start_at], stderr=subprocess.PIPE, text=True)
+        for _ in range(3)
+    ]
+    errors = [p.communicate(timeout=120)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], errors
+    db = Database.from_url(database_url)
+    assert current_revision(db.engine) is not None
+    with db.read() as s:
+        assert s.scalar(select(func.count()).select_from(Job)) == 0

@@ -6,6 +6,7 @@ import { el } from "../dom.js";
 
 const COLORS = ["#2c6fbb", "#c0392b", "#1a7f37", "#8e44ad", "#d35400", "#16a085", "#7f8c8d", "#b7950b"];
 const DEFAULT_WIDTH = 720;
+const INTEGER_INCREMENTS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000];
 
 // A number as a person reads it: 4 significant digits, exponent form when very large or small.
 export function formatNumber(v) {
@@ -77,7 +78,8 @@ function tooltipPlugin(xLabel, getSeries) {
 
 // A chart of `series` ([{label, x: [...], y: [...]}], x ascending). Returns { node, update(series, caption) }:
 // update redraws with new data (a running job's curve), the axes and legend staying as they are.
-export function chart({ id, xLabel = "step", yLabel = "", series = [], log = false, height = 260, caption = "" }) {
+// `integerX`: ticks on whole numbers only (runs, shards), never between them.
+export function chart({ id, xLabel = "step", yLabel = "", series = [], log = false, height = 260, caption = "", integerX = false }) {
   let current = series;
   let useLog = wantsLog(series, log);
   let plot = null;
@@ -103,7 +105,8 @@ export function chart({ id, xLabel = "step", yLabel = "", series = [], log = fal
       legend: { live: true },
       scales: { x: { time: false }, y: useLog ? { distr: 3, log: 10 } : { auto: true } },
       axes: [
-        { label: xLabel, grid: { show: true, stroke: "#eee" }, ticks: { show: true }, values: tickLabels },
+        { label: xLabel, grid: { show: true, stroke: "#eee" }, ticks: { show: true }, values: tickLabels,
+          ...(integerX ? { incrs: INTEGER_INCREMENTS } : {}) },
         { label: yLabel, grid: { show: true, stroke: "#eee" }, ticks: { show: true }, size: 64, values: tickLabels },
       ],
       series: [

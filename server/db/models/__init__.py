@@ -1,6 +1,7 @@
 """ORM models, one file per table; importing this package registers them all on `Base.metadata`."""
 
 from server.db.models.artifact import Artifact
+from server.db.models.bench_run import BenchRun
 from server.db.models.enums import (
     EpisodeSource,
     EpisodeSplit,
@@ -19,6 +20,7 @@ from server.db.models.task import Task
 
 __all__ = [
     "Artifact",
+    "BenchRun",
     "BrowserSession",
     "Episode",
     "EpisodeSource",
