@@ -4,8 +4,9 @@
 - push box: dynamic state feedback, a phase machine (approach, push, retreat) with an integral of the box's yaw
   that squares it again after disturbances;
 - push plate: static state feedback, a function of the current plate and hand positions only.
-The hand executes each 10 Hz setpoint step as a burst (done in ~30 ms, overshooting ~20%) and struck objects slide
-on, so both push experts take small steps where precision matters.
+Each 10 Hz setpoint is tracked as a ramp over its control period (`ControllerConfig.setpoint_ramp`): the hand moves
+at constant speed and a pushed object moves with it. Both push experts take small steps where precision matters
+(tuned when a step ran as a ~30 ms burst that struck the object, which slid on).
 All return `action_from_setpoint(...)` of a global setpoint, and set `done` once the task is achieved and settled.
 """
 
@@ -208,8 +209,8 @@ class PushPlateExpert:
     the line through it. The action is a function of the current plate and hand positions only, by region:
     - plate within `GOAL_TOL_M` of the goal: back off from the rim and hold; `done` after `SETTLE_STEPS` such steps;
     - hand low and on the push line: push, advancing `push_step(d)` per step and at most that far past the contact
-      point. Each setpoint step is executed as a short burst (peak hand speed about step / 20 ms) and the plate,
-      struck, slides on to about three times the hand's travel past contact, so steps shrink with d;
+      point; steps shrink with d (a step run as a burst strikes the plate, which slides on about three times the
+      hand's travel past contact);
     - hand low, beside or behind the plate: circle it at `ORBIT_RADIUS_M` towards the push line;
     - hand low in front of the plate (between it and the goal): lift to `SAFE_HEIGHT_M`;
     - hand high: fly to above the push line's orbit point, then descend.

@@ -58,6 +58,12 @@ class ControllerConfig(_Config):
     gripper_min_width_m: float = Field(default=0.0, ge=0)
     gripper_max_width_m: float = Field(default=0.11, le=0.11)
     joint_speed_fraction: float = Field(default=1.0, gt=0, le=1.0, description="Fraction of the iiwa's limits.")
+    setpoint_ramp: bool = Field(
+        default=True,
+        description="Move the tracked setpoint from the previous command to the new one over one control period, "
+        "at the IK rate, as a real arm's trajectory interpolator does (constant hand speed, objects move with the "
+        "hand). False applies each command as a step, which the hand executes as a ~30 ms burst.",
+    )
 
 
 class Scenario(_Config):

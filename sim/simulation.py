@@ -14,7 +14,7 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.analysis import Simulator
 
-from sim.commands import clamp_setpoint, robot_observation, setpoint_from_action
+from sim.commands import clamp_setpoint, robot_observation, rotation_from_vector, rotation_vector, setpoint_from_action
 from sim.render_pool import RenderPool
 from sim.scenario import Scenario
 from sim.station import CameraSpec, Station, build_station, camera_spec
@@ -67,8 +67,12 @@ class StationSim:
         self._X_cmd_port = d.GetInputPort("X_WE_cmd")
         self._width_port = d.GetInputPort("gripper_width_cmd")
         self._wrench_port = d.GetInputPort("object_wrench_W")
+        self.ik_dt = 1.0 / scenario.controller.ik_rate_hz
         self.X_WE_cmd = RigidTransform()
         self.width_cmd = scenario.initial_gripper_width_m
+        # The setpoint ramp: from `_ramp_from` at `_ramp_t0` to `X_WE_cmd` one control period later.
+        self._ramp_from = RigidTransform()
+        self._ramp_t0 = 0.0
         self._R_WE_start = RotationMatrix()
         self.object_config = ObjectConfig(0.0, 0.0, 0.0)
 
@@ -101,6 +105,7 @@ class StationSim:
         self.object_config = config
         X_WE = self.hand_pose()
         self.X_WE_cmd = X_WE
+        self._ramp_from, self._ramp_t0 = X_WE, 0.0
         self.width_cmd = self.scenario.initial_gripper_width_m
         self._R_WE_start = X_WE.rotation()
         self._hold()
@@ -125,9 +130,20 @@ class StationSim:
         return self.station.plant.EvalBodyPoseInWorld(self._plant_context, self.station.object_body)
 
     # -- commands --------------------------------------------------------------------------------------------
-    def _hold(self) -> None:
-        self._X_cmd_port.FixValue(self.context, self.X_WE_cmd)
+    def _hold(self, X_WE_ref: RigidTransform | None = None) -> None:
+        self._X_cmd_port.FixValue(self.context, self.X_WE_cmd if X_WE_ref is None else X_WE_ref)
         self._width_port.FixValue(self.context, np.array([self.width_cmd]))
+
+    def _reference_at(self, time_s: float) -> RigidTransform:
+        """The tracked setpoint at `time_s` on the ramp towards `X_WE_cmd` (the command itself once reached)."""
+        s = (time_s - self._ramp_t0) / self.control_dt
+        if not self.scenario.controller.setpoint_ramp or s >= 1.0:
+            return self.X_WE_cmd
+        s = max(s, 0.0)
+        start = self._ramp_from
+        w = rotation_vector(self.X_WE_cmd.rotation() @ start.rotation().inverse())
+        p = start.translation() + s * (self.X_WE_cmd.translation() - start.translation())
+        return RigidTransform(rotation_from_vector(s * w) @ start.rotation(), p)
 
     def set_object_wrench(self, wrench_W: np.ndarray) -> None:
         """Apply a wrench [tau; f] (world frame, at the object's centre of mass) until changed."""
@@ -136,8 +152,10 @@ class StationSim:
     def command_setpoint(self, X_WE_cmd: RigidTransform, width_m: float) -> bool:
         """Set the global setpoint through the clamps; returns whether a clamp changed it."""
         clamped = clamp_setpoint(self.hand_pose(), X_WE_cmd, width_m, self.scenario.controller)
+        now = float(self.context.get_time())
+        self._ramp_from, self._ramp_t0 = self._reference_at(now), now
         self.X_WE_cmd, self.width_cmd = clamped.X_WE_cmd, clamped.width_m
-        self._hold()
+        self._hold(self._reference_at(now + self.ik_dt))
         return clamped.clamped
 
     def apply_action(self, action: np.ndarray) -> bool:
@@ -148,7 +166,17 @@ class StationSim:
     def advance(self, duration_s: float | None = None) -> None:
         """Simulate for `duration_s` (default: one control period) holding the current commands."""
         dt = self.control_dt if duration_s is None else duration_s
-        self.simulator.AdvanceTo(self.context.get_time() + dt)
+        end = self.context.get_time() + dt
+        if not self.scenario.controller.setpoint_ramp:
+            self.simulator.AdvanceTo(end)
+            return
+        # One IK period at a time, each led by the ramp's point at its end (the IK samples it at its start).
+        now = self.context.get_time()
+        while now < end - 1e-9:
+            after = min(end, (np.floor(now / self.ik_dt + 1e-6) + 1.0) * self.ik_dt)
+            self._hold(self._reference_at(after))
+            self.simulator.AdvanceTo(after)
+            now = after
 
     def step(self, action: np.ndarray, render: bool = True) -> Observation:
         """Apply `action`, simulate one control period, observe."""

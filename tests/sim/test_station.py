@@ -250,3 +250,25 @@ def test_the_table_back_projects_onto_its_plane(sim: StationSim) -> None:
         p_W = _backproject(frame.depth_mm, cam.K, cam.X_WC, np.column_stack([us, vs]))
         # depth is stored in whole millimetres: the plane is recovered to about a millimetre
         assert abs(float(np.median(p_W[:, 2]))) < 1.5e-3
+
+
+def _travel_after(sim: StationSim, step_m: float, after_s: float) -> float:
+    """How far the hand has moved `after_s` into a control period that commands a `step_m` step along +x."""
+    obs = sim.reset(ObjectConfig(0.0, 0.0, 0.0))
+    sim.advance(0.5)  # settled
+    start = sim.hand_pose().translation()
+    sim.command_setpoint(RigidTransform(obs.X_WE.rotation(), start + np.array([step_m, 0.0, 0.0])), 0.05)
+    sim.advance(after_s)
+    return float(sim.hand_pose().translation()[0] - start[0])
+
+
+def test_a_command_is_tracked_as_a_ramp_over_its_control_period(sim: StationSim) -> None:
+    """The setpoint moves from the previous command to the new one over one control period (constant hand
+    speed, so a pushed object moves with the hand instead of being struck and sliding on); without the ramp the
+    hand runs the whole step in a burst at the start of the period."""
+    step, period = 0.015, sim.control_dt
+    halfway = _travel_after(sim, step, period / 2.0)
+    assert 0.2 * step < halfway < 0.7 * step
+    assert _travel_after(sim, step, period + 0.05) == pytest.approx(step, abs=1.5e-3)  # then it is there
+    burst = StationSim(loads_scenario(SCENARIO_YAML + "controller: {setpoint_ramp: false}\n"))
+    assert _travel_after(burst, step, period / 2.0) > 0.9 * step
