@@ -1,4 +1,11 @@
-"""Learning: dense descriptors, keypoints, policies and their evaluation (torch)."""
+"""Learning: dense descriptors, keypoints, policies and their evaluation (torch), one folder per idea.
+
+`correspondence/` (pixel correspondences, training pairs, masks, augmentation, the contrastive loss),
+`descriptors/` (the descriptor network, its config, files, training, quality, caches, int8 copy, heatmaps and
+descriptor sets), `policies/` (config, data and targets, networks, keypoints, representations, training, the
+runtime policy, ensembles) and `evaluation/` (rollouts, success maps); `frames.py` is shared by descriptors and
+policies. Imports point evaluation -> policies -> descriptors -> correspondence.
+"""
 
 import sys
 

@@ -185,7 +185,7 @@ def cmd_jobs_cancel(args: argparse.Namespace) -> int:
 
 def cmd_demos_check_expert(args: argparse.Namespace) -> int:
     """Print the expert's success on the test configurations, run as `vmc eval` runs a policy, as JSON."""
-    from ml.success_map import wilson_interval
+    from ml.evaluation.success_map import wilson_interval
     from server.services.demos import GenerateDemosConfig, task_scenario
     from sim.expert_check import expert_as_policy
 

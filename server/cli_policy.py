@@ -116,7 +116,7 @@ def _methods(args: argparse.Namespace, parse_set: Any) -> list[dict[str, Any]]:
 
 def cmd_experiment_compare(settings: Settings, db: Database, args: argparse.Namespace, parse_set: Any) -> int:
     """Demonstrations -> descriptors -> one policy per method -> evaluations, as dependent jobs; then the table."""
-    from ml.policy_config import DESCRIPTOR_REPRESENTATIONS
+    from ml.policies.config import DESCRIPTOR_REPRESENTATIONS
     from sim.scenario import POLICY_RESOLUTION
 
     variants = _methods(args, parse_set)

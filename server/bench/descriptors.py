@@ -37,10 +37,10 @@ def _episodes(settings: Settings, count: int, resolution: tuple[int, int]) -> li
 def _training(paths: list[Path], steps: int) -> dict[str, Any]:
     import numpy as np
 
-    from ml.contrastive_loss import ContrastiveLossConfig
-    from ml.descriptor_config import DescriptorTrainingConfig
-    from ml.descriptor_net import DenseDescriptorNet
-    from ml.descriptor_training import make_pairs, training_step
+    from ml.correspondence.loss import ContrastiveLossConfig
+    from ml.descriptors.config import DescriptorTrainingConfig
+    from ml.descriptors.network import DenseDescriptorNet
+    from ml.descriptors.training import make_pairs, training_step
 
     cfg = DescriptorTrainingConfig(preset="cpu").resolve()
     assert cfg.matches_per_pair is not None
@@ -93,9 +93,9 @@ def _heatmaps(
 ) -> dict[str, Any]:
     from fastapi.testclient import TestClient
 
-    from ml.descriptor_config import DescriptorTrainingConfig
-    from ml.descriptor_model import DescriptorModel, save_descriptor_model
-    from ml.descriptor_net import DenseDescriptorNet
+    from ml.descriptors.config import DescriptorTrainingConfig
+    from ml.descriptors.model import DescriptorModel, save_descriptor_model
+    from ml.descriptors.network import DenseDescriptorNet
     from server.api.app import create_app
     from server.db.engine import Database
     from server.db.models import Artifact

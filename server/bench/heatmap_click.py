@@ -58,9 +58,9 @@ class ExplorerWorld:
 def register_untrained_model(db: Database, data_dir: Path, episode_ids: list[int]) -> tuple[int, int]:
     """An untrained ResNet-18 descriptor model (160x120, D = 3) saved and registered as the `descriptor_model`
     artifact of a succeeded `train_descriptors` job, as that job registers its model; returns (artifact, job) ids."""
-    from ml.descriptor_config import DescriptorTrainingConfig
-    from ml.descriptor_model import DescriptorModel, save_descriptor_model
-    from ml.descriptor_net import DenseDescriptorNet
+    from ml.descriptors.config import DescriptorTrainingConfig
+    from ml.descriptors.model import DescriptorModel, save_descriptor_model
+    from ml.descriptors.network import DenseDescriptorNet
     from server.db.models import Artifact, JobStatus
     from server.schemas.jobs import JobCreate
     from server.services import jobs

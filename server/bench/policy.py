@@ -5,14 +5,14 @@
   paper reports 1-2 orders of magnitude between the two.
 - Control: the rate (Hz) of the closed loop with a dd_2d policy at the cpu preset (320x240, ResNet-18 with the
   skip-connection head at output stride 4, the robot's cells left out of the softmax), in the station rollouts
-  use (`ml.rollouts.rollout_sim`: each camera renders in its own process, no label images): render the policy
+  use (`ml.evaluation.rollouts.rollout_sim`: each camera renders in its own process, no label images): render the policy
   camera, describe the image, find the robot's cells, compute the keypoints, pick the action, simulate 0.1 s. Target
   >= 10 Hz. Also, in the same run: the robot's cells kept (the exclusion's cost), a second camera
   (`second_camera`: two images rendered and described per step), an ensemble of three such policies
-  (`ml.policy_ensemble`: the images described once, three keypoint sets and MLPs), the skip head at stride 8
+  (`ml.policies.ensemble`: the images described once, three keypoint sets and MLPs), the skip head at stride 8
   (the preset before) and the dilated stride-8 ResNet-18 (the one before that).
   The descriptor network in float32 (the default), in bfloat16 (`load_policy(..., precision="bfloat16")`) and as
-  its int8 copy (`precision="int8"`, `ml.descriptor_int8`), the keypoints in float32 throughout. Each case's
+  its int8 copy (`precision="int8"`, `ml.descriptors.int8`), the keypoints in float32 throughout. Each case's
   steps are spread over four passes over the cases in alternating order, after one untimed step each time.
 
 The descriptor network is untrained (speed does not depend on its weights); demonstrations are recorded fresh.
@@ -33,13 +33,13 @@ from server.settings import Settings
 from sim.scenario import POLICY_RESOLUTION
 
 if TYPE_CHECKING:
-    from ml.policy import Precision
+    from ml.policies.runtime import Precision
 
 
 def _descriptor_model(path: Path, **overrides: Any) -> Path:
-    from ml.descriptor_config import DescriptorTrainingConfig
-    from ml.descriptor_model import DescriptorModel, save_descriptor_model
-    from ml.descriptor_net import DenseDescriptorNet
+    from ml.descriptors.config import DescriptorTrainingConfig
+    from ml.descriptors.model import DescriptorModel, save_descriptor_model
+    from ml.descriptors.network import DenseDescriptorNet
 
     config = DescriptorTrainingConfig(**overrides).resolve()  # the cpu preset's network unless overridden
     torch.manual_seed(0)
@@ -49,8 +49,8 @@ def _descriptor_model(path: Path, **overrides: Any) -> Path:
 def _train(
     rep: str, steps: int, paths: list[Path], out: Path, descriptors: Path | None, **overrides: Any
 ) -> dict[str, Any]:
-    from ml.policy_config import PolicyTrainingConfig
-    from ml.policy_training import train_policy
+    from ml.policies.config import PolicyTrainingConfig
+    from ml.policies.training import train_policy
 
     config = PolicyTrainingConfig(
         representation=rep, steps=steps, eval_every=10 * steps, checkpoint_every=10 * steps, **overrides
@@ -68,8 +68,8 @@ def _train(
 
 def _control_steps(policy_path: Path, steps: int, precision: Precision) -> tuple[float, float, str]:
     """Wall seconds of `steps` closed-loop steps, the seconds of them spent in the policy, the resolution."""
-    from ml.policy import load_policy
-    from ml.rollouts import rollout_scenario, rollout_sim
+    from ml.evaluation.rollouts import rollout_scenario, rollout_sim
+    from ml.policies.runtime import load_policy
     from sim.task_runtime import ObjectConfig
 
     policy = load_policy(policy_path, precision=precision)
@@ -125,7 +125,7 @@ def _ratio(rates: dict[str, dict[str, Any]], a: str, b: str) -> float:
 
 def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 50) -> dict[str, Any]:
     """Training steps/s of dd_2d (cached descriptor images) vs e2e_resnet34, and the dd_2d control rate."""
-    from ml.policy_ensemble import save_ensemble
+    from ml.policies.ensemble import save_ensemble
     from server.bench.machine import reference_ms
 
     reference_start = reference_ms()

@@ -1,4 +1,4 @@
-"""`ensemble_policy`: several trained policies as one, their actions averaged (see ml/policy_ensemble.py).
+"""`ensemble_policy`: several trained policies as one, their actions averaged (see ml/policies/ensemble.py).
 
 The ensemble is a `policy` artifact like any other: `evaluate` takes its job or artifact id. Its metadata carry the
 first member's config (the task, the camera, the representation) and every member's job, artifact and seed.
@@ -48,8 +48,8 @@ def ensemble_method(methods: list[str]) -> str:
 @register("ensemble_policy", EnsembleConfig, "Average the actions of several trained policies (one policy).")
 def run(config: EnsembleConfig, ctx: JobContext) -> dict[str, Any]:
     """Check that the members see the same inputs; write the ensemble file; register it as a policy."""
-    from ml.policy import PolicyFileError
-    from ml.policy_ensemble import save_ensemble
+    from ml.policies.ensemble import save_ensemble
+    from ml.policies.runtime import PolicyFileError
 
     members = []
     with ctx.db.read() as s:

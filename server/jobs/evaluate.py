@@ -92,7 +92,7 @@ def _policy_artifact(config: EvaluateConfig, ctx: JobContext) -> tuple[int, Path
 
 def _check_precision(path: Path, precision: Literal["bfloat16", "int8"]) -> None:
     """Refuse a precision the policy cannot run (int8 without its int8 descriptor network) before any shard runs."""
-    from ml.policy import PolicyFileError, load_policy
+    from ml.policies.runtime import PolicyFileError, load_policy
 
     try:
         load_policy(path, precision=precision)
@@ -186,7 +186,7 @@ def _queue_shards(ctx: JobContext, evaluation_id: int, shards: int) -> tuple[lis
 @register("evaluate_rollouts", RolloutShardConfig, "One shard of an evaluation's rollouts (queued by evaluate).")
 def run_shard(config: RolloutShardConfig, ctx: JobContext) -> dict[str, Any]:
     """Roll out this shard's configurations that have no rollout row yet."""
-    from ml.rollouts import RolloutRecord, run_rollouts
+    from ml.evaluation.rollouts import RolloutRecord, run_rollouts
 
     plan = evals.shard_plan(ctx.db, ctx.data_dir, config.evaluation_id, config.shard, config.shards)
     todo = plan.todo

@@ -22,8 +22,8 @@ from server.errors import InvalidInputError
 from server.queue.context import JobContext
 
 if TYPE_CHECKING:
-    from ml.descriptor_config import DescriptorTrainingConfig
-    from ml.policy_config import PolicyTrainingConfig
+    from ml.descriptors.config import DescriptorTrainingConfig
+    from ml.policies.config import PolicyTrainingConfig
     from server.services.demos import GenerateDemosConfig
     from sim.scenario import Scenario
 
@@ -205,7 +205,7 @@ def check_train_policy(
 ) -> None:
     """Memory for the frames held (images at image_size or as `recorded`, descriptor maps), an image batch of
     batch_size x sequence_length, and disk for the cached descriptor maps, of a resolved config."""
-    from ml.policy_config import IMAGE_TRAINED
+    from ml.policies.config import IMAGE_TRAINED
 
     if cfg.representation in ("gt_2d", "gt_3d"):
         return  # ground-truth points: no images

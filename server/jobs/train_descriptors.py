@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ml.descriptor_config import DescriptorTrainingConfig
+from ml.descriptors.config import DescriptorTrainingConfig
 from server.jobs import preflight
 from server.jobs.training_support import job_hooks, split_demonstrations
 from server.queue.context import JobContext
@@ -15,7 +15,7 @@ from server.queue.registry import register
 @register("train_descriptors", DescriptorTrainingConfig, "Train dense descriptors on demonstrations (no extra data).")
 def run(config: DescriptorTrainingConfig, ctx: JobContext) -> dict[str, Any]:
     """Train on the selected episodes minus the held-out ones, register the model and the quality plot."""
-    from ml.descriptor_training import train_descriptors
+    from ml.descriptors.training import train_descriptors
 
     cfg = config.resolve()
     train, held_out = split_demonstrations(ctx, cfg)

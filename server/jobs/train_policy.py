@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ml.policy_config import PolicyTrainingConfig
+from ml.policies.config import PolicyTrainingConfig
 from server.errors import InvalidInputError
 from server.jobs import preflight
 from server.jobs.training_support import job_hooks, split_demonstrations
@@ -67,7 +67,7 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> dict[str, Any]:
     """Train on the selected demonstrations minus the held-out ones; register the policy with its lineage."""
     import numpy as np
 
-    from ml.policy_training import train_policy
+    from ml.policies.training import train_policy
 
     cfg = config.resolve()
     train, held_out = split_demonstrations(ctx, cfg)

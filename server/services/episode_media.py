@@ -22,8 +22,8 @@ from server.errors import InvalidInputError, NotFoundError
 from server.services.jobs import hide_server_paths, server_roots
 from sim.episode_store import EpisodeFormatError, EpisodeReader, partial_path_for
 
-KEYPOINTS_KEY = "policy/keypoints"  # as written by ml.rollouts (not imported: it pulls in torch)
-KEYPOINT_CAMERAS_ATTR = "keypoint_cameras"  # as written by ml.rollouts: the 2D keypoints' cameras, in order
+KEYPOINTS_KEY = "policy/keypoints"  # as written by ml.evaluation.rollouts (not imported: it pulls in torch)
+KEYPOINT_CAMERAS_ATTR = "keypoint_cameras"  # as written by ml.evaluation.rollouts: the 2D keypoints' cameras, in order
 SUMMARY_ATTRS = (
     "task",
     "source",

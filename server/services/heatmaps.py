@@ -49,7 +49,7 @@ class HeatmapService:
 
     # -- lookups ---------------------------------------------------------------------------------------------
     def _model(self, artifact_id: int) -> Any:
-        from ml.descriptor_model import DescriptorModelError, load_descriptor_model
+        from ml.descriptors.model import DescriptorModelError, load_descriptor_model
 
         with self._lock:
             if artifact_id in self._models:
@@ -143,7 +143,7 @@ class HeatmapService:
     # -- the request -----------------------------------------------------------------------------------------
     def heatmaps(self, request: HeatmapRequest) -> HeatmapResponse:
         """Heatmaps of the source pixel's descriptor over every target, best matches and their 3D points."""
-        from ml.heatmap import best_match, descriptor_at, heatmap, heatmap_overlay_png
+        from ml.descriptors.heatmaps import best_match, descriptor_at, heatmap, heatmap_overlay_png
 
         des_src, src_frame = self.descriptor_image(request.model_artifact_id, request.source, "source")
         h, w = src_frame.rgb.shape[:2]
@@ -180,7 +180,7 @@ class HeatmapService:
 
         from PIL import Image
 
-        from ml.heatmap import descriptor_image_rgb
+        from ml.descriptors.heatmaps import descriptor_image_rgb
 
         des, _ = self.descriptor_image(artifact_id, ref)
         out = io.BytesIO()

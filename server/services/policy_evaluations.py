@@ -19,8 +19,8 @@ from server.services import store_paths
 from server.services import tasks as task_service
 
 if TYPE_CHECKING:
-    from ml.policy import Precision
-    from ml.rollouts import RolloutRecord
+    from ml.evaluation.rollouts import RolloutRecord
+    from ml.policies.runtime import Precision
     from server.queue.context import JobContext
     from sim.task_runtime import ObjectConfig
     from sim.tasks import TaskConfig
@@ -147,7 +147,7 @@ def success_map_points(
     session: Session, evaluation: Evaluation, task: TaskConfig
 ) -> tuple[list[Rollout], list[dict[str, Any]], list[dict[str, Any]]]:
     """An evaluation's rollout rows, their success-map points and the training configurations (the inputs of
-    `ml.success_map.success_map_data`)."""
+    `ml.evaluation.success_map.success_map_data`)."""
     from sim.task_runtime import outcome_score
 
     rows = list(session.scalars(select(Rollout).where(Rollout.evaluation_id == evaluation.id).order_by(Rollout.index)))
@@ -174,7 +174,7 @@ def success_map_points(
 
 def summarize(ctx: JobContext, evaluation_id: int) -> dict[str, Any]:
     """Success count and rate with a 95 % Wilson interval, and the success map (JSON + PNG artifacts)."""
-    from ml.success_map import success_map_data, success_map_png, wilson_interval
+    from ml.evaluation.success_map import success_map_data, success_map_png, wilson_interval
     from sim.atomic_io import atomic_write_bytes
     from sim.scenario import scenario_for_task
 

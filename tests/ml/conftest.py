@@ -63,9 +63,9 @@ def descriptor_model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An untrained ResNet-18 descriptor model for 160 x 120 images (speed and plumbing do not need training)."""
     import torch
 
-    from ml.descriptor_config import DescriptorTrainingConfig
-    from ml.descriptor_model import DescriptorModel, save_descriptor_model
-    from ml.descriptor_net import DenseDescriptorNet
+    from ml.descriptors.config import DescriptorTrainingConfig
+    from ml.descriptors.model import DescriptorModel, save_descriptor_model
+    from ml.descriptors.network import DenseDescriptorNet
 
     config = DescriptorTrainingConfig(image_size=(160, 120), backbone="resnet18", pretrained="none").resolve()
     path = tmp_path_factory.mktemp("descriptors") / "descriptor_model.pt"

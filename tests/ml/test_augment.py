@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ml.augment import (
+from ml.correspondence.augment import (
     AugmentConfig,
     affine_matrix,
     invert_affine,
@@ -17,7 +17,7 @@ from ml.augment import (
     warp_matches,
     warp_points,
 )
-from ml.correspondence import Matches, all_pixels, find_correspondences
+from ml.correspondence.matches import Matches, all_pixels, find_correspondences
 from sim.episode_store import EpisodeReader
 from tests.ml.conftest import CLOSE_FRAMES
 

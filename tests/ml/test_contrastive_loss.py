@@ -6,7 +6,7 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from ml.contrastive_loss import (
+from ml.correspondence.loss import (
     ContrastiveLossConfig,
     NonMatches,
     PixelPairs,

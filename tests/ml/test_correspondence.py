@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ml.correspondence import (
+from ml.correspondence.matches import (
     Matches,
     all_pixels,
     backproject,

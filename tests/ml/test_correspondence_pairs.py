@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from ml.correspondence import find_correspondences
-from ml.correspondence_pairs import CorrespondencePairs
+from ml.correspondence.matches import find_correspondences
+from ml.correspondence.pairs import CorrespondencePairs
 
 
 def _origin_of(window: torch.Tensor, image: torch.Tensor) -> np.ndarray:

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from ml.descriptor_int8 import Int8DescriptorNet, calibration_frames, write_int8_net
-from ml.descriptor_model import load_descriptor_model
-from ml.policy import PolicyFileError, load_policy
-from ml.policy_config import PolicyTrainingConfig
-from ml.policy_training import INT8_FILE, train_policy
+from ml.descriptors.int8 import Int8DescriptorNet, calibration_frames, write_int8_net
+from ml.descriptors.model import load_descriptor_model
+from ml.policies.config import PolicyTrainingConfig
+from ml.policies.runtime import PolicyFileError, load_policy
+from ml.policies.training import INT8_FILE, train_policy
 from sim.episode_store import EpisodeReader
 from sim.scenario import scenario_for_task
 from sim.simulation import StationSim

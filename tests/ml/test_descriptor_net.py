@@ -10,7 +10,7 @@ import torch
 import torchvision
 from pydantic import ValidationError
 
-from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig, imagenet_weights_path, inference_net
+from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig, imagenet_weights_path, inference_net
 
 H, W = 96, 128
 Backbone = Literal["resnet34", "resnet18"]

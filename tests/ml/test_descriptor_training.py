@@ -11,9 +11,9 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from ml.descriptor_config import DescriptorTrainingConfig
-from ml.descriptor_model import DescriptorModelError, load_descriptor_model
-from ml.descriptor_training import TrainingHooks, train_descriptors
+from ml.descriptors.config import DescriptorTrainingConfig
+from ml.descriptors.model import DescriptorModelError, load_descriptor_model
+from ml.descriptors.training import TrainingHooks, train_descriptors
 
 
 @pytest.fixture(scope="module")

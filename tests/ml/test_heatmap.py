@@ -10,7 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
-from ml.heatmap import best_match, descriptor_at, descriptor_image_rgb, heatmap, heatmap_overlay_png
+from ml.descriptors.heatmaps import best_match, descriptor_at, descriptor_image_rgb, heatmap, heatmap_overlay_png
 
 D, H, W = 4, 12, 16
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ml.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
+from ml.policies.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
 from sim.episode_store import EpisodeReader
 
 CAMERA = "left"

@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from ml.descriptor_set import erode_keeping, farthest_point_pixels, sample_descriptor_set
-from ml.keypoints import (
+from ml.descriptors.descriptor_set import erode_keeping, farthest_point_pixels, sample_descriptor_set
+from ml.policies.keypoints import (
     back_project,
     channel_spatial_expectation_2d,
     correspondence_weights,

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ml.correspondence import backproject_image
-from ml.masks import (
+from ml.correspondence.masks import (
     MaskConfig,
     connected_components,
     hand_points,
@@ -15,6 +14,7 @@ from ml.masks import (
     object_mask,
     opening,
 )
+from ml.correspondence.matches import backproject_image
 from sim.episode_store import EpisodeReader
 from tests.ml.conftest import CLOSE_FRAMES, HIGH_FRAMES
 

@@ -9,10 +9,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ml.policy import PolicyFileError, load_policy
-from ml.policy_config import PolicyTrainingConfig
-from ml.policy_ensemble import is_ensemble_file, save_ensemble
-from ml.policy_training import train_policy
+from ml.policies.config import PolicyTrainingConfig
+from ml.policies.ensemble import is_ensemble_file, save_ensemble
+from ml.policies.runtime import PolicyFileError, load_policy
+from ml.policies.training import train_policy
 from sim.commands import action_from_setpoint, setpoint_from_action
 from sim.scenario import scenario_for_task
 from sim.simulation import StationSim

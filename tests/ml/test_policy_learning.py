@@ -11,17 +11,17 @@ import pytest
 import torch
 from pydrake.math import RigidTransform
 
-from ml.behavior_cloning import actions_from_setpoints, bc_loss, keypoint_noise, perturb_hand, robot_observations
-from ml.descriptor_cache import cached_descriptors, describe
-from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
-from ml.descriptor_training import TrainingHooks
-from ml.policy import Policy, PolicyFileError, load_policy, load_policy_model
-from ml.policy_config import NoiseConfig, PolicyTrainingConfig
-from ml.policy_data import GT_2D, GT_3D, RGB, PolicyDataset, Z, load_policy_episode
-from ml.policy_training import train_policy
-from ml.representations import DescriptorKeypoints, FeaturePoints
-from ml.rollouts import rollout_scenario
-from ml.spatial_softmax_net import SpatialSoftmaxEncoder
+from ml.descriptors.cache import cached_descriptors, describe
+from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig
+from ml.descriptors.training import TrainingHooks
+from ml.evaluation.rollouts import rollout_scenario
+from ml.policies.config import NoiseConfig, PolicyTrainingConfig
+from ml.policies.data import GT_2D, GT_3D, RGB, PolicyDataset, Z, load_policy_episode
+from ml.policies.representations import DescriptorKeypoints, FeaturePoints
+from ml.policies.runtime import Policy, PolicyFileError, load_policy, load_policy_model
+from ml.policies.spatial_softmax import SpatialSoftmaxEncoder
+from ml.policies.targets import actions_from_setpoints, bc_loss, keypoint_noise, perturb_hand, robot_observations
+from ml.policies.training import train_policy
 from sim.commands import setpoint_from_action
 from sim.episode_store import EpisodeReader
 from sim.scenario import scenario_for_task
@@ -72,9 +72,9 @@ def test_keypoint_noise_is_as_wide_as_asked_in_camera_pixels() -> None:
 
 
 def test_training_batches_carry_the_keypoint_noise_and_held_out_batches_do_not(reach_episodes: list[Path]) -> None:
-    from ml.policy import Normalization
-    from ml.policy_training import _Fitter, _Parts
-    from ml.representations import GroundTruthPoints
+    from ml.policies.representations import GroundTruthPoints
+    from ml.policies.runtime import Normalization
+    from ml.policies.training import _Fitter, _Parts
 
     still_hand = NoiseConfig(translation_m=0.0, rotation_deg=0.0, gripper_m=0.0, keypoints_px=2.0)
     config = PolicyTrainingConfig(representation="gt_2d", noise=still_hand).resolve()
@@ -408,7 +408,7 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
     # Recorded at 160 x 120, the descriptor model trained at 80 x 60: images and intrinsics follow the model.
-    from ml.descriptor_model import load_descriptor_model, save_descriptor_model
+    from ml.descriptors.model import load_descriptor_model, save_descriptor_model
 
     model = load_descriptor_model(descriptor_model_file)
     model.config = model.config.model_copy(update={"image_size": (80, 60)})
@@ -424,7 +424,7 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     blind = record_blind_episode(tmp_path / "blind.zarr")
     assert EpisodeReader(blind).camera_names() == []
     result = train_policy(PolicyTrainingConfig(representation="gt_3d", steps=2), [blind], [], tmp_path / "gt")
-    from ml.rollouts import run_rollouts
+    from ml.evaluation.rollouts import run_rollouts
 
     # A shard killed mid-rollout left a partial recording: the rollout is recorded again from its seed.
     record_dir = tmp_path / "rollouts"
@@ -452,7 +452,7 @@ def test_a_frozen_encoder_is_run_once_per_frame_not_every_step(reach_episodes: l
 
 
 def test_normalization_treats_float_rounding_as_constant() -> None:
-    from ml.policy import Normalization
+    from ml.policies.runtime import Normalization
 
     still = 0.3172 + 3e-8 * (np.arange(100)[:, None] % 2) * np.ones((1, 2))  # one float32 ulp of jitter
     norm = Normalization.fit(z=still, o_robot=np.zeros((100, 1)), action=np.zeros((100, 1)))

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ml.masks import robot_pixels
-from ml.robot_cells import episode_robot_cells, pixels_to_cells
+from ml.correspondence.masks import robot_pixels
+from ml.correspondence.robot_cells import episode_robot_cells, pixels_to_cells
 from sim.episode_store import EpisodeReader
 from tests.ml.conftest import CLOSE_FRAMES, HIGH_FRAMES, record_blind_episode
 from tests.ml.test_masks import frame_views

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ml.spatial_softmax_net import (
+from ml.policies.spatial_softmax import (
     SpatialAutoencoder,
     SpatialSoftmaxEncoder,
     autoencoder_loss,

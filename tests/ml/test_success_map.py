@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from ml.success_map import success_map_data, success_map_png, wilson_interval
+from ml.evaluation.success_map import success_map_data, success_map_png, wilson_interval
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -186,7 +186,7 @@ def test_png_of_an_empty_evaluation_without_yaw(tmp_path: Path) -> None:
 
 
 def test_a_long_method_name_puts_the_count_on_its_own_title_line() -> None:
-    from ml.success_map import _title
+    from ml.evaluation.success_map import _title
 
     data = success_map_data("reach_tr", ROLLOUTS, TRAIN)
     k, n = data["success_count"], data["rollout_count"]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from fastapi.testclient import TestClient
 
-from ml.rollouts import RolloutRecord
+from ml.evaluation.rollouts import RolloutRecord
 from server.db.engine import Database
 from server.db.models import Rollout
 from server.services.policy_evaluations import ShardPlan, store_rollout

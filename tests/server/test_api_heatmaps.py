@@ -12,8 +12,8 @@ import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
 
-from ml.descriptor_config import DescriptorTrainingConfig
-from ml.descriptor_training import train_descriptors
+from ml.descriptors.config import DescriptorTrainingConfig
+from ml.descriptors.training import train_descriptors
 from server.api.app import create_app
 from server.db.models import Artifact
 from server.services.demos import GenerateDemosConfig, generate_demos

@@ -226,7 +226,7 @@ def test_a_job_that_died_between_evaluation_and_shards_queues_them_once(client: 
 
 
 def test_the_job_shows_its_config_as_it_runs_and_what_differs_from_the_preset(client: TestClient) -> None:
-    from ml.policy_config import PRESETS
+    from ml.policies.config import PRESETS
 
     job = _submit(client, kind="train_policy", config={"steps": 100, "representation": "gt_2d", "lr": 0.001})
     assert job["config"]["batch_size"] is None  # what is stored is unchanged: the preset decides at run time

@@ -465,7 +465,7 @@ def test_a_default_demos_job_passes_the_preflight(tmp_path: Path) -> None:
 
 
 def test_descriptor_training_too_large_for_memory_is_refused_by_field() -> None:
-    from ml.descriptor_config import DescriptorTrainingConfig
+    from ml.descriptors.config import DescriptorTrainingConfig
 
     for field, big in (
         ("crop_size", {"image_size": (4096, 4096), "crop_size": (4096, 4096)}),  # about 64 GB of activations
@@ -480,7 +480,7 @@ def test_descriptor_training_too_large_for_memory_is_refused_by_field() -> None:
 
 
 def test_policy_training_batches_too_large_for_memory_are_refused() -> None:
-    from ml.policy_config import PolicyTrainingConfig
+    from ml.policies.config import PolicyTrainingConfig
 
     lstm = PolicyTrainingConfig(
         representation="e2e", policy="lstm", image_size=(640, 480), batch_size=64, sequence_length=1000

@@ -19,6 +19,7 @@ from server.services import jobs
 from server.settings import Settings
 from sim.episode_store import EpisodeReader
 from tests.conftest import worker_env
+from tests.vmc_in_process import Ran, vmc
 
 pytestmark = [pytest.mark.slow, pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)]
 
@@ -113,13 +114,7 @@ def test_train_and_evaluate_a_policy_through_workers(settings: Settings, db: Dat
 def test_experiment_compare_prints_and_stores_a_table(settings: Settings, db: Database) -> None:
     methods = "gt_2d,gt_3d,gt_2d:noise.enabled=false"
     args = ["--task", "reach_tr", "--demos", "3", "--methods", methods, "--steps", "20", "--rollouts", "2"]
-    run = subprocess.run(
-        [sys.executable, "-m", "server.cli", "experiment", "compare", *args, "--shards", "1"],
-        env=worker_env(settings),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    run = vmc(settings, "experiment", "compare", *args, "--shards", "1")
     assert run.returncode == 0, run.stdout[-3000:]
     summary = json.loads(run.stdout.strip().splitlines()[-1])
     assert [r["representation"] for r in summary["rows"]] == ["gt_2d", "gt_3d", "gt_2d"]
@@ -149,14 +144,8 @@ def test_evaluating_a_cancelled_policy_job_is_refused_before_anything_is_queued(
         assert [j.kind for j in s.scalars(select(Job))] == ["train_policy"]
 
 
-def _vmc(settings: Settings, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "server.cli", *args],
-        env=worker_env(settings),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+def _vmc(settings: Settings, *args: str) -> Ran:
+    return vmc(settings, *args)
 
 
 def test_an_ensemble_of_policy_seeds_trains_and_evaluates_from_the_command_line(

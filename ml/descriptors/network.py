@@ -17,29 +17,39 @@ from __future__ import annotations
 
 import copy
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 from urllib.parse import urlparse
 
 import torch
 import torch.nn.functional as F
-import torchvision
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from ml.descriptor_config import check_stride
+from ml.descriptors.config import check_stride
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-_WEIGHTS = {
-    "resnet34": torchvision.models.ResNet34_Weights.IMAGENET1K_V1,
-    "resnet18": torchvision.models.ResNet18_Weights.IMAGENET1K_V1,
-}
-_BUILDERS = {
-    "resnet34": torchvision.models.resnet34,
-    "resnet18": torchvision.models.resnet18,
-}
+
+def _torchvision_models() -> Any:
+    """torchvision's models, imported when a network is built: importing torchvision costs seconds (it pulls in
+    torch._dynamo), which processes that never build a descriptor network (ground-truth policies) need not pay."""
+    import torchvision.models
+
+    return torchvision.models
+
+
+def _weights(backbone: str) -> Any:
+    models = _torchvision_models()
+    return {"resnet34": models.ResNet34_Weights.IMAGENET1K_V1, "resnet18": models.ResNet18_Weights.IMAGENET1K_V1}[
+        backbone
+    ]
+
+
+def _builder(backbone: str) -> Any:
+    models = _torchvision_models()
+    return {"resnet34": models.resnet34, "resnet18": models.resnet18}[backbone]
 
 
 class DescriptorNetConfig(BaseModel):
@@ -68,7 +78,7 @@ class DescriptorNetConfig(BaseModel):
 
 def imagenet_weights_path(backbone: Literal["resnet34", "resnet18"]) -> Path:
     """Where torchvision's ImageNet weight file for `backbone` lives in the local torch hub cache."""
-    filename = Path(urlparse(_WEIGHTS[backbone].url).path).name
+    filename = Path(urlparse(_weights(backbone).url).path).name
     return Path(torch.hub.get_dir()) / "checkpoints" / filename
 
 
@@ -145,7 +155,7 @@ class DenseDescriptorNet(nn.Module):
     def __init__(self, config: DescriptorNetConfig | None = None) -> None:
         super().__init__()
         self.config = config if config is not None else DescriptorNetConfig()
-        resnet = _BUILDERS[self.config.backbone](weights=None)
+        resnet = _builder(self.config.backbone)(weights=None)
         self.initialized_from, self.weights_path = self._maybe_load_imagenet(resnet)
 
         self.skip: SkipHead | None = None
@@ -183,7 +193,7 @@ class DenseDescriptorNet(nn.Module):
         path = imagenet_weights_path(self.config.backbone)
         if not path.is_file():
             if mode == "imagenet":
-                url = _WEIGHTS[self.config.backbone].url
+                url = _weights(self.config.backbone).url
                 raise FileNotFoundError(
                     f"pretrained='imagenet' needs the torchvision weight file {path.name} at {path} "
                     f"(downloads are never attempted). Copy it there from {url}, or use pretrained='auto'/'none'."

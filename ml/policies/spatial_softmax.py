@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ml.keypoints import channel_spatial_expectation_2d
+from ml.policies.keypoints import channel_spatial_expectation_2d
 
 # ITU-R BT.601 luma weights for the grayscale reconstruction target.
 _LUMA = (0.299, 0.587, 0.114)

@@ -1,7 +1,8 @@
 """Training pairs from demonstrations alone: two views of the same time step, their matches and non-matches.
 
-Matches come from depth, intrinsics and camera poses (ml/correspondence.py), object masks from 3D background
-subtraction (ml/masks.py); no label image is read. Frames are loaded once and kept in memory at training size.
+Matches come from depth, intrinsics and camera poses (ml/correspondence/matches.py), object masks from 3D background
+subtraction (ml/correspondence/masks.py); no label image is read. Frames are loaded once and kept in memory at
+training size.
 """
 
 from __future__ import annotations
@@ -12,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ml.augment import AugmentConfig, random_affine, warp_image, warp_points
-from ml.contrastive_loss import NonMatches, sample_non_matches
-from ml.correspondence import find_correspondences, photometric_consistent, sample_pixels
+from ml.correspondence.augment import AugmentConfig, random_affine, warp_image, warp_points
+from ml.correspondence.loss import NonMatches, sample_non_matches
+from ml.correspondence.masks import object_mask
+from ml.correspondence.matches import find_correspondences, photometric_consistent, sample_pixels
 from ml.frames import FrameImages, load_frame, open_episode
-from ml.masks import object_mask
 
 
 @dataclass

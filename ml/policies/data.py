@@ -17,15 +17,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ml.behavior_cloning import actions_from_setpoints, perturb_hand, robot_observations
 from ml.frames import scale_intrinsics
-from ml.policy_config import NoiseConfig
+from ml.policies.config import NoiseConfig
+from ml.policies.targets import actions_from_setpoints, perturb_hand, robot_observations
 from sim.episode_store import EpisodeReader
 from sim.station import CameraSpec
 
 # Batch fields a representation may ask for.
 GT_3D, GT_2D, RGB, DEPTH, MASK, DES = "gt_3d", "gt_2d", "rgb", "depth_m", "mask", "des"
-ROBOT = "robot"  # the cells of the descriptor images that see the robot (ml.robot_cells)
+ROBOT = "robot"  # the cells of the descriptor images that see the robot (ml.correspondence.robot_cells)
 Z = "z"  # the representation itself, precomputed when nothing in it is trained
 SECOND = "second/"  # prefix of the second camera's fields (`second_camera`): "second/des", "second/robot"
 

@@ -1,6 +1,6 @@
 """The policy input z, one module per representation: ground-truth points, descriptor keypoints, feature points.
 
-Every module maps a batch of fields (see `ml.policy_data`: gt_3d, gt_2d, rgb, depth_m, des) to z (B, Z) and says
+Every module maps a batch of fields (see `ml.policies.data`: gt_3d, gt_2d, rgb, depth_m, des) to z (B, Z) and says
 which fields it `needs`. Training and the runtime policy build the same batches, so z is computed one way.
 2D points are in [-1, 1] over the image; 3D points in metres, world frame.
 """
@@ -10,17 +10,17 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ml.descriptor_cache import describe
-from ml.descriptor_net import DenseDescriptorNet
-from ml.keypoints import (
+from ml.descriptors.cache import describe
+from ml.descriptors.network import DenseDescriptorNet
+from ml.policies.data import DEPTH, DES, GT_2D, GT_3D, RGB, ROBOT, SECOND, second_view
+from ml.policies.keypoints import (
     channel_spatial_expectation_2d,
     rescale_intrinsics,
     resize_depth_nearest,
     spatial_expectation_2d,
     spatial_expectation_3d,
 )
-from ml.policy_data import DEPTH, DES, GT_2D, GT_3D, RGB, ROBOT, SECOND, second_view
-from ml.spatial_softmax_net import SpatialSoftmaxEncoder
+from ml.policies.spatial_softmax import SpatialSoftmaxEncoder
 
 
 def _to_unit(uv: Tensor, hw: tuple[int, int]) -> Tensor:

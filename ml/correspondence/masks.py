@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ml.correspondence import backproject_image, transform_points
+from ml.correspondence.matches import backproject_image, transform_points
 
 # Gripper geometry in the grasp frame E (sim/models/wsg50.sdf): E is 0.113 m from the palm's mounting face
 # along +z (the approach axis, palm -> finger tips); the palm box 0.146 x 0.05 x 0.073 m spans z in

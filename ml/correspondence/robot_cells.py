@@ -14,7 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ml.masks import robot_pixels
+from ml.correspondence.masks import robot_pixels
 from sim.episode_store import EpisodeReader
 
 # A cell is the robot's when at least this fraction of its pixels see the robot.

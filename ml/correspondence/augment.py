@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ml.correspondence import Matches
+from ml.correspondence.matches import Matches
 
 Interpolation = Literal["bilinear", "nearest"]
 

@@ -15,14 +15,14 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from ml.descriptor_net import DenseDescriptorNet
+from ml.descriptors.network import DenseDescriptorNet
 from sim.atomic_io import atomic_write_bytes
 
 BATCH = 16
 
 
 class DescriptorMaps(Protocol):
-    """What describing needs of a network: a `DenseDescriptorNet` or its int8 copy (`ml.descriptor_int8`)."""
+    """What describing needs of a network: a `DenseDescriptorNet` or its int8 copy (`ml.descriptors.int8`)."""
 
     def forward_coarse(self, images: torch.Tensor) -> torch.Tensor: ...
 

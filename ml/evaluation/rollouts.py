@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ml.policy import Policy, Precision, load_policy
+from ml.policies.runtime import Policy, Precision, load_policy
 from sim.episode_store import remove_leftovers
 from sim.episodes import run_episode
 from sim.scenario import Scenario, scenario_for_task
@@ -98,7 +98,7 @@ def run_rollouts(
 ) -> list[RolloutRecord]:
     """Roll the policy out from each (index, configuration, seed); record rollout i as an episode at
     `record_path(i)` (the caller owns where episodes live).
-    `precision` is how a frozen descriptor network runs (`ml.policy.load_policy`)."""
+    `precision` is how a frozen descriptor network runs (`ml.policies.runtime.load_policy`)."""
     policy = load_policy(policy_path, precision=precision)
     scenario = rollout_scenario(policy, task, disturbances)
     keypoint_cameras = [c.name for c in scenario.cameras]  # the policy's camera, then its second camera

@@ -14,12 +14,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from ml.contrastive_loss import ContrastiveLossConfig, LossTerms, PixelPairs, pixelwise_contrastive_loss
-from ml.correspondence_pairs import CorrespondencePairs, TrainingPair
-from ml.descriptor_config import DescriptorTrainingConfig
-from ml.descriptor_model import DescriptorModel, save_descriptor_model
-from ml.descriptor_net import DenseDescriptorNet
-from ml.descriptor_quality import cdf_plot_png, cross_episode_case, cross_view_case
+from ml.correspondence.loss import ContrastiveLossConfig, LossTerms, PixelPairs, pixelwise_contrastive_loss
+from ml.correspondence.pairs import CorrespondencePairs, TrainingPair
+from ml.descriptors.config import DescriptorTrainingConfig
+from ml.descriptors.model import DescriptorModel, save_descriptor_model
+from ml.descriptors.network import DenseDescriptorNet
+from ml.descriptors.quality import cdf_plot_png, cross_episode_case, cross_view_case
 from ml.frames import FrameImages, load_frame, open_episode
 
 

@@ -7,18 +7,18 @@ from typing import Any
 import torch
 from torch import nn
 
-from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
-from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import GT_2D, GT_3D, camera_from_json, camera_to_json
-from ml.policy_nets import LSTMPolicy, MLPPolicy, make_policy_net
-from ml.representations import (
+from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig
+from ml.policies.config import PolicyTrainingConfig
+from ml.policies.data import GT_2D, GT_3D, camera_from_json, camera_to_json
+from ml.policies.networks import LSTMPolicy, MLPPolicy, make_policy_net
+from ml.policies.representations import (
     ChannelKeypoints,
     DescriptorKeypoints,
     FeaturePoints,
     GroundTruthPoints,
     TwoCameraKeypoints,
 )
-from ml.spatial_softmax_net import SpatialSoftmaxEncoder
+from ml.policies.spatial_softmax import SpatialSoftmaxEncoder
 from sim.commands import O_ROBOT_DIM
 from sim.station import CameraSpec
 

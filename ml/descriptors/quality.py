@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ml.correspondence import backproject, find_correspondences, project
+from ml.correspondence.matches import backproject, find_correspondences, project
 from ml.frames import FrameImages
 
 PCK_THRESHOLDS = (0.01, 0.025, 0.05)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ml.keypoints import spatial_expectation_2d
+from ml.policies.keypoints import spatial_expectation_2d
 from sim.episode_store import EpisodeReader
 from sim.object_points import project
 

@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sim.scenario import ImageSize
 
 if TYPE_CHECKING:  # the network module imports torch; job registration must not
-    from ml.descriptor_net import DescriptorNetConfig
+    from ml.descriptors.network import DescriptorNetConfig
 
 PRESETS: dict[str, dict[str, object]] = {
     # A 2-core CPU, no GPU: 320 x 240 images, trained on 160 x 120 windows around the matches (about 12 minutes
@@ -114,7 +114,7 @@ class DescriptorTrainingConfig(BaseModel):
     def _check(self) -> DescriptorTrainingConfig:
         resolved = self.resolve()
         check_stride(resolved.output_stride, resolved.stride8)
-        # A crop larger than the images is refused where pairs are built (ml/correspondence_pairs), not here:
+        # A crop larger than the images is refused where pairs are built (ml/correspondence/pairs), not here:
         # configs stored beside trained models must keep loading.
         return self
 
@@ -130,7 +130,7 @@ class DescriptorTrainingConfig(BaseModel):
 
     def network(self) -> DescriptorNetConfig:
         """The network config of a resolved training config."""
-        from ml.descriptor_net import DescriptorNetConfig
+        from ml.descriptors.network import DescriptorNetConfig
 
         r = self.resolve()
         return DescriptorNetConfig(

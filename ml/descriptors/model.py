@@ -11,8 +11,8 @@ from typing import Any
 
 import torch
 
-from ml.descriptor_config import DescriptorTrainingConfig
-from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig
+from ml.descriptors.config import DescriptorTrainingConfig
+from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig
 from sim.atomic_io import atomic_open
 
 FORMAT = "vmc-descriptor-model"

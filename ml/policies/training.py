@@ -14,20 +14,20 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ml.behavior_cloning import bc_loss, keypoint_noise
-from ml.descriptor_cache import cached_descriptors, episode_descriptors
-from ml.descriptor_int8 import calibration_frames, write_int8_net
-from ml.descriptor_model import load_descriptor_model
-from ml.descriptor_net import DenseDescriptorNet
-from ml.descriptor_set import erode_keeping, farthest_point_pixels
-from ml.descriptor_training import TrainingHooks
-from ml.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
-from ml.policy import Normalization, PolicyModel, file_sha256, save_policy
-from ml.policy_builders import make_net, make_representation
-from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import DEPTH, GT_2D, GT_3D, MASK, RGB, PolicyDataset, PolicyEpisode, Z, load_policy_episode
-from ml.policy_nets import LSTMPolicy
-from ml.robot_cells import episode_robot_cells
+from ml.correspondence.robot_cells import episode_robot_cells
+from ml.descriptors.cache import cached_descriptors, episode_descriptors
+from ml.descriptors.descriptor_set import erode_keeping, farthest_point_pixels
+from ml.descriptors.int8 import calibration_frames, write_int8_net
+from ml.descriptors.model import load_descriptor_model
+from ml.descriptors.network import DenseDescriptorNet
+from ml.descriptors.training import TrainingHooks
+from ml.policies.builders import make_net, make_representation
+from ml.policies.config import PolicyTrainingConfig
+from ml.policies.data import DEPTH, GT_2D, GT_3D, MASK, RGB, PolicyDataset, PolicyEpisode, Z, load_policy_episode
+from ml.policies.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
+from ml.policies.networks import LSTMPolicy
+from ml.policies.runtime import Normalization, PolicyModel, file_sha256, save_policy
+from ml.policies.targets import bc_loss, keypoint_noise
 from sim.episode_store import EpisodeReader
 
 STATS_FRAMES = 512  # frames used to fit the normalization of z
@@ -98,7 +98,7 @@ def _keypoint_tracking(
     d_set: torch.Tensor,
 ) -> dict[str, float]:
     """Tracking error on `data` of the keypoints of the descriptor set sampled at pixels `uv` of frame `frame` of
-    `reference` (see ml.keypoint_tracking)."""
+    `reference` (see ml.policies.keypoint_tracking)."""
     points = reference_points(reference.path, reference.camera.name, uv, frame)
     assert cfg.eta is not None, "a resolved config"
     errors = [
@@ -223,7 +223,7 @@ def _describe_view(
 
 
 def _write_int8(net: DenseDescriptorNet, data: PolicyDataset, path: Path) -> tuple[Path, str]:
-    """The int8 copy of the frozen network (`ml.descriptor_int8`), calibrated on frames of the policy's cameras."""
+    """The int8 copy of the frozen network (`ml.descriptors.int8`), calibrated on frames of the policy's cameras."""
     samples = [v.rgb_samples for e in data.episodes for v in (e, e.second) if v is not None]
     write_int8_net(net, calibration_frames([s for s in samples if s is not None]), path)
     return path, file_sha256(path)
@@ -438,7 +438,7 @@ def _pretrain_autoencoder(
 ) -> Any:
     """The AE baseline's encoder: pre-trained on the training images (masked reconstruction when asked);
     `total_steps` (pre-training and policy) is what its progress counts against."""
-    from ml.spatial_softmax_net import SpatialSoftmaxEncoder, pretrain_autoencoder
+    from ml.policies.spatial_softmax import SpatialSoftmaxEncoder, pretrain_autoencoder
 
     if resume is not None and resume.get("encoder") is not None:
         encoder = SpatialSoftmaxEncoder(feature_points=cfg.keypoints)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ml.descriptor_net import DenseDescriptorNet, DescriptorNetConfig, inference_net, upsample_descriptors
+from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig, inference_net, upsample_descriptors
 from sim.atomic_io import atomic_write_bytes
 
 CALIBRATION_FRAMES = 32
@@ -116,7 +116,7 @@ def write_int8_net(net: DenseDescriptorNet, frames: np.ndarray, path: Path) -> P
 
 
 class Int8DescriptorNet:
-    """The int8 ONNX copy with the interface `ml.descriptor_cache.describe` uses: `forward_coarse`, `upsample`,
+    """The int8 ONNX copy with the interface `ml.descriptors.cache.describe` uses: `forward_coarse`, `upsample`,
     and calling it for the image-size descriptor image."""
 
     def __init__(self, path: Path, config: DescriptorNetConfig, threads: int | None = None) -> None:

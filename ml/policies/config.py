@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ml.descriptor_config import MAX_EPISODES, MAX_SEED, MAX_STEPS, RowId
+from ml.descriptors.config import MAX_EPISODES, MAX_SEED, MAX_STEPS, RowId
 from sim.object_points import POINTS_PER_OBJECT
 from sim.scenario import ImageSize
 
@@ -27,7 +27,7 @@ IMAGE_TRAINED = frozenset({"ae", "e2e", "e2e_resnet34"})
 PRESETS: dict[str, dict[str, dict[str, object]]] = {
     # A 2-core CPU: fewer steps with a larger learning rate than the paper's, about a minute per gt/dd MLP
     # (reach_tr, 50 demonstrations: gt_2d 20/20 test rollouts at 20k steps, 1/10 at 6k).
-    # The loss weighs 1 cm = 0.1 rad = 1 cm of gripper (see ml/behavior_cloning.py for why not the paper's 1 m).
+    # The loss weighs 1 cm = 0.1 rad = 1 cm of gripper (see ml/policies/targets.py for why not the paper's 1 m).
     "cpu": {
         "mlp": {"steps": 20_000, "lr": 1e-3, "lr_decay_every": 5000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 3000, "lr": 2e-3, "lr_decay_every": 1000, "lr_decay": 0.75, "batch_size": 8},
@@ -41,7 +41,7 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
     # PAPER.md: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
     # 200k steps. The loss weights are the cpu preset's: the paper's (1 m = 0.1 rad = 1 m) on our 10 Hz per-step
     # actions leave a 2 mm translation error ~7500 times lighter than 1 degree of rotation, and a push_plate gt_3d
-    # MLP trained with them reached 0/20 (ml/behavior_cloning.py).
+    # MLP trained with them reached 0/20 (ml/policies/targets.py).
     "paper": {
         "mlp": {"steps": 75_000, "lr": 1e-4, "lr_decay_every": 10_000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 200_000, "lr": 2e-3, "lr_decay_every": 40_000, "lr_decay": 0.75, "batch_size": 8},

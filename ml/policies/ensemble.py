@@ -1,11 +1,11 @@
 """An ensemble of trained policies as one policy: a JSON file naming its members' policy files.
 
-Members trained on the same demonstrations with different seeds (different descriptor sets, initial weights and
-batches) make different mistakes; the runtime policy (`ml.policy.Policy`) averages their actions. They must see the
+Members trained on the same demonstrations with different seeds (different descriptor sets, initial weights and batches)
+make different mistakes; the runtime policy (`ml.policies.runtime.Policy`) averages their actions. They must see the
 same inputs: the same camera(s) at the same resolution, the same object, the same control rate, and, for descriptor
-keypoints, the same frozen descriptor network at the same resolution, so that the images and descriptor images
-are computed once per decision for all of them. Each member file's SHA-256 is recorded: a member retrained or
-replaced after the ensemble was made is refused.
+keypoints, the same frozen descriptor network at the same resolution, so that the images and descriptor images are
+computed once per decision for all of them. Each member file's SHA-256 is recorded: a member retrained or replaced after
+the ensemble was made is refused.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ml.policy import PolicyFileError, PolicyModel, file_sha256, load_policy_model
-from ml.policy_data import camera_to_json
+from ml.policies.data import camera_to_json
+from ml.policies.runtime import PolicyFileError, PolicyModel, file_sha256, load_policy_model
 from sim.atomic_io import atomic_write_bytes
 
 ENSEMBLE_FORMAT = "vmc-policy-ensemble"

@@ -18,11 +18,12 @@ import torch
 from pydrake.math import RigidTransform
 from torch import Tensor, nn
 
-from ml.descriptor_cache import DescriptorMaps, describe
-from ml.descriptor_model import load_descriptor_model
-from ml.descriptor_net import DenseDescriptorNet, inference_net
-from ml.policy_config import PolicyTrainingConfig
-from ml.policy_data import (
+from ml.correspondence.robot_cells import robot_cells
+from ml.descriptors.cache import DescriptorMaps, describe
+from ml.descriptors.model import load_descriptor_model
+from ml.descriptors.network import DenseDescriptorNet, inference_net
+from ml.policies.config import PolicyTrainingConfig
+from ml.policies.data import (
     DEPTH,
     DES,
     GT_2D,
@@ -34,8 +35,7 @@ from ml.policy_data import (
     camera_to_json,
     normalize_uv,
 )
-from ml.policy_nets import LSTMPolicy, LSTMState, MLPPolicy
-from ml.robot_cells import robot_cells
+from ml.policies.networks import LSTMPolicy, LSTMState, MLPPolicy
 from sim.atomic_io import atomic_open
 from sim.commands import action_from_setpoint, rotation_from_vector, rotation_vector, setpoint_from_action
 from sim.object_points import object_points_O, project
@@ -43,7 +43,7 @@ from sim.simulation import Observation
 from sim.station import CameraSpec
 
 if TYPE_CHECKING:
-    from ml.descriptor_int8 import Int8DescriptorNet
+    from ml.descriptors.int8 import Int8DescriptorNet
 
 FORMAT = "vmc-policy"
 FORMAT_VERSION = 1
@@ -112,7 +112,7 @@ class PolicyModel:
     """The trained parts of a policy."""
 
     config: PolicyTrainingConfig
-    representation: nn.Module  # one of ml.representations
+    representation: nn.Module  # one of ml.policies.representations
     net: MLPPolicy | LSTMPolicy
     normalization: Normalization
     camera: CameraSpec
@@ -120,7 +120,7 @@ class PolicyModel:
     control_rate_hz: float
     descriptor_net: DenseDescriptorNet | None = None  # frozen network computing `des` (fixed / optimize)
     descriptor_model_path: Path | None = None
-    second_camera: CameraSpec | None = None  # `second_camera`: its fields come as "second/..." (ml.policy_data)
+    second_camera: CameraSpec | None = None  # `second_camera`: its fields come as "second/..." (ml.policies.data)
     int8_descriptor: tuple[Path, str] | None = None  # the int8 copy of the frozen network and its SHA-256
 
     def action(self, batch: dict[str, Tensor], o_robot: Tensor, state: LSTMState | None = None) -> Any:
@@ -165,7 +165,7 @@ def save_policy(model: PolicyModel, path: Path) -> Path:
 
 def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
     """Load a file written by `save_policy`; clear errors for anything else."""
-    from ml.policy_builders import build_policy_parts  # the builders import every representation
+    from ml.policies.builders import build_policy_parts  # the builders import every representation
 
     if not path.is_file():
         raise PolicyFileError(f"no policy at {path}")
@@ -217,7 +217,7 @@ def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
 
 def int8_descriptor_net(model: PolicyModel) -> Int8DescriptorNet:
     """The int8 copy of the policy's frozen descriptor network (`precision="int8"`), checked against its hash."""
-    from ml.descriptor_int8 import Int8DescriptorNet
+    from ml.descriptors.int8 import Int8DescriptorNet
 
     if model.descriptor_net is None:
         raise PolicyFileError("precision 'int8' runs a frozen descriptor network; this policy has none")
@@ -239,7 +239,7 @@ class Policy:
 
     The LSTM runs at its own rate (5 Hz on a 10 Hz loop): on its steps it picks a global setpoint, and the
     steps in between move towards it by linear interpolation. `last_keypoints` holds the keypoints of the last
-    decision (for display and replay). Given several models (an ensemble, `ml.policy_ensemble`), the camera images
+    decision (for display and replay). Given several models (an ensemble, `ml.policies.ensemble`), the camera images
     and descriptor images are computed once per decision and the members' actions are averaged; `last_keypoints`
     are the first member's.
     """
@@ -357,12 +357,12 @@ def _interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransfo
 
 
 def load_policy(path: Path, device: str = "cpu", precision: Precision = "float32") -> Policy:
-    """The runtime policy of a policy file or of an ensemble file (ml.policy_ensemble).
+    """The runtime policy of a policy file or of an ensemble file (ml.policies.ensemble).
 
     `precision="bfloat16"` runs a frozen descriptor network in bfloat16 (about twice as fast on CPUs with AMX or
     AVX-512 BF16; DD keypoints move by a fraction of a pixel); `"int8"` runs the int8 copy written beside the policy
-    (`ml.descriptor_int8`)."""
-    from ml.policy_ensemble import is_ensemble_file, load_ensemble_models  # the ensemble file names policy files
+    (`ml.descriptors.int8`)."""
+    from ml.policies.ensemble import is_ensemble_file, load_ensemble_models  # the ensemble file names policy files
 
     if is_ensemble_file(path):
         return Policy(load_ensemble_models(path, device), precision)
