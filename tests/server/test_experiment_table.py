@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +17,7 @@ from server.db.engine import Database
 from server.db.models import Evaluation, Job, JobStatus, Task
 from server.services import experiment_table as et
 from server.settings import Settings
-from tests.conftest import worker_env
+from tests.vmc_in_process import vmc
 
 SQLITE = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # rows only, no SQL of its own
 
@@ -151,13 +149,7 @@ def _table1(settings: Settings, results: Path) -> dict[str, Any]:
     # Two reach tasks: their rollouts last 10 s of simulation, a push task's 20 s (the page is the same code).
     args = ["--tasks", "reach_t,reach_tr", "--methods", "gt_3d", "--seeds", "1", "--demos", "2"]
     args += ["--steps", "20", "--rollouts", "2", "--test-seed", "1500", "--shards", "1", "--results", str(results)]
-    run = subprocess.run(
-        [sys.executable, "-m", "server.cli", "experiment", "table1", *args],
-        env=worker_env(settings),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    run = vmc(settings, "experiment", "table1", *args)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     summary: dict[str, Any] = json.loads(run.stdout.strip().splitlines()[-1])
     return summary
