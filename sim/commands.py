@@ -89,3 +89,25 @@ def robot_observation(X_WE: RigidTransform, R_WE_start: RotationMatrix, width_m:
     points_W = (X_WE.rotation().matrix() @ HAND_POINTS_E.T).T + X_WE.translation()
     relative = R_WE_start.inverse() @ X_WE.rotation()
     return np.concatenate([points_W.reshape(-1), rotation_vector(relative), [width_m]])
+
+
+@dataclass(frozen=True)
+class ExecutionNoise:
+    """Gaussian noise added to the setpoint that is executed while the recorded one stays the controller's.
+
+    Demonstrations recorded this way (DART, Laskey et al. 2017) visit the states next to the expert's path and show
+    the expert's correction from each, which a cloned policy needs once its own small errors take it off that path.
+    Zero standard deviations leave every command as it is.
+    """
+
+    translation_m: float = 0.0  # standard deviation per axis
+    rotation_deg: float = 0.0  # standard deviation per axis of the rotation vector
+
+    @property
+    def enabled(self) -> bool:
+        return self.translation_m > 0.0 or self.rotation_deg > 0.0
+
+    def perturb(self, X_WE_cmd: RigidTransform, rng: np.random.Generator) -> RigidTransform:
+        dp = rng.normal(0.0, self.translation_m, 3) if self.translation_m > 0.0 else np.zeros(3)
+        w = rng.normal(0.0, np.deg2rad(self.rotation_deg), 3) if self.rotation_deg > 0.0 else np.zeros(3)
+        return RigidTransform(rotation_from_vector(w) @ X_WE_cmd.rotation(), X_WE_cmd.translation() + dp)

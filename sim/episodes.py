@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from pydrake.math import RigidTransform
 
+from sim.commands import ExecutionNoise
 from sim.disturbances import Disturber, Push
 from sim.episode_store import EpisodeWriter
 from sim.experts import Controller
@@ -48,12 +49,16 @@ def run_episode(
     stop_when_done: bool = True,
     frame_extras: Callable[[], dict[str, Any]] | None = None,
     hold_after_done_s: float = 0.0,
+    execution_noise: ExecutionNoise | None = None,
 ) -> EpisodeResult:
     """Roll out `controller` from `config`; with `record_to`, write every step as an episode.
 
     `frame_extras`, called right after each action is chosen, adds keys to that step's frame (a policy's
     keypoints, say). With `stop_when_done`, the episode goes on for `hold_after_done_s` after the controller is
     done, so that a demonstration also shows holding still at the goal (within the time limit).
+
+    With `execution_noise`, each step executes the controller's setpoint plus noise while the frame records the
+    controller's own (DART-style demonstrations; the noise's generator is seeded from `seed`).
 
     Pushes stop once a demonstration's controller is done (it is about to stop). An episode run to the time
     limit (`stop_when_done=False`: a policy's evaluation, or the expert run as one) is pushed through the whole
@@ -62,6 +67,7 @@ def run_episode(
     task = sim.scenario.task
     started = time.perf_counter()
     disturber = Disturber(task.disturbances, seed)
+    noise_rng = np.random.default_rng([seed, 0x0D])  # apart from the pushes' stream
     controller.reset()
     render = bool(sim.cameras) and (record_to is not None or controller.uses_images)
     obs = sim.reset(config)
@@ -107,6 +113,8 @@ def run_episode(
             action = controller.select_action(obs)
             sim.apply_action(action)
             waiting.append((obs, sim.X_WE_cmd, sim.width_cmd, frame_extras() if frame_extras is not None else {}))
+            if execution_noise is not None and execution_noise.enabled:
+                sim.command_setpoint(execution_noise.perturb(sim.X_WE_cmd, noise_rng), sim.width_cmd)
             quiet = obs.time_s >= quiet_after or (stop_when_done and controller.done)
             push = None if quiet else disturber.maybe_push(obs.time_s, dt)
             if push is not None:

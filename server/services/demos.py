@@ -39,6 +39,16 @@ class GenerateDemosConfig(BaseModel):
     hold_after_done_s: float = Field(
         default=2.0, ge=0, le=600, description="Keep recording this long once the expert is done (holding still)."
     )
+    execution_noise_m: float = Field(
+        default=0.0,
+        ge=0,
+        le=0.02,
+        description="Standard deviation (per axis, metres) of noise added to each executed step while the expert's "
+        "own step is recorded: the demonstrations show corrections from beside the expert's path (DART).",
+    )
+    execution_noise_deg: float = Field(
+        default=0.0, ge=0, le=5, description="The same for the hand's rotation (degrees per axis)."
+    )
 
 
 @dataclass(frozen=True)
@@ -112,6 +122,7 @@ def _record_all(
     on_episode: Callable[[DemoProgress], None],
     should_stop: Callable[[], bool],
 ) -> dict[str, Any]:
+    from sim.commands import ExecutionNoise
     from sim.episode_store import remove_leftovers
     from sim.episodes import run_episode
     from sim.experts import expert_for
@@ -141,6 +152,7 @@ def _record_all(
             record_to=final,
             attrs={"episode_id": episode_id, "split": config.split, "source": "expert"},
             hold_after_done_s=config.hold_after_done_s,
+            execution_noise=ExecutionNoise(config.execution_noise_m, config.execution_noise_deg),
         )
         with db.write() as s:
             episode = s.get(Episode, episode_id)

@@ -85,3 +85,37 @@ def test_recording_with_render_processes_gives_the_same_episode(tmp_path: Path) 
             assert swapped.sum() <= 1e-4 * a.size, key
             a, b = np.where(swapped, -1, a), np.where(swapped, -1, b)
         np.testing.assert_array_equal(a, b, err_msg=key)
+
+
+def test_with_execution_noise_the_expert_is_recorded_correcting_from_where_the_noise_took_it(tmp_path: Path) -> None:
+    """DART-style demonstrations: each executed step is the expert's plus noise, while each frame records the
+    expert's own command for the state it saw, so the data shows corrections from beside the expert's path."""
+    from pydrake.math import RigidTransform
+
+    from sim.commands import ExecutionNoise, clamp_setpoint
+    from sim.objects import object_dimensions
+    from sim.task_runtime import reach_target
+
+    scenario = _scenario().model_copy(update={"render": False})
+    task = scenario.task.model_copy(
+        update={"disturbances": scenario.task.disturbances.model_copy(update={"enabled": False})}
+    )
+    sim = StationSim(scenario.model_copy(update={"task": task}))
+    config = configurations(task, "train", 5, 1)[0]
+    expert = expert_for(task, scenario.object_nominal_W)
+    clean = run_episode(sim, config, expert, seed=5, record_to=tmp_path / "clean.zarr", stop_when_done=False)
+    noise = ExecutionNoise(translation_m=0.004, rotation_deg=1.0)
+    noisy = run_episode(
+        sim, config, expert, seed=5, record_to=tmp_path / "noisy.zarr", stop_when_done=False, execution_noise=noise
+    )
+    assert clean.path is not None and noisy.path is not None
+    a, b = EpisodeReader(clean.path), EpisodeReader(noisy.path)
+    hand_a, hand_b = a.array("X_WE")[:, :3, 3], b.array("X_WE")[:, :3, 3]
+    assert np.abs(hand_a - hand_b).max() > 0.003  # the noise moved the hand off the clean path
+
+    height = object_dimensions(task.object)[2]
+    commands, poses, objects = b.array("X_WE_cmd"), b.array("X_WE"), b.array("ground_truth/X_WO")
+    for k in range(len(b)):  # every recorded command is the expert's, from the state recorded with it
+        X_WE, X_WO = RigidTransform(poses[k]), RigidTransform(objects[k])
+        expected = clamp_setpoint(X_WE, reach_target(X_WO, height), 0.0, scenario.controller).X_WE_cmd
+        np.testing.assert_allclose(commands[k][:3, 3], expected.translation(), atol=1e-6)
