@@ -2,7 +2,7 @@
 PYTHON ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
-CHECKED := server ml sim tests migrations/env.py docs/hooks
+CHECKED := server ml sim tests docs/hooks
 
 .PHONY: install run worker test lint typecheck docs bench-queue clean
 

@@ -17,7 +17,7 @@ from server.db.engine import Database
 from server.settings import Settings
 from server.startup import prepare
 
-WEB_DIR = Path(__file__).resolve().parents[2] / "web"
+WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 
 
 def create_app(settings: Settings, *, prepare_on_start: bool = True) -> FastAPI:

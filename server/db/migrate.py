@@ -8,14 +8,14 @@ from alembic import command
 from alembic.config import Config
 from sqlalchemy import Connection, Engine
 
-MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
+MIGRATIONS_DIR = Path(__file__).resolve().parents[1] / "migrations"
 MIGRATION_LOCK_KEY = 0x766D63  # "vmc": the PostgreSQL advisory lock that migrations take
 
 
 def alembic_config(url: str) -> Config:
     """An Alembic config pointing at the project's migrations and `url`."""
     if not (MIGRATIONS_DIR / "env.py").exists():
-        raise FileNotFoundError(f"migrations folder not found at {MIGRATIONS_DIR}; install with `pip install -e .`")
+        raise FileNotFoundError(f"migrations folder not found at {MIGRATIONS_DIR}; reinstall the package")
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
     cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))

@@ -30,7 +30,7 @@ def _bench_queue(cwd: Path) -> None:
 
 
 def _as_page_writes(value: float) -> str:
-    """`formatNumber` of web/pages/charts.js for a value of a few significant digits."""
+    """`formatNumber` of server/web/pages/charts.js for a value of a few significant digits."""
     short = float(f"{value:.4g}")
     return str(int(short)) if short.is_integer() else str(short)
 
