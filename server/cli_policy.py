@@ -222,7 +222,7 @@ def compare_table(db: Database, task: str, evaluations: list[Any], jobs: dict[in
 
 def store_table(db: Database, data_dir: Path, table: dict[str, Any]) -> dict[str, Any]:
     """Write the table as JSON and Markdown under `experiments/` and register both as artifacts."""
-    from server.db.models import Artifact
+    from server.services import artifacts
     from sim.atomic_io import atomic_write_bytes
 
     stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
@@ -237,16 +237,8 @@ def store_table(db: Database, data_dir: Path, table: dict[str, Any]) -> dict[str
     ids = {}
     with db.write() as s:
         for fmt, path in paths.items():
-            artifact = Artifact(
-                job_id=None,
-                kind="comparison",
-                path=str(path.relative_to(data_dir.resolve())),
-                size_bytes=path.stat().st_size,
-                meta={"task": table["task"], "format": fmt},
-            )
-            s.add(artifact)
-            s.flush()
-            ids[fmt] = artifact.id
+            meta = {"task": table["task"], "format": fmt}
+            ids[fmt] = artifacts.register(s, data_dir, path, "comparison", meta=meta).id
     return {"artifact_ids": ids, "paths": {k: str(v) for k, v in paths.items()}}
 
 

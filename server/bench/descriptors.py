@@ -98,17 +98,14 @@ def _heatmaps(
     from ml.descriptors.network import DenseDescriptorNet
     from server.api.app import create_app
     from server.db.engine import Database
-    from server.db.models import Artifact
+    from server.services import artifacts
 
     cfg = DescriptorTrainingConfig(preset="cpu", image_size=size, pretrained="none").resolve()
     model_path = settings.data_dir / "artifacts" / f"bench_model_{size[0]}x{size[1]}.pt"
     save_descriptor_model(DescriptorModel(net=DenseDescriptorNet(cfg.network()).eval(), config=cfg), model_path)
     db = Database.from_url(settings.resolved_database_url)
     with db.write() as s:
-        artifact = Artifact(kind="descriptor_model", path=str(model_path.relative_to(settings.data_dir.resolve())))
-        s.add(artifact)
-        s.flush()
-        model_id = artifact.id
+        model_id = artifacts.register(s, settings.data_dir, model_path, "descriptor_model").id
     ids = [i for i, _ in episodes]
     uncached, cached = [], []
     with TestClient(create_app(settings, prepare_on_start=False)) as client:

@@ -61,9 +61,9 @@ def register_untrained_model(db: Database, data_dir: Path, episode_ids: list[int
     from ml.descriptors.config import DescriptorTrainingConfig
     from ml.descriptors.model import DescriptorModel, save_descriptor_model
     from ml.descriptors.network import DenseDescriptorNet
-    from server.db.models import Artifact, JobStatus
+    from server.db.models import JobStatus
     from server.schemas.jobs import JobCreate
-    from server.services import jobs
+    from server.services import artifacts, jobs
 
     config = DescriptorTrainingConfig(
         image_size=(160, 120), backbone="resnet18", output_stride=8, pretrained="none", steps=1
@@ -77,20 +77,8 @@ def register_untrained_model(db: Database, data_dir: Path, episode_ids: list[int
     path.parent.mkdir(parents=True, exist_ok=True)
     save_descriptor_model(DescriptorModel(DenseDescriptorNet(config.network()), config.resolve()), path)
     with db.write() as s:
-        artifact = Artifact(
-            job_id=job_id,
-            kind="descriptor_model",
-            path=str(path.relative_to(root)),
-            size_bytes=path.stat().st_size,
-            meta={
-                "config": config.model_dump(mode="json"),
-                "train_episode_ids": episode_ids,
-                "held_out_episode_ids": [],
-            },
-        )
-        s.add(artifact)
-        s.flush()
-        return artifact.id, job_id
+        meta = {"config": config.model_dump(mode="json"), "train_episode_ids": episode_ids, "held_out_episode_ids": []}
+        return artifacts.register(s, root, path, "descriptor_model", job_id=job_id, meta=meta).id, job_id
 
 
 def explorer_world(root: Path, episodes: int = 2, seed: int = 3) -> ExplorerWorld:

@@ -11,13 +11,14 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete
 from sqlalchemy.dialects import postgresql, sqlite
 
 from server.db.base import utcnow
 from server.db.engine import Database
 from server.db.models import Artifact, Metric
 from server.queue import leases
+from server.services import artifacts
 from sim.atomic_io import atomic_open
 
 CHECKPOINTS_KEPT = 2
@@ -137,15 +138,8 @@ class JobContext:
             rels = [str(p.relative_to(self.data_dir)) for p in old]
             if rels:
                 session.execute(delete(Artifact).where(Artifact.job_id == self.job_id, Artifact.path.in_(rels)))
-            session.add(
-                Artifact(
-                    job_id=self.job_id,
-                    kind="checkpoint",
-                    path=str(path.relative_to(self.data_dir)),
-                    size_bytes=path.stat().st_size,
-                    meta={"step": step, "attempt": self.attempt},
-                )
-            )
+            meta = {"step": step, "attempt": self.attempt}
+            artifacts.register(session, self.data_dir, path, "checkpoint", job_id=self.job_id, meta=meta)
         return path
 
     def load_checkpoint(self) -> Any | None:
@@ -163,22 +157,8 @@ class JobContext:
 
         Registering the same file again (a resumed job repeating its last steps) updates that artifact's row.
         """
-        resolved = path.resolve()
-        if not resolved.is_relative_to(self.data_dir):
-            raise ValueError(f"artifact {path} is outside the data folder {self.data_dir}")
-        rel = str(resolved.relative_to(self.data_dir))
         with self.db.write() as session:
-            artifact = session.scalars(
-                select(Artifact).where(Artifact.job_id == self.job_id, Artifact.path == rel).order_by(Artifact.id)
-            ).first()
-            if artifact is None:
-                artifact = Artifact(job_id=self.job_id, path=rel)
-                session.add(artifact)
-            artifact.kind = kind
-            artifact.size_bytes = resolved.stat().st_size
-            artifact.meta = metadata or {}
-            session.flush()
-            return artifact.id
+            return artifacts.register(session, self.data_dir, path, kind, job_id=self.job_id, meta=metadata).id
 
     # -- what the worker calls -----------------------------------------------------------------------------
     def request_stop(self, reason: StopReason) -> None:

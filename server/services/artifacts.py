@@ -1,14 +1,49 @@
-"""Artifacts: lookup and safe resolution of their files inside the data folder."""
+"""Artifacts: the one place their rows are made, lookup, and safe resolution of their files inside the data folder."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.db.models import Artifact, Job, JobStatus
 from server.errors import InvalidInputError, NotFoundError
+
+
+def register(
+    session: Session,
+    data_dir: Path,
+    path: Path,
+    kind: str,
+    *,
+    job_id: int | None = None,
+    meta: dict[str, Any] | None = None,
+) -> Artifact:
+    """The row of the file at `path` (inside `data_dir`, stored relative to it), made or brought up to date.
+
+    A job registering the same file again (a resumed job repeating its last steps) updates that file's row, so a
+    file is one artifact of its job; files of no job always get a new row.
+    """
+    root = data_dir.resolve()
+    resolved = path.resolve()
+    if not resolved.is_relative_to(root):
+        raise ValueError(f"artifact {path} is outside the data folder {root}")
+    rel = str(resolved.relative_to(root))
+    artifact = None
+    if job_id is not None:
+        artifact = session.scalars(
+            select(Artifact).where(Artifact.job_id == job_id, Artifact.path == rel).order_by(Artifact.id)
+        ).first()
+    if artifact is None:
+        artifact = Artifact(job_id=job_id, path=rel)
+        session.add(artifact)
+    artifact.kind = kind
+    artifact.size_bytes = resolved.stat().st_size
+    artifact.meta = meta or {}
+    session.flush()
+    return artifact
 
 
 def get(session: Session, artifact_id: int) -> Artifact:

@@ -15,6 +15,7 @@ from typing import Any
 from server.db.engine import Database
 from server.db.models import Artifact
 from server.errors import InvalidInputError
+from server.services import artifacts
 from sim.atomic_io import atomic_write_json
 
 ARTIFACT_KIND = "descriptor_set"
@@ -69,12 +70,7 @@ def save_descriptor_set(
     meta["count"] = len(points)
     meta["descriptor_dim"] = dims.pop()
     with db.write() as s:
-        artifact = Artifact(
-            job_id=None, kind=ARTIFACT_KIND, path=str(path.relative_to(root)), size_bytes=path.stat().st_size, meta=meta
-        )
-        s.add(artifact)
-        s.flush()
-        return artifact.id
+        return artifacts.register(s, root, path, ARTIFACT_KIND, meta=meta).id
 
 
 def load_descriptor_set(db: Database, data_dir: Path, artifact_id: int) -> dict[str, Any]:
