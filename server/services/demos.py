@@ -18,7 +18,7 @@ from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
 from server.errors import InvalidInputError
 from server.schemas.common import MAX_ID
-from server.services import store_paths
+from server.services import episodes, store_paths
 from server.services import tasks as task_service
 from sim.scenario import ImageSize
 
@@ -174,17 +174,13 @@ def _episode_row(
     with db.write() as s:
         episode = s.scalars(select(Episode).where(Episode.store_path == rel)).first()
         if episode is None:
-            episode = Episode(
+            episode = episodes.add_row(
+                s,
                 task_id=task_id,
                 source=EpisodeSource.expert,
                 split=EpisodeSplit(config.split),
-                status=EpisodeStatus.recording,
                 store_path=rel,
-                object_x=object_config.x,
-                object_y=object_config.y,
-                object_yaw_deg=object_config.yaw_deg,
                 seed=config.seed + index,
+                **episodes.placement(object_config),
             )
-            s.add(episode)
-            s.flush()
         return episode.id, episode.status is EpisodeStatus.complete

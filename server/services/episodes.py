@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import shutil
 from pathlib import Path
+from typing import TypedDict
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -14,6 +15,7 @@ from server.errors import InvalidInputError, NotFoundError
 from server.schemas.episodes import EpisodeCreate, EpisodeUpdate
 from server.services import store_paths
 from server.services.paging import page
+from sim.task_runtime import ObjectConfig
 
 log = logging.getLogger("vmc.episodes")
 
@@ -49,15 +51,64 @@ def list_episodes(
     return page(session, query, offset, limit, Episode.id)
 
 
+class Placement(TypedDict):
+    """An object configuration as the row's columns."""
+
+    object_x: float
+    object_y: float
+    object_yaw_deg: float
+
+
+def placement(config: ObjectConfig) -> Placement:
+    """An object configuration as the row's columns."""
+    return Placement(object_x=config.x, object_y=config.y, object_yaw_deg=config.yaw_deg)
+
+
+def add_row(
+    session: Session,
+    *,
+    task_id: int,
+    source: EpisodeSource,
+    split: EpisodeSplit,
+    store_path: str,
+    status: EpisodeStatus = EpisodeStatus.recording,
+    seed: int | None = None,
+    success: bool | None = None,
+    frame_count: int = 0,
+    duration_s: float = 0.0,
+    object_x: float | None = None,
+    object_y: float | None = None,
+    object_yaw_deg: float | None = None,
+) -> Episode:
+    """The one place episode rows are made, for every source (expert, teleop, rollout, the API).
+
+    `store_path` is one that `store_paths` derived for that source: no row names a path a client chose.
+    """
+    episode = Episode(
+        task_id=task_id,
+        source=source,
+        split=split,
+        status=status,
+        store_path=store_path,
+        seed=seed,
+        success=success,
+        frame_count=frame_count,
+        duration_s=duration_s,
+        object_x=object_x,
+        object_y=object_y,
+        object_yaw_deg=object_yaw_deg,
+    )
+    session.add(episode)
+    session.flush()
+    return episode
+
+
 def create(session: Session, body: EpisodeCreate) -> Episode:
     """A new episode row; the server chooses its store path (`store_paths.api_episode`)."""
     task = session.get(Task, body.task_id)
     if task is None:
         raise InvalidInputError("task_id", f"no task with id {body.task_id}")
-    episode = Episode(**body.model_dump(), store_path=store_paths.api_episode(task.name))
-    session.add(episode)
-    session.flush()
-    return episode
+    return add_row(session, **body.model_dump(), store_path=store_paths.api_episode(task.name))
 
 
 def update(session: Session, episode_id: int, body: EpisodeUpdate) -> Episode:

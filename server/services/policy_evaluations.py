@@ -15,7 +15,7 @@ from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus, Evaluation, Rollout
 from server.errors import InvalidInputError
 from server.services import artifacts as artifact_service
-from server.services import store_paths
+from server.services import episodes, store_paths
 from server.services import tasks as task_service
 
 if TYPE_CHECKING:
@@ -109,23 +109,19 @@ def store_rollout(db: Database, data_dir: Path, plan: ShardPlan, record: Rollout
     with db.write() as s:
         episode_id = None
         if record.path is not None:
-            episode = Episode(
+            episode_id = episodes.add_row(
+                s,
                 task_id=plan.task_id,
                 source=EpisodeSource.policy,
                 split=EpisodeSplit.test,
+                store_path=store_paths.rollout_episode(plan.task, plan.evaluation_id, record.index),
                 status=EpisodeStatus.complete,
+                seed=record.seed,
                 success=record.success,
                 frame_count=record.steps,
                 duration_s=record.sim_time_s,
-                store_path=store_paths.rollout_episode(plan.task, plan.evaluation_id, record.index),
-                object_x=record.config.x,
-                object_y=record.config.y,
-                object_yaw_deg=record.config.yaw_deg,
-                seed=record.seed,
-            )
-            s.add(episode)
-            s.flush()
-            episode_id = episode.id
+                **episodes.placement(record.config),
+            ).id
         rollout = Rollout(
             evaluation_id=plan.evaluation_id,
             index=record.index,

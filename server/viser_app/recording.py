@@ -16,7 +16,7 @@ from typing import Any
 
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
-from server.services import store_paths
+from server.services import episodes, store_paths
 from server.services import tasks as task_service
 from sim.episode_store import EpisodeWriter
 from sim.recorder import camera_attrs
@@ -87,20 +87,15 @@ class TeleopRecorder:
             raise RuntimeError("recording needs a database task row")
         rel = store_paths.teleop_episode(task.name)
         with self.db.write() as s:
-            row = Episode(
+            episode_id = episodes.add_row(
+                s,
                 task_id=task.task_id,
                 source=EpisodeSource.teleop,
                 split=EpisodeSplit.train,
-                status=EpisodeStatus.recording,
                 store_path=rel,
-                object_x=config.x,
-                object_y=config.y,
-                object_yaw_deg=config.yaw_deg,
                 seed=seed,
-            )
-            s.add(row)
-            s.flush()
-            episode_id = row.id
+                **episodes.placement(config),
+            ).id
         attrs = {
             "task": task.config.kind,
             "object_config": config.as_dict(),
