@@ -3,7 +3,7 @@
 - reach: static feedback, the setpoint is the target (the per-step clamps shape the motion);
 - push box: dynamic state feedback, a phase machine (approach, push, retreat) with an integral of the box's yaw
   that squares it again after disturbances;
-- push plate: static state feedback, a function of the current plate and hand positions only.
+- push plate: static state feedback, a function of the current plate and hand positions (and the hand's start pose).
 Each 10 Hz setpoint is tracked as a ramp over its control period (`ControllerConfig.setpoint_ramp`): the hand moves
 at constant speed and a pushed object moves with it. Both push experts take small steps where precision matters
 (tuned when a step ran as a ~30 ms burst that struck the object, which slid on).
@@ -50,7 +50,7 @@ BOX_RETREAT_STEPS = 5
 
 # Push plate
 GOAL_TOL_M = 0.004  # plate centre this close to the goal: stop (the success threshold is 1 cm)
-BACKOFF_M = 0.01  # once there, the hand backs off this far from the rim
+HOME_TOL_M = 0.01  # the hand counts as back at its start pose within this
 ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while circling the plate: rim + finger + 1.5 cm
 ORBIT_STEP_M = 0.015  # arc length per step while circling
 ORBIT_MAX_BEARING_RAD = np.deg2rad(120.0)  # circle round at most this far; beyond, go over the plate
@@ -206,8 +206,11 @@ class PushPlateExpert:
     """Push the plate's centre onto the goal with the closed fingers' flat face (static state feedback).
 
     With e = goal - plate, d = |e| and u = e / d, the hand's face normal is u and its place is behind the plate on
-    the line through it. The action is a function of the current plate and hand positions only, by region:
-    - plate within `GOAL_TOL_M` of the goal: back off from the rim and hold; `done` after `SETTLE_STEPS` such steps;
+    the line through it. The action is a function of the current plate and hand positions (and of the hand's start
+    pose, the same in every episode) only, by region:
+    - plate within `GOAL_TOL_M` of the goal: go back to the hand's start pose (the same in every episode), straight
+      up first, and hold there; `done` once there for `SETTLE_STEPS` steps. A plate pushed off the goal afterwards
+      is then pushed back from where every demonstration starts, not from wherever the last push left the hand;
     - hand low and on the push line: push, advancing `push_step(d)` per step and at most that far past the contact
       point; steps shrink with d (a step run as a burst strikes the plate, which slides on about three times the
       hand's travel past contact);
@@ -223,26 +226,32 @@ class PushPlateExpert:
         self.radius = object_dimensions(task.object)[0] / 2.0
         self.contact = self.radius + FINGER_HALF_M  # hand-to-centre distance when the fingers touch the rim
         self.goal = np.asarray(push_goal_W(task, nominal_W))
-        self.done = False
-        self._settled = 0
+        self.reset()
 
     def reset(self) -> None:
         self.done = False
         self._settled = 0
+        self._home: RigidTransform | None = None  # the hand's pose at the episode's first step
 
     def select_action(self, obs: Observation) -> np.ndarray:
+        if self._home is None:
+            self._home = obs.X_WE
         plate = obs.X_WO.translation()[:2]
         hand = obs.X_WE.translation()
         low = hand[2] < PUSH_HEIGHT_M + LOW_TOL_M
         to_goal = self.goal - plate
         dist = float(np.linalg.norm(to_goal))
         if dist < GOAL_TOL_M:
-            # There: the push line is ill-defined this close, so back off radially, keeping the hand's yaw.
-            self._settled += 1
+            # There (the push line is ill-defined this close): straight up clear of the plate, then home.
+            home = self._home.translation()
+            at_home = float(np.linalg.norm(hand - home)) < HOME_TOL_M
+            self._settled = self._settled + 1 if at_home else 0
             self.done = self._settled >= SETTLE_STEPS
-            away = _unit(hand[:2] - plate)
-            goal = np.array([*(plate + (self.contact + BACKOFF_M) * away), PUSH_HEIGHT_M if low else hand[2]])
-            return action_from_setpoint(obs.X_WE, down_pose(goal, hand_yaw(obs.X_WE)), 0.0)
+            if hand[2] < SAFE_HEIGHT_M - LOW_TOL_M:
+                return action_from_setpoint(
+                    obs.X_WE, down_pose(np.array([*hand[:2], SAFE_HEIGHT_M]), hand_yaw(obs.X_WE)), 0.0
+                )
+            return action_from_setpoint(obs.X_WE, self._home, 0.0)
         self._settled = 0
         self.done = False
         u = to_goal / dist
@@ -277,11 +286,6 @@ class PushPlateExpert:
 def push_step(dist_m: float) -> float:
     """How far the hand advances per push step, and at most past the contact point, `dist_m` from the goal."""
     return float(np.clip(dist_m / PUSH_STEP_DIVISOR, PUSH_STEP_MIN_M, PUSH_STEP_MAX_M))
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v / n if n > 1e-9 else np.array([-1.0, 0.0])
 
 
 def hand_yaw(X_WE: RigidTransform) -> float:

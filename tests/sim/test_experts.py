@@ -52,13 +52,16 @@ def test_the_expert_succeeds_on_train_configurations(task: str) -> None:
 
 
 def test_the_plate_expert_is_static_state_feedback() -> None:
-    # The same observation gives the same action, whatever the expert saw before: a fresh expert replays it.
+    # The same observation gives the same action, whatever the expert saw before: a fresh expert replays it. The
+    # one thing it keeps is the hand's start pose (where it returns once the plate is there), the same in every
+    # episode: the fresh expert sees the first step first, as in any episode.
     scenario = scenario_for_task("push_plate", render=False)
     recorder = Recorder(PushPlateExpert(scenario.task, scenario.object_nominal_W))
     config = configurations(scenario.task, "train", seed=0, count=1)[0]
     result = run_episode(StationSim(scenario), config, recorder, seed=0)
     assert result.outcome.success and len(recorder.seen) > 20
     fresh = PushPlateExpert(scenario.task, scenario.object_nominal_W)
+    fresh.select_action(recorder.seen[0][0])
     for obs, action in recorder.seen[::-1]:
         np.testing.assert_allclose(fresh.select_action(obs), action, atol=1e-12)
 
@@ -129,3 +132,25 @@ def test_the_box_expert_holds_still_after_its_retreat() -> None:
     assert result.outcome.success and result.termination == "time_limit"
     hands = np.array([obs.X_WE.translation() for obs, _ in recorder.seen[-30:]])
     assert np.ptp(hands, axis=0).max() < 0.005, "the hand keeps moving after the retreat"
+
+
+def test_the_plate_expert_returns_the_hand_to_its_start_once_the_plate_is_there() -> None:
+    """Once the plate is on the goal the hand goes back to where every episode starts and holds there, so a plate
+    pushed away afterwards is pushed back from a state every demonstration begins in."""
+    scenario = scenario_for_task("push_plate", render=False)
+    task = scenario.task.model_copy(
+        update={"disturbances": scenario.task.disturbances.model_copy(update={"enabled": False})}
+    )
+    scenario = scenario.model_copy(update={"task": task})
+    config = configurations(scenario.task, "train", seed=0, count=1)[0]
+    recorder = Recorder(expert_for(scenario.task, scenario.object_nominal_W))
+    result = run_episode(StationSim(scenario), config, recorder, seed=0, stop_when_done=False)
+    assert result.outcome.success
+    start = recorder.seen[0][0].X_WE
+    last = recorder.seen[-1][0].X_WE
+    assert np.linalg.norm(last.translation() - start.translation()) < 0.01
+    assert np.rad2deg((start.rotation().inverse() @ last.rotation()).ToAngleAxis().angle()) < 2.0
+    lowest_after_goal = min(
+        obs.X_WE.translation()[2] for obs, _ in recorder.seen[-30:]
+    )  # it held there, high above the plate
+    assert lowest_after_goal > 0.2
