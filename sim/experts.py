@@ -55,6 +55,8 @@ ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while circling the plate: rim 
 ORBIT_STEP_M = 0.015  # arc length per step while circling
 ORBIT_MAX_BEARING_RAD = np.deg2rad(120.0)  # circle round at most this far; beyond, go over the plate
 DESCEND_TOL_M = 0.015
+GLIDE_SLOPE = 2.5  # height per horizontal distance on the way down to the ready point: over the rim (2.5 cm from it)
+# the finger tips stay a centimetre above the plate
 PUSH_LINE_TOL_M = 0.012  # the face is 4 cm wide: within this of the push line the contact stays on it
 # A struck plate slides about 3x the hand's travel past contact (up to ~5 cm at full speed): step = d / 6
 PUSH_STEP_DIVISOR, PUSH_STEP_MIN_M, PUSH_STEP_MAX_M = 6.0, 0.0015, 0.02
@@ -216,7 +218,7 @@ class PushPlateExpert:
       hand's travel past contact);
     - hand low, beside or behind the plate: circle it at `ORBIT_RADIUS_M` towards the push line;
     - hand low in front of the plate (between it and the goal): lift to `SAFE_HEIGHT_M`;
-    - hand high: fly to above the push line's orbit point, then descend.
+    - hand high: fly towards the push line's orbit point, down a steep glide slope onto it.
     """
 
     uses_images = False
@@ -263,9 +265,11 @@ class PushPlateExpert:
         """The hand's next position for a plate `dist` from the goal in direction `u`."""
         ready_xy = plate - ORBIT_RADIUS_M * u
         if not low:
-            if float(np.linalg.norm(hand[:2] - ready_xy)) < DESCEND_TOL_M:
-                return np.array([*ready_xy, PUSH_HEIGHT_M])
-            return np.array([*ready_xy, max(SAFE_HEIGHT_M, hand[2])])
+            # Down a glide slope onto the ready point: the height asked for falls with the distance still to go,
+            # so the approach is a continuous function of the hand's position (no height switch to imitate).
+            d = float(np.linalg.norm(hand[:2] - ready_xy))
+            glide = PUSH_HEIGHT_M + GLIDE_SLOPE * max(0.0, d - DESCEND_TOL_M)
+            return np.array([*ready_xy, min(glide, max(SAFE_HEIGHT_M, hand[2]))])
         rel = hand[:2] - plate
         behind = -float(np.dot(rel, u))  # how far behind the centre the hand is, along the push line
         lateral = _cross(u, rel)  # signed distance of the hand from the push line
