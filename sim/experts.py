@@ -43,7 +43,8 @@ BOX_SLOW_ZONE_M = 0.03
 BOX_YAW_KP, BOX_YAW_KI = 0.5, 0.5  # finger-line yaw = -(KP yaw + KI integral of yaw), 1/s for KI
 BOX_YAW_I_MAX = np.deg2rad(5.0)  # anti-windup bound of the yaw integral (rad s)
 BOX_LINE_YAW_MAX_RAD = np.deg2rad(10.0)
-BOX_FINISH_MARGIN_M = 0.01  # push until the centre is this far past the finish line
+BOX_FINISH_MARGIN_M = 0.03  # push until the centre is this far past the finish line (a cloned policy that stops
+# a centimetre early still crosses it)
 BOX_YAW_DONE_RAD = np.deg2rad(1.0)  # and the box square to within this (the success threshold is 2 deg)
 BOX_RETREAT_STEP_M = 0.01
 BOX_RETREAT_STEPS = 5
