@@ -50,17 +50,18 @@ BOX_RETREAT_STEP_M = 0.01
 BOX_RETREAT_STEPS = 5
 
 # Push plate
-GOAL_TOL_M = 0.004  # plate centre this close to the goal: stop (the success threshold is 1 cm)
-HOME_TOL_M = 0.01  # the hand counts as back at its start pose within this
-ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while circling the plate: rim + finger + 1.5 cm
-ORBIT_STEP_M = 0.015  # arc length per step while circling
-ORBIT_MAX_BEARING_RAD = np.deg2rad(120.0)  # circle round at most this far; beyond, go over the plate
+GOAL_TOL_M = 0.004  # plate centre this close to the goal and the hand still: done (the success threshold is 1 cm)
+ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while going round the plate: rim + finger + 1.5 cm
+ORBIT_STEP_M = 0.012  # arc length per step going round (about the 4 degree per-step turn of the hand)
+RADIAL_STEP_M = 0.01  # the most the hand-to-centre distance changes per step
+PUSH_CONE_RAD = np.deg2rad(30.0)  # pushing fades out this far off the push line, going round takes over
+PUSH_GAIN, PUSH_STEP_MAX_M = 0.5, 0.02  # push depth past contact: this fraction of the distance to go, at most this
+BEARING_FADE_M = 0.015  # closer than this to the goal, the push line is ill-defined: stop going round
+STILL_M = 0.002  # the hand moving less than this per step counts as still
+PLATE_YAW_LIMIT_RAD = np.deg2rad(150.0)  # the hand's yaw from its start stays within this (the wrist turns 175 deg)
 DESCEND_TOL_M = 0.015
 GLIDE_SLOPE = 2.5  # height per horizontal distance on the way down to the ready point: over the rim (2.5 cm from it)
 # the finger tips stay a centimetre above the plate
-PUSH_LINE_TOL_M = 0.012  # the face is 4 cm wide: within this of the push line the contact stays on it
-# A struck plate slides about 3x the hand's travel past contact (up to ~5 cm at full speed): step = d / 6
-PUSH_STEP_DIVISOR, PUSH_STEP_MIN_M, PUSH_STEP_MAX_M = 6.0, 0.0015, 0.02
 
 
 class Controller(Protocol):
@@ -206,20 +207,20 @@ class PushBoxExpert:
 
 
 class PushPlateExpert:
-    """Push the plate's centre onto the goal with the closed fingers' flat face (static state feedback).
+    """Push the plate's centre onto the goal with the closed fingers, as one continuous function of the state.
 
-    With e = goal - plate, d = |e| and u = e / d, the hand's face normal is u and its place is behind the plate on
-    the line through it. The action is a function of the current plate and hand positions (and of the hand's start
-    pose, the same in every episode) only, by region:
-    - plate within `GOAL_TOL_M` of the goal: go back to the hand's start pose (the same in every episode), straight
-      up first, and hold there; `done` once there for `SETTLE_STEPS` steps. A plate pushed off the goal afterwards
-      is then pushed back from where every demonstration starts, not from wherever the last push left the hand;
-    - hand low and on the push line: push, advancing `push_step(d)` per step and at most that far past the contact
-      point; steps shrink with d (a step run as a burst strikes the plate, which slides on about three times the
-      hand's travel past contact);
-    - hand low, beside or behind the plate: circle it at `ORBIT_RADIUS_M` towards the push line;
-    - hand low in front of the plate (between it and the goal): lift to `SAFE_HEIGHT_M`;
-    - hand high: fly towards the push line's orbit point, down a steep glide slope onto it.
+    With e = goal - plate, d = |e| and u = e / d, the hand's bearing b is its angle round the plate from the push
+    line's back (0: right behind the plate, opposite the goal) and r its distance from the plate's centre. The
+    fingers always face the plate's centre, so a push moves the plate away from the hand:
+    - hand high (the start): fly towards the ready point `ORBIT_RADIUS_M` behind the plate, down a steep glide slope
+      onto it (the height asked for falls with the distance still to go);
+    - hand low: the bearing goes towards 0 by up to `ORBIT_STEP_M` of arc per step, and r towards a blend of
+      contact minus the push depth (on the push line) and `ORBIT_RADIUS_M` (off it), by how far off the line the
+      hand is (`PUSH_CONE_RAD`). Near the goal (`BEARING_FADE_M`), where the push line turns with every millimetre,
+      the hand stops going round and pushes where it is; the push depth falls with d, so at the goal the hand
+      rests against the rim. A plate pushed away is followed from wherever the hand is.
+    No region switches beyond high/low: a cloned policy has no decision boundary to average across.
+    `done` once the plate is within `GOAL_TOL_M` of the goal and the hand still for `SETTLE_STEPS` steps.
     """
 
     uses_images = False
@@ -234,63 +235,46 @@ class PushPlateExpert:
     def reset(self) -> None:
         self.done = False
         self._settled = 0
-        self._home: RigidTransform | None = None  # the hand's pose at the episode's first step
+        self._last_hand: np.ndarray | None = None
 
     def select_action(self, obs: Observation) -> np.ndarray:
-        if self._home is None:
-            self._home = obs.X_WE
         plate = obs.X_WO.translation()[:2]
         hand = obs.X_WE.translation()
-        low = hand[2] < PUSH_HEIGHT_M + LOW_TOL_M
         to_goal = self.goal - plate
         dist = float(np.linalg.norm(to_goal))
-        if dist < GOAL_TOL_M:
-            # There (the push line is ill-defined this close): straight up clear of the plate, then home.
-            home = self._home.translation()
-            at_home = float(np.linalg.norm(hand - home)) < HOME_TOL_M
-            self._settled = self._settled + 1 if at_home else 0
-            self.done = self._settled >= SETTLE_STEPS
-            if hand[2] < SAFE_HEIGHT_M - LOW_TOL_M:
-                return action_from_setpoint(
-                    obs.X_WE, down_pose(np.array([*hand[:2], SAFE_HEIGHT_M]), hand_yaw(obs.X_WE)), 0.0
-                )
-            return action_from_setpoint(obs.X_WE, self._home, 0.0)
-        self._settled = 0
-        self.done = False
-        u = to_goal / dist
-        yaw = _nearest_half_turn(float(np.arctan2(u[1], u[0])) - np.pi / 2.0, hand_yaw(obs.X_WE))
-        goal = self._setpoint(plate, u, dist, hand, low)
-        return action_from_setpoint(obs.X_WE, down_pose(goal, yaw), 0.0)
+        rel = hand[:2] - plate
+        # At the goal itself the push line is undefined: take the one through the hand.
+        u = to_goal / dist if dist > 1e-6 else -rel / max(float(np.linalg.norm(rel)), 1e-9)
+        still = self._last_hand is not None and float(np.linalg.norm(hand - self._last_hand)) < STILL_M
+        self._last_hand = hand.copy()
+        self._settled = self._settled + 1 if dist < GOAL_TOL_M and still else 0
+        self.done = self._settled >= SETTLE_STEPS
+        goal_xy, face = self._setpoint(plate, u, dist, hand)
+        yaw = _nearest_half_turn(float(np.arctan2(face[1], face[0])) - np.pi / 2.0, hand_yaw(obs.X_WE))
+        yaw = float(np.clip(yaw, -PLATE_YAW_LIMIT_RAD, PLATE_YAW_LIMIT_RAD))  # going round must not wind the wrist up
+        return action_from_setpoint(obs.X_WE, down_pose(goal_xy, yaw), 0.0)
 
-    def _setpoint(self, plate: np.ndarray, u: np.ndarray, dist: float, hand: np.ndarray, low: bool) -> np.ndarray:
-        """The hand's next position for a plate `dist` from the goal in direction `u`."""
-        ready_xy = plate - ORBIT_RADIUS_M * u
-        if not low:
-            # Down a glide slope onto the ready point: the height asked for falls with the distance still to go,
-            # so the approach is a continuous function of the hand's position (no height switch to imitate).
+    def _setpoint(
+        self, plate: np.ndarray, u: np.ndarray, dist: float, hand: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The hand's next position, and the direction its fingers face (towards the plate's centre)."""
+        if hand[2] >= PUSH_HEIGHT_M + LOW_TOL_M:
+            ready_xy = plate - ORBIT_RADIUS_M * u
             d = float(np.linalg.norm(hand[:2] - ready_xy))
             glide = PUSH_HEIGHT_M + GLIDE_SLOPE * max(0.0, d - DESCEND_TOL_M)
-            return np.array([*ready_xy, min(glide, max(SAFE_HEIGHT_M, hand[2]))])
+            return np.array([*ready_xy, min(glide, max(SAFE_HEIGHT_M, hand[2]))]), u
         rel = hand[:2] - plate
-        behind = -float(np.dot(rel, u))  # how far behind the centre the hand is, along the push line
-        lateral = _cross(u, rel)  # signed distance of the hand from the push line
-        if abs(lateral) < PUSH_LINE_TOL_M and behind > self.radius:
-            step = push_step(dist)
-            along = max(self.contact - step, behind - step)
-            return np.array([*(plate - along * u), PUSH_HEIGHT_M])
-        bearing = float(np.arctan2(lateral, behind))  # 0: on the push line, behind the plate
-        if abs(bearing) < ORBIT_MAX_BEARING_RAD:
-            r = float(np.hypot(behind, lateral))
-            r_next = r + float(np.clip(ORBIT_RADIUS_M - r, -ORBIT_STEP_M, ORBIT_STEP_M))
-            b = bearing - float(np.clip(bearing, -ORBIT_STEP_M / r_next, ORBIT_STEP_M / r_next))
-            xy = plate + r_next * (-np.cos(b) * u + np.sin(b) * _perp(u))
-            return np.array([*xy, PUSH_HEIGHT_M])
-        return np.array([hand[0], hand[1], SAFE_HEIGHT_M])  # in front of the plate: up, then over it
-
-
-def push_step(dist_m: float) -> float:
-    """How far the hand advances per push step, and at most past the contact point, `dist_m` from the goal."""
-    return float(np.clip(dist_m / PUSH_STEP_DIVISOR, PUSH_STEP_MIN_M, PUSH_STEP_MAX_M))
+        r = max(float(np.linalg.norm(rel)), 1e-6)
+        bearing = float(np.arctan2(_cross(-u, rel), float(np.dot(-u, rel))))
+        turn = float(np.clip(bearing, -ORBIT_STEP_M / r, ORBIT_STEP_M / r)) * min(1.0, dist / BEARING_FADE_M)
+        bearing_next = bearing - turn
+        on_line = max(0.0, 1.0 - abs(bearing) / PUSH_CONE_RAD)
+        push = min(PUSH_GAIN * dist, PUSH_STEP_MAX_M)
+        r_goal = on_line * (self.contact - push) + (1.0 - on_line) * ORBIT_RADIUS_M
+        r_next = r + float(np.clip(r_goal - r, -RADIAL_STEP_M, RADIAL_STEP_M))
+        c, s = np.cos(bearing_next), np.sin(bearing_next)
+        out = np.array([-u[0] * c + u[1] * s, -u[0] * s - u[1] * c])  # -u turned by the new bearing
+        return np.array([*(plate + r_next * out), PUSH_HEIGHT_M]), -out
 
 
 def hand_yaw(X_WE: RigidTransform) -> float:
@@ -302,11 +286,6 @@ def hand_yaw(X_WE: RigidTransform) -> float:
 def _nearest_half_turn(yaw: float, reference: float) -> float:
     """`yaw` plus a multiple of pi, nearest `reference`: the symmetric fingers work the same after a half turn."""
     return float(reference + (yaw - reference + np.pi / 2.0) % np.pi - np.pi / 2.0)
-
-
-def _perp(u: np.ndarray) -> np.ndarray:
-    """`u` turned by +90 degrees about world z."""
-    return np.array([-u[1], u[0]])
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> float:

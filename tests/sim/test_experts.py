@@ -52,16 +52,13 @@ def test_the_expert_succeeds_on_train_configurations(task: str) -> None:
 
 
 def test_the_plate_expert_is_static_state_feedback() -> None:
-    # The same observation gives the same action, whatever the expert saw before: a fresh expert replays it. The
-    # one thing it keeps is the hand's start pose (where it returns once the plate is there), the same in every
-    # episode: the fresh expert sees the first step first, as in any episode.
+    # The same observation gives the same action, whatever the expert saw before: a fresh expert replays it.
     scenario = scenario_for_task("push_plate", render=False)
     recorder = Recorder(PushPlateExpert(scenario.task, scenario.object_nominal_W))
     config = configurations(scenario.task, "train", seed=0, count=1)[0]
     result = run_episode(StationSim(scenario), config, recorder, seed=0)
     assert result.outcome.success and len(recorder.seen) > 20
     fresh = PushPlateExpert(scenario.task, scenario.object_nominal_W)
-    fresh.select_action(recorder.seen[0][0])
     for obs, action in recorder.seen[::-1]:
         np.testing.assert_allclose(fresh.select_action(obs), action, atol=1e-12)
 
@@ -134,23 +131,39 @@ def test_the_box_expert_holds_still_after_its_retreat() -> None:
     assert np.ptp(hands, axis=0).max() < 0.005, "the hand keeps moving after the retreat"
 
 
-def test_the_plate_expert_returns_the_hand_to_its_start_once_the_plate_is_there() -> None:
-    """Once the plate is on the goal the hand goes back to where every episode starts and holds there, so a plate
-    pushed away afterwards is pushed back from a state every demonstration begins in."""
+def test_the_plate_experts_action_is_a_continuous_function_of_the_state() -> None:
+    """Nearby states get nearby actions, everywhere round the plate: a cloned policy has no decision boundary to
+    average across (a region switch made one hover just off it, or push the plate away after reaching the goal)."""
+    from pydrake.math import RigidTransform
+
+    from sim.experts import PUSH_HEIGHT_M, down_pose
+
     scenario = scenario_for_task("push_plate", render=False)
-    task = scenario.task.model_copy(
-        update={"disturbances": scenario.task.disturbances.model_copy(update={"enabled": False})}
-    )
-    scenario = scenario.model_copy(update={"task": task})
-    config = configurations(scenario.task, "train", seed=0, count=1)[0]
-    recorder = Recorder(expert_for(scenario.task, scenario.object_nominal_W))
-    result = run_episode(StationSim(scenario), config, recorder, seed=0, stop_when_done=False)
-    assert result.outcome.success
-    start = recorder.seen[0][0].X_WE
-    last = recorder.seen[-1][0].X_WE
-    assert np.linalg.norm(last.translation() - start.translation()) < 0.01
-    assert np.rad2deg((start.rotation().inverse() @ last.rotation()).ToAngleAxis().angle()) < 2.0
-    lowest_after_goal = min(
-        obs.X_WE.translation()[2] for obs, _ in recorder.seen[-30:]
-    )  # it held there, high above the plate
-    assert lowest_after_goal > 0.2
+    expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
+    goal = expert.goal
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(400):
+        plate = goal + rng.uniform(-0.15, 0.15, 2)
+        angle, radius = rng.uniform(-np.pi, np.pi), rng.uniform(0.13, 0.2)
+        hand = np.array([*(plate + radius * np.array([np.cos(angle), np.sin(angle)])), PUSH_HEIGHT_M])
+        back = -(goal - plate) / np.linalg.norm(goal - plate)
+        if float(np.dot(back, hand[:2] - plate)) < -0.98 * radius:
+            continue  # right in front of the plate either way round is as good: the one place it must choose
+        yaw = rng.uniform(-1.0, 1.0)
+        nudge = rng.normal(0.0, 1.0, 3) * np.array([1.0, 1.0, 0.2])
+        nudge *= 0.001 / np.linalg.norm(nudge)  # 1 mm away
+        actions = []
+        for h in (hand, hand + nudge):
+            obs = Observation(
+                time_s=0.0,
+                q=np.zeros(7),
+                gripper_width_m=0.0,
+                X_WE=down_pose(h, yaw),
+                o_robot=np.zeros(13),
+                X_WO=RigidTransform([*plate, 0.01]),
+            )
+            expert.reset()
+            actions.append(expert.select_action(obs))
+        worst = max(worst, float(np.linalg.norm(actions[0][:3] - actions[1][:3])))
+    assert worst < 0.006, f"a 1 mm change of the hand moved the commanded step by {worst * 1000:.1f} mm"
