@@ -1,4 +1,4 @@
-"""Sampling the descriptor set {d_i}, i = 1..P, from one masked reference descriptor image (PAPER: P = 16)."""
+"""Sampling the descriptor set {d_i}, i = 1..P, from one masked reference descriptor image (the paper: P = 16)."""
 
 from __future__ import annotations
 

@@ -38,7 +38,7 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
         # 0.02 and no erosion (README, Measured).
         "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.05, "reference_erosion": 1, "exclude_robot": True},
     },
-    # PAPER.md: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
+    # The paper: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
     # 200k steps. The loss weights are the cpu preset's: the paper's (1 m = 0.1 rad = 1 m) on our 10 Hz per-step
     # actions leave a 2 mm translation error ~7500 times lighter than 1 degree of rotation, and a push_plate gt_3d
     # MLP trained with them reached 0/20 (ml/policies/targets.py).
@@ -51,7 +51,7 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
 
 
 class NoiseConfig(BaseModel):
-    """Noise augmentation of the hand pose and gripper width, keeping the global setpoint (PAPER: Table II)."""
+    """Noise augmentation of the hand pose and gripper width, keeping the global setpoint (paper, Table II)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 

@@ -15,13 +15,14 @@ METHODS = ("gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e")
 # Methods that never look at a camera image: their demonstrations need not be rendered.
 IMAGE_FREE = frozenset({"gt_3d"})
 DESCRIPTOR_METHODS = frozenset({"dd_2d", "dd_3d"})
-# PAPER.md, "Simulation tasks": push box needs an LSTM (a dynamic expert), an MLP suffices elsewhere.
+# The paper (Florence et al., RA-L 2019), "Simulation tasks": push box needs an LSTM (a dynamic expert), an
+# MLP suffices elsewhere.
 PAPER_POLICY = {"push_box": "lstm"}
 DEFAULT_POLICY = "mlp"
 # The held-out loss keeps two demonstrations out of training; a run on fewer keeps at least one for training.
 HELD_OUT = 2
 
-# PAPER.md, Table I (success %, simulation); None where the paper reports no number.
+# Florence et al. 2019 (RA-L), Table I (success %, simulation); None where the paper reports no number.
 PAPER_TABLE1: dict[str, dict[str, float | None]] = {
     "gt_3d": {"reach_t": 100.0, "reach_tr": 100.0, "push_box": 100.0, "push_plate": 90.5},
     "gt_2d": {"reach_t": 94.1, "reach_tr": 95.6, "push_box": 100.0, "push_plate": 92.0},
@@ -264,7 +265,7 @@ def render_page(runs: Sequence[CellRun], tasks: Sequence[str], methods: Sequence
         "",
         "Success % over the test configurations with the task's disturbances, policy seeds pooled, 95 % Wilson "
         "interval in brackets, then successes/rollouts, demonstrations, each seed's success map and the paper's "
-        "Table I number (PAPER.md).",
+        "Table I number (Florence, Manuelli, Tedrake, RA-L 2019).",
         "",
         table_markdown(runs, tasks, methods),
         "",
