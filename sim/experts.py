@@ -3,10 +3,10 @@
 - reach: static feedback, the setpoint is the target (the per-step clamps shape the motion);
 - push box: dynamic state feedback, a phase machine (approach, push, retreat) with an integral of the box's yaw
   that squares it again after disturbances;
-- push plate: static state feedback, a function of the current plate and hand positions (and the hand's start pose).
-Each 10 Hz setpoint is tracked as a ramp over its control period (`ControllerConfig.setpoint_ramp`): the hand moves
-at constant speed and a pushed object moves with it. Both push experts take small steps where precision matters
-(tuned when a step ran as a ~30 ms burst that struck the object, which slid on).
+- push plate: static state feedback, one continuous function of the current plate and hand positions.
+In the push tasks each 10 Hz setpoint is tracked as a ramp over its control period (`Scenario.ramps_setpoints`): the
+hand moves at constant speed and a pushed object moves with it. Both push experts take small steps where precision
+matters.
 All return `action_from_setpoint(...)` of a global setpoint, and set `done` once the task is achieved and settled.
 """
 

@@ -58,11 +58,12 @@ class ControllerConfig(_Config):
     gripper_min_width_m: float = Field(default=0.0, ge=0)
     gripper_max_width_m: float = Field(default=0.11, le=0.11)
     joint_speed_fraction: float = Field(default=1.0, gt=0, le=1.0, description="Fraction of the iiwa's limits.")
-    setpoint_ramp: bool = Field(
-        default=True,
+    setpoint_ramp: bool | None = Field(
+        default=None,
         description="Move the tracked setpoint from the previous command to the new one over one control period, "
         "at the IK rate, as a real arm's trajectory interpolator does (constant hand speed, objects move with the "
-        "hand). False applies each command as a step, which the hand executes as a ~30 ms burst.",
+        "hand). False applies each command as a step, which the hand executes as a ~30 ms burst. None: the task "
+        "decides (`Scenario.ramps_setpoints`).",
     )
 
 
@@ -88,6 +89,18 @@ class Scenario(_Config):
         if len(set(names)) != len(names):
             raise ValueError(f"camera names must be unique, got {names}")
         return self
+
+    @property
+    def ramps_setpoints(self) -> bool:
+        """Whether commands are tracked as ramps: as `controller.setpoint_ramp` says, else for the push tasks only.
+
+        Measured on the same seeds (docs/results/2026-12-18-push-tasks-imitable.md): with ramps a gt_3d LSTM
+        pushes the box across 90 % of the time where bursts struck it and it slid on, while a reach_tr gt_3d
+        MLP fell from 30/30 to 23/30, so the reach tasks keep step commands until that is understood.
+        """
+        if self.controller.setpoint_ramp is not None:
+            return self.controller.setpoint_ramp
+        return self.task.kind in ("push_box", "push_plate")
 
     def with_resolution(self, width: int, height: int) -> Scenario:
         """The same scenario with every camera at `width` x `height` (focal length scaled with width).

@@ -137,7 +137,7 @@ class StationSim:
     def _reference_at(self, time_s: float) -> RigidTransform:
         """The tracked setpoint at `time_s` on the ramp towards `X_WE_cmd` (the command itself once reached)."""
         s = (time_s - self._ramp_t0) / self.control_dt
-        if not self.scenario.controller.setpoint_ramp or s >= 1.0:
+        if not self.scenario.ramps_setpoints or s >= 1.0:
             return self.X_WE_cmd
         s = max(s, 0.0)
         start = self._ramp_from
@@ -167,7 +167,7 @@ class StationSim:
         """Simulate for `duration_s` (default: one control period) holding the current commands."""
         dt = self.control_dt if duration_s is None else duration_s
         end = self.context.get_time() + dt
-        if not self.scenario.controller.setpoint_ramp:
+        if not self.scenario.ramps_setpoints:
             self.simulator.AdvanceTo(end)
             return
         # One IK period at a time, each led by the ramp's point at its end (the IK samples it at its start).

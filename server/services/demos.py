@@ -39,6 +39,11 @@ class GenerateDemosConfig(BaseModel):
     hold_after_done_s: float = Field(
         default=2.0, ge=0, le=600, description="Keep recording this long once the expert is done (holding still)."
     )
+    to_time_limit: bool = Field(
+        default=False,
+        description="Record each demonstration to the task's time limit, pushed through the whole disturbance "
+        "window as an evaluation is, so the expert's recoveries after reaching the goal are in the data.",
+    )
     execution_noise_m: float = Field(
         default=0.0,
         ge=0,
@@ -152,6 +157,7 @@ def _record_all(
             record_to=final,
             attrs={"episode_id": episode_id, "split": config.split, "source": "expert"},
             hold_after_done_s=config.hold_after_done_s,
+            stop_when_done=not config.to_time_limit,
             execution_noise=ExecutionNoise(config.execution_noise_m, config.execution_noise_deg),
         )
         with db.write() as s:

@@ -266,9 +266,22 @@ def test_a_command_is_tracked_as_a_ramp_over_its_control_period(sim: StationSim)
     """The setpoint moves from the previous command to the new one over one control period (constant hand
     speed, so a pushed object moves with the hand instead of being struck and sliding on); without the ramp the
     hand runs the whole step in a burst at the start of the period."""
-    step, period = 0.015, sim.control_dt
-    halfway = _travel_after(sim, step, period / 2.0)
+    ramp = StationSim(loads_scenario(SCENARIO_YAML + "controller: {setpoint_ramp: true}\n"))
+    step, period = 0.015, ramp.control_dt
+    halfway = _travel_after(ramp, step, period / 2.0)
     assert 0.2 * step < halfway < 0.7 * step
-    assert _travel_after(sim, step, period + 0.05) == pytest.approx(step, abs=1.5e-3)  # then it is there
+    assert _travel_after(ramp, step, period + 0.05) == pytest.approx(step, abs=1.5e-3)  # then it is there
     burst = StationSim(loads_scenario(SCENARIO_YAML + "controller: {setpoint_ramp: false}\n"))
     assert _travel_after(burst, step, period / 2.0) > 0.9 * step
+
+
+def test_the_push_tasks_track_ramps_and_the_reach_tasks_steps_unless_the_scenario_says() -> None:
+    from sim.scenario import scenario_for_task
+
+    assert {t: scenario_for_task(t).ramps_setpoints for t in ("reach_t", "reach_tr", "push_box", "push_plate")} == {
+        "reach_t": False,
+        "reach_tr": False,
+        "push_box": True,
+        "push_plate": True,
+    }
+    assert loads_scenario(SCENARIO_YAML + "controller: {setpoint_ramp: true}\n").ramps_setpoints
