@@ -103,8 +103,6 @@ def _check_precision(path: Path, precision: Literal["bfloat16", "int8"]) -> None
 @register("evaluate", EvaluateConfig, "Roll a trained policy out on the task's test configurations.")
 def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
     """Create the evaluation and queue its shard jobs and summary job."""
-    from server.settings import Settings
-
     artifact_id, path, meta = _policy_artifact(config, ctx)
     if config.precision != "float32":
         _check_precision(path, config.precision)
@@ -112,7 +110,7 @@ def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
     task = config.task or str(policy_config.get("task", ""))
     if config.record:
         preflight.before_evaluate(ctx, config.rollouts, task, meta)
-    shards = min(config.shards or max(1, Settings().workers), config.rollouts)
+    shards = min(config.shards or max(1, ctx.workers), config.rollouts)
     resolved = config.model_copy(update={"task": task, "shards": shards, "policy_artifact_id": artifact_id})
     method = config.method or str(meta.get("method", "policy"))
     if config.method is None and config.precision != "float32":

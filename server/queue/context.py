@@ -58,8 +58,12 @@ class JobContext:
         heartbeat_seconds: float,
         on_progress: Callable[[float, str | None], None] | None = None,
         on_beat: Callable[[JobContext], None] | None = None,
+        workers: int = 1,
     ) -> None:
+        """`workers`: how many local workers the server runs (`Settings.workers`), the default spread of a job
+        that splits its work into child jobs; handlers read it here rather than building their own settings."""
         self.db = db
+        self.workers = workers
         self._on_progress = on_progress
         self._on_beat = on_beat
         self.data_dir = data_dir.resolve()

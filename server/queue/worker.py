@@ -100,6 +100,7 @@ class Worker:
             self.settings.worker_heartbeat_seconds,
             on_progress=self.on_progress,
             on_beat=self._watch_parent if self.parent_pid is not None else None,
+            workers=self.settings.workers,
         )
         self._current = ctx
         if self._stopping.is_set():
