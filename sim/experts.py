@@ -58,7 +58,7 @@ PUSH_CONE_RAD = np.deg2rad(30.0)  # pushing fades out this far off the push line
 PUSH_GAIN, PUSH_STEP_MAX_M = 0.5, 0.02  # push depth past contact: this fraction of the distance to go, at most this
 BEARING_FADE_M = 0.015  # closer than this to the goal, the push line is ill-defined: stop going round
 STILL_M = 0.002  # the hand moving less than this per step counts as still
-PLATE_YAW_LIMIT_RAD = np.deg2rad(150.0)  # the hand's yaw from its start stays within this (the wrist turns 175 deg)
+PLATE_YAW_LIMIT_RAD = np.deg2rad(150.0)  # the hand's yaw (0 in the start pose) stays within this (wrist: 175 deg)
 DESCEND_TOL_M = 0.015
 GLIDE_SLOPE = 2.5  # height per horizontal distance on the way down to the ready point: over the rim (2.5 cm from it)
 # the finger tips stay a centimetre above the plate

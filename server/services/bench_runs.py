@@ -1,8 +1,8 @@
 """Benchmark runs: every `vmc bench` run's figures are kept, so that the dashboard can draw them across runs.
 
-A figure is any number in the printed object, named by its path (`modes.1.real_time_factor`); strings and
-booleans describe the run and are shown beside it. Figures compare only between runs on the same machine at the
-same `machine_reference_ms` (this machine's speed drifts by up to 2x within a day), which the page shows with them.
+A figure is any number in the printed object, named by its path (`BenchRunPublic.numbers`). Figures compare only
+between runs on the same machine at a similar `machine_reference_ms` (this machine's speed drifts by up to 2x within
+a day), which the page shows with them.
 """
 
 from __future__ import annotations
@@ -30,24 +30,3 @@ def list_runs(session: Session, offset: int, limit: int, name: str | None = None
     if name is not None:
         query = query.where(BenchRun.name == name)
     return page(session, query, offset, limit, BenchRun.id.desc())
-
-
-def numeric_figures(figures: Any, prefix: str = "") -> dict[str, float]:
-    """Every number in `figures` by its dotted path (list items by index); booleans are not numbers."""
-    out: dict[str, float] = {}
-    items: list[tuple[str, Any]]
-    if isinstance(figures, dict):
-        items = [(str(k), v) for k, v in figures.items()]
-    elif isinstance(figures, list):
-        items = [(str(i), v) for i, v in enumerate(figures)]
-    else:
-        return out
-    for key, value in items:
-        path = f"{prefix}.{key}" if prefix else key
-        if isinstance(value, bool):
-            continue
-        if isinstance(value, int | float):
-            out[path] = float(value)
-        else:
-            out.update(numeric_figures(value, path))
-    return out

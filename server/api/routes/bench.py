@@ -20,15 +20,5 @@ def list_bench_runs(db: DbDep, paging: PageDep, name: NameQuery | None = None) -
     """Runs newest first, optionally of one benchmark."""
     with db.read() as s:
         rows, count = bench_runs.list_runs(s, paging.offset, paging.limit, name=name)
-        data = [
-            BenchRunPublic(
-                id=r.id,
-                name=r.name,
-                commit=r.commit,
-                created_at=r.created_at,
-                figures=r.figures,
-                numbers=bench_runs.numeric_figures(r.figures),
-            )
-            for r in rows
-        ]
+        data = [BenchRunPublic.model_validate(r) for r in rows]
         return Page(data=data, count=count)
