@@ -69,10 +69,11 @@ def cmd_viser(args: argparse.Namespace) -> int:
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
+    from server.jobs.catalogue import BUILTIN
     from server.queue.worker import Worker
 
     settings = _settings(args)
-    worker = Worker(settings, _db(settings), kinds=args.kind or None)
+    worker = Worker(settings, _db(settings), BUILTIN, kinds=args.kind or None)
     worker.install_signal_handlers()
     logging.getLogger("vmc").info("worker %s ready", worker.worker_id)
     if args.once:
@@ -122,6 +123,7 @@ def _parse_set(pairs: Sequence[str]) -> dict[str, Any]:
 
 
 def cmd_jobs_submit(args: argparse.Namespace) -> int:
+    from server.jobs.catalogue import BUILTIN
     from server.schemas.jobs import JobCreate
     from server.services import jobs
 
@@ -135,7 +137,7 @@ def cmd_jobs_submit(args: argparse.Namespace) -> int:
         depends_on=args.depends_on or [],
     )
     with _db(_settings(args)).write() as s:
-        _print_json(jobs.to_public(s, [jobs.submit(s, body)])[0].model_dump(mode="json"))
+        _print_json(jobs.to_public(s, [jobs.submit(s, body, BUILTIN)])[0].model_dump(mode="json"))
     return 0
 
 
@@ -185,33 +187,10 @@ def cmd_jobs_cancel(args: argparse.Namespace) -> int:
 
 def cmd_demos_check_expert(args: argparse.Namespace) -> int:
     """Print the expert's success on the test configurations, run as `vmc eval` runs a policy, as JSON."""
-    from ml.evaluation.success_map import wilson_interval
-    from server.services.demos import GenerateDemosConfig, task_scenario
-    from sim.expert_check import expert_as_policy
+    from server.services.demos import check_expert
 
     settings = _settings(args)
-    config = GenerateDemosConfig(task=args.task, episodes=args.rollouts, disturbances=args.disturbances, render=False)
-    scenario = task_scenario(_db(settings), config)
-    rollouts = expert_as_policy(scenario, args.seed, args.rollouts)
-    successes = sum(r.success for r in rollouts)
-    failed = [
-        {"index": r.index, "translation_error_m": r.translation_error_m, "rotation_error_deg": r.rotation_error_deg}
-        for r in rollouts
-        if not r.success
-    ]
-    summary = {
-        "task": args.task,
-        "method": "expert",
-        "rollouts": len(rollouts),
-        "successes": successes,
-        "success_rate": successes / len(rollouts),
-        "ci95": list(wilson_interval(successes, len(rollouts))),
-        "seed": args.seed,
-        "disturbances": scenario.task.disturbances.enabled,
-        "pushes": sum(r.pushes for r in rollouts),
-        "failed": failed,
-    }
-    print(json.dumps(summary))
+    print(json.dumps(check_expert(_db(settings), args.task, args.rollouts, args.seed, args.disturbances)))
     return 0
 
 
@@ -243,7 +222,7 @@ def cmd_demos_generate(args: argparse.Namespace) -> int:
             bar.set_postfix(success=progress.success)
 
         summary = generate_demos(_db(settings), settings.data_dir, config, prefix, on_episode=step)
-    print(json.dumps(summary))
+    print(summary.model_dump_json())
     return 0
 
 
@@ -251,20 +230,21 @@ def _run_here(settings: Settings, kind: str, config: dict[str, Any]) -> int:
     """Queue a job and run it in this process with a progress bar (it shows in the dashboard like any job)."""
     from tqdm import tqdm
 
+    from server.jobs.catalogue import BUILTIN
     from server.queue.worker import Worker
     from server.schemas.jobs import JobCreate
     from server.services import jobs
 
     db = _db(settings)
     with db.write() as s:
-        job_id = jobs.submit(s, JobCreate(kind=kind, config=config, priority=100)).id
+        job_id = jobs.submit(s, JobCreate(kind=kind, config=config, priority=100), BUILTIN).id
     with tqdm(total=1000, desc=f"{kind} (job {job_id})", bar_format="{l_bar}{bar}| {postfix}") as bar:
 
         def show(fraction: float, message: str | None) -> None:
             bar.n = int(1000 * fraction)
             bar.set_postfix_str(message or "", refresh=True)
 
-        worker = Worker(settings, db, on_progress=show)
+        worker = Worker(settings, db, BUILTIN, on_progress=show)
         worker.install_signal_handlers()
         worker.run_one(job_id)
     with db.read() as s:

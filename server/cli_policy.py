@@ -31,11 +31,12 @@ def _bar(settings: Settings, db: Database, roots: list[int], helpers: int) -> di
 
 
 def _submit(db: Database, kind: str, config: dict[str, Any], depends_on: list[int] | None = None) -> int:
+    from server.jobs.catalogue import BUILTIN
     from server.schemas.jobs import JobCreate
     from server.services import jobs
 
     with db.write() as s:
-        return jobs.submit(s, JobCreate(kind=kind, config=config, depends_on=depends_on or [])).id
+        return jobs.submit(s, JobCreate(kind=kind, config=config, depends_on=depends_on or []), BUILTIN).id
 
 
 def policy_config_from_args(args: argparse.Namespace, parse_set: Any) -> dict[str, Any]:
@@ -254,11 +255,13 @@ def _identity(kind: str, config: dict[str, Any]) -> dict[str, Any]:
 def _evaluation_alive(session: Any, job: Any) -> bool:
     """An evaluate job whose shards and summary have not failed (done, or still on their way)."""
     from server.db.models import Job, JobStatus
+    from server.jobs.evaluate import EvaluateResult
 
-    result = job.result or {}
-    children = [*result.get("shard_job_ids", []), result.get("summary_job_id")]
-    for child_id in children:
-        child = session.get(Job, child_id) if child_id is not None else None
+    result = EvaluateResult.model_validate(job.result) if job.result else None
+    if result is None:
+        return False  # a succeeded evaluate job without its shards: nothing to reuse
+    for child_id in [*result.shard_job_ids, result.summary_job_id]:
+        child = session.get(Job, child_id)
         if child is None or child.status in (JobStatus.failed, JobStatus.cancelled):
             return False
     return True
@@ -271,9 +274,9 @@ def reuse_or_submit(
     from sqlalchemy import select
 
     from server.db.models import Job, JobStatus
-    from server.queue.registry import get_kind
+    from server.jobs.catalogue import BUILTIN
 
-    wanted = _identity(kind, get_kind(kind).validate_config(config).model_dump(mode="json"))
+    wanted = _identity(kind, BUILTIN.get(kind).validate_config(config).model_dump(mode="json"))
     with db.read() as s:
         same = [
             j
@@ -321,16 +324,16 @@ def _requeue_lost(db: Database) -> None:
 def load_cells(db: Database, plan: list[tuple[str, str, int, int, int, int]]) -> list[Any]:
     """Each planned (task, method, seed, demos job, policy job, evaluate job) as a CellRun from its rows."""
     from server.db.models import Evaluation, Job
+    from server.jobs.evaluate import EvaluateResult
     from server.services.experiment_table import cell_run
 
     runs = []
     with db.read() as s:
         for task, method, seed, demos_id, policy_id, evaluate_id in plan:
             evaluate = s.get(Job, evaluate_id)
-            evaluation_id = ((evaluate.result if evaluate else None) or {}).get("evaluation_id")
-            evaluation = s.get(Evaluation, evaluation_id) if evaluation_id is not None else None
-            result = (evaluate.result if evaluate else None) or {}
-            children = [s.get(Job, i) for i in [*result.get("shard_job_ids", []), result.get("summary_job_id")] if i]
+            result = EvaluateResult.model_validate(evaluate.result) if evaluate and evaluate.result else None
+            evaluation = s.get(Evaluation, result.evaluation_id) if result is not None else None
+            children = [] if result is None else [s.get(Job, i) for i in [*result.shard_job_ids, result.summary_job_id]]
             runs.append(
                 cell_run(
                     task,

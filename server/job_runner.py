@@ -56,6 +56,7 @@ def run_tree(
     on_progress: Callable[[int, str, float, str | None], None] | None = None,
 ) -> dict[int, Job]:
     """Run `roots` and their descendants to the end; returns every job of the tree by id (detached rows)."""
+    from server.jobs.catalogue import BUILTIN
     from server.queue.worker import Worker
     from server.supervisor import WorkerPool
 
@@ -68,7 +69,7 @@ def run_tree(
         if on_progress is not None:
             on_progress(int(current["id"]), str(current["kind"]), fraction, message)  # type: ignore[call-overload]
 
-    worker = Worker(settings, db, on_progress=show)
+    worker = Worker(settings, db, BUILTIN, on_progress=show)
     worker.install_signal_handlers()
     if pool is not None:
         pool.start()

@@ -255,17 +255,15 @@ def settings_reference() -> str:
 
 
 def job_kinds_reference() -> str:
-    """Every registered job kind: its description, config fields and, where the kind declares one, its result."""
+    """Every job kind of the catalogue: its description, its config's fields and its result's."""
     _import_project()
-    from server.queue.registry import all_kinds
+    from server.jobs.catalogue import BUILTIN
 
-    kinds = all_kinds()
+    kinds = BUILTIN.kinds
     out = [_table(["kind", "what it does"], [[f"[`{k.name}`](#{k.name})", _cell(k.description)] for k in kinds])]
     for kind in kinds:
         out.append(f"## {kind.name}\n\n{kind.description}")
-        for title, model in (("Config", kind.config_model), ("Result", getattr(kind, "result_model", None))):
-            if model is None:
-                continue
+        for title, model in (("Config", kind.config_model), ("Result", kind.result_model)):
             schema = model.model_json_schema()
             doc = " ".join((model.__doc__ or "").split())
             rows = list(field_rows(schema, schema))

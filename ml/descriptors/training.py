@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,28 +20,7 @@ from ml.descriptors.model import DescriptorModel, save_descriptor_model
 from ml.descriptors.network import DenseDescriptorNet
 from ml.descriptors.quality import cdf_plot_png, cross_episode_case, cross_view_case
 from ml.frames import FrameImages, load_frame, open_episode
-
-
-def _noop_metrics(step: int, metrics: dict[str, float]) -> None:
-    del step, metrics
-
-
-def _noop_state(step: int, state: dict[str, Any]) -> None:
-    del step, state
-
-
-def _noop_check(checkpoint: Callable[[], dict[str, Any]]) -> None:
-    del checkpoint
-
-
-@dataclass
-class TrainingHooks:
-    """How a training run reports and is stopped (the job context, or a progress bar)."""
-
-    on_metrics: Callable[[int, dict[str, float]], None] = _noop_metrics
-    save_state: Callable[[int, dict[str, Any]], None] = _noop_state
-    check: Callable[[Callable[[], dict[str, Any]]], None] = _noop_check
-    log: Callable[[str], None] = field(default=lambda _line: None)
+from ml.training_loop import Optimization, TrainingHooks, run_steps
 
 
 def _make_net(config: DescriptorTrainingConfig) -> DenseDescriptorNet:
@@ -98,14 +76,9 @@ def train_descriptors(
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
     rng = np.random.default_rng(cfg.seed)
     generator = torch.Generator().manual_seed(cfg.seed)
-    start = 0
+    optimization = Optimization({"net": net}, optimizer, schedule, rng, generator)
+    start = optimization.restore(resume)
     if resume is not None:
-        net.load_state_dict(resume["net"])
-        optimizer.load_state_dict(resume["optimizer"])
-        schedule.load_state_dict(resume["schedule"])
-        rng.bit_generator.state = resume["rng"]
-        generator.set_state(resume["generator"])
-        start = int(resume["step"])
         hooks.log(f"resumed descriptor training at step {start}")
     loss_config = ContrastiveLossConfig(margin_masked=cfg.margin, margin_background=cfg.margin)
     t_load = time.perf_counter()
@@ -114,28 +87,15 @@ def train_descriptors(
         f"loaded {pairs.frame_count} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s"
     )
 
-    def state(step: int) -> dict[str, Any]:
-        return {
-            "step": step,
-            "net": net.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "schedule": schedule.state_dict(),
-            "rng": rng.bit_generator.state,
-            "generator": generator.get_state(),
-        }
-
-    for step in range(start, cfg.steps):
-        hooks.check(lambda step=step: state(step))
+    def step(i: int) -> dict[str, float]:
         pair = None
         while pair is None:
             pair = pairs.sample(rng, generator)
         terms = training_step(net, optimizer, pair, loss_config)
         schedule.step()
-        hooks.on_metrics(
-            step, {**terms.logs(), "lr": float(schedule.get_last_lr()[0]), "progress": (step + 1) / cfg.steps}
-        )
-        if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
-            hooks.save_state(step + 1, state(step + 1))
+        return {**terms.logs(), "lr": float(schedule.get_last_lr()[0]), "progress": (i + 1) / cfg.steps}
+
+    run_steps(optimization, start, cfg.steps, step, hooks, cfg.checkpoint_every)
     net.eval()
     model = DescriptorModel(net=net, config=cfg, stats=_descriptor_stats(net, pairs))
     out_dir.mkdir(parents=True, exist_ok=True)

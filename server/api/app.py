@@ -14,14 +14,17 @@ from server.api.deps import require_token
 from server.api.errors import BodySizeLimit, install_error_handlers
 from server.api.routes import artifacts, bench, episodes, evaluations, health, heatmaps, jobs, tasks
 from server.db.engine import Database
+from server.jobs.catalogue import BUILTIN
+from server.queue.kinds import JobCatalogue
 from server.settings import Settings
 from server.startup import prepare
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 
 
-def create_app(settings: Settings, *, prepare_on_start: bool = True) -> FastAPI:
-    """Build the app; with `prepare_on_start` it migrates, seeds and recovers episodes at start-up."""
+def create_app(settings: Settings, *, prepare_on_start: bool = True, catalogue: JobCatalogue = BUILTIN) -> FastAPI:
+    """Build the app; with `prepare_on_start` it migrates, seeds and recovers episodes at start-up. `catalogue`: the
+    job kinds it accepts."""
     db = Database.from_url(settings.resolved_database_url)
 
     @asynccontextmanager
@@ -38,6 +41,7 @@ def create_app(settings: Settings, *, prepare_on_start: bool = True) -> FastAPI:
     )
     app.state.settings = settings
     app.state.db = db
+    app.state.catalogue = catalogue
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.state.auth_limiter = FailureLimiter()  # wrong tokens per client address, for this process

@@ -9,6 +9,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from server.api.auth import UNAUTHORIZED, authenticate, too_many_attempts
 from server.db.engine import Database
+from server.queue.kinds import JobCatalogue
 from server.schemas.common import MAX_ID, MAX_PAGE, Pagination
 from server.settings import Settings
 
@@ -26,6 +27,11 @@ def get_db(request: Request) -> Database:
 def get_settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
+
+
+def get_catalogue(request: Request) -> JobCatalogue:
+    catalogue: JobCatalogue = request.app.state.catalogue
+    return catalogue
 
 
 def require_token(
@@ -53,6 +59,7 @@ def pagination(
 
 DbDep = Annotated[Database, Depends(get_db)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+CatalogueDep = Annotated[JobCatalogue, Depends(get_catalogue)]
 PageDep = Annotated[Pagination, Depends(pagination)]
 Id = Annotated[int, Path(ge=1, le=MAX_ID)]
 # A name to filter by (job kind, method, metric): bounded, and without the NUL that PostgreSQL text refuses.

@@ -62,6 +62,7 @@ def register_untrained_model(db: Database, data_dir: Path, episode_ids: list[int
     from ml.descriptors.model import DescriptorModel, save_descriptor_model
     from ml.descriptors.network import DenseDescriptorNet
     from server.db.models import JobStatus
+    from server.jobs.catalogue import BUILTIN
     from server.schemas.jobs import JobCreate
     from server.services import artifacts, jobs
 
@@ -69,7 +70,7 @@ def register_untrained_model(db: Database, data_dir: Path, episode_ids: list[int
         image_size=(160, 120), backbone="resnet18", output_stride=8, pretrained="none", steps=1
     )
     with db.write() as s:
-        job = jobs.submit(s, JobCreate(kind="train_descriptors", config={"task": "reach_tr", "steps": 1}))
+        job = jobs.submit(s, JobCreate(kind="train_descriptors", config={"task": "reach_tr", "steps": 1}), BUILTIN)
         job.status = JobStatus.succeeded
         job_id = job.id
     root = data_dir.resolve()
@@ -97,7 +98,7 @@ def explorer_world(root: Path, episodes: int = 2, seed: int = 3) -> ExplorerWorl
         hold_after_done_s=0.5,
         parallel_render=False,
     )
-    episode_ids = [int(i) for i in generate_demos(db, settings.data_dir, demos, "bench")["episode_ids"]]
+    episode_ids = [int(i) for i in generate_demos(db, settings.data_dir, demos, "bench").episode_ids]
     artifact_id, job_id = register_untrained_model(db, settings.data_dir, episode_ids)
     return ExplorerWorld(settings, db, episode_ids, artifact_id, job_id)
 

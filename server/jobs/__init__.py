@@ -1,3 +1,2 @@
-"""Job handlers: each module registers one job kind (its config model + `run(config, ctx)`)."""
-
-from server.jobs import count, ensemble_policy, evaluate, generate_demos, train_descriptors, train_policy  # noqa: F401
+"""Job handlers, one module per kind (its config and result models, its handler and its `JobKind`); the list of
+them is `server.jobs.catalogue`."""

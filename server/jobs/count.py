@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import time
 from functools import partial
-from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.queue.context import JobContext
-from server.queue.registry import register
+from server.queue.kinds import JobKind, JobResult
 
 
 class CountConfig(BaseModel):
@@ -25,8 +24,12 @@ class CountConfig(BaseModel):
     )
 
 
-@register("count", CountConfig, "Count to N with checkpoints: a health check for workers and resume.")
-def run(config: CountConfig, ctx: JobContext) -> dict[str, Any]:
+class CountResult(JobResult):
+    counted: int = Field(description="The step counted to.")
+    resumed_from: int = Field(description="The step this attempt started from (0: no checkpoint).")
+
+
+def run(config: CountConfig, ctx: JobContext) -> CountResult:
     """Count, checkpointing every `checkpoint_every` steps, resuming from the newest checkpoint."""
     latest = ctx.load_checkpoint()
     start = int(latest["step"]) if latest else 0
@@ -41,4 +44,9 @@ def run(config: CountConfig, ctx: JobContext) -> dict[str, Any]:
             ctx.save_checkpoint(step + 1, {"step": step + 1})
         ctx.metric(step, "count", float(step + 1))
         ctx.progress((step + 1) / max(config.steps, 1), f"step {step + 1}/{config.steps}")
-    return {"counted": config.steps, "resumed_from": start}
+    return CountResult(counted=config.steps, resumed_from=start)
+
+
+KIND = JobKind(
+    "count", CountConfig, CountResult, run, "Count to N with checkpoints: a health check for workers and resume."
+)

@@ -6,13 +6,11 @@ first member's config (the task, the camera, the representation) and every membe
 
 from __future__ import annotations
 
-from typing import Any
-
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from server.errors import InvalidInputError
 from server.queue.context import JobContext
-from server.queue.registry import register
+from server.queue.kinds import JobKind, JobResult
 from server.schemas.common import DbId
 from server.services import artifacts as artifact_service
 
@@ -45,8 +43,23 @@ def ensemble_method(methods: list[str]) -> str:
     return f"{base}[ensemble-{len(methods)}]/{policy}" if slash and len(distinct) == 1 else f"{name}[ensemble]"
 
 
-@register("ensemble_policy", EnsembleConfig, "Average the actions of several trained policies (one policy).")
-def run(config: EnsembleConfig, ctx: JobContext) -> dict[str, Any]:
+class EnsembleMember(JobResult):
+    policy_job_id: int
+    policy_artifact_id: int
+    seed: int | None
+    method: str | None
+
+
+class EnsembleResult(JobResult):
+    """The ensemble, registered as a policy artifact, and its members."""
+
+    policy_artifact_id: int
+    model_path: str
+    method: str
+    members: list[EnsembleMember]
+
+
+def run(config: EnsembleConfig, ctx: JobContext) -> EnsembleResult:
     """Check that the members see the same inputs; write the ensemble file; register it as a policy."""
     from ml.policies.ensemble import save_ensemble
     from ml.policies.runtime import PolicyFileError
@@ -64,12 +77,9 @@ def run(config: EnsembleConfig, ctx: JobContext) -> dict[str, Any]:
         raise InvalidInputError(FIELD, str(exc)) from None
     method = config.method or ensemble_method([str(meta.get("method", "policy")) for *_, meta in members])
     listed = [
-        {
-            "policy_job_id": job_id,
-            "policy_artifact_id": artifact_id,
-            "seed": meta.get("seed"),
-            "method": meta.get("method"),
-        }
+        EnsembleMember(
+            policy_job_id=job_id, policy_artifact_id=artifact_id, seed=meta.get("seed"), method=meta.get("method")
+        )
         for job_id, artifact_id, _, meta in members
     ]
     # The demonstrations any member trained on: the success map draws them as training configurations.
@@ -77,9 +87,18 @@ def run(config: EnsembleConfig, ctx: JobContext) -> dict[str, Any]:
     meta = {
         "config": members[0][3].get("config", {}),
         "method": method,
-        "ensemble": listed,
+        "ensemble": [m.model_dump(mode="json") for m in listed],
         "train_episode_ids": trained_on,
     }
     artifact_id = ctx.add_artifact("policy", target, meta)
     ctx.log(f"ensemble of {len(members)} policies (jobs {config.policy_job_ids}): {method}")
-    return {"policy_artifact_id": artifact_id, "model_path": str(target), "method": method, "members": listed}
+    return EnsembleResult(policy_artifact_id=artifact_id, model_path=str(target), method=method, members=listed)
+
+
+KIND = JobKind(
+    "ensemble_policy",
+    EnsembleConfig,
+    EnsembleResult,
+    run,
+    "Average the actions of several trained policies (one policy).",
+)

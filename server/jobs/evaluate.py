@@ -19,11 +19,9 @@ from server.db.models import Evaluation, Job, JobDependency
 from server.errors import InvalidInputError
 from server.jobs import preflight
 from server.queue.context import JobContext
-from server.queue.registry import register
+from server.queue.kinds import JobKind, JobResult
 from server.schemas.common import MAX_ID, DbId
-from server.schemas.jobs import JobCreate
 from server.services import artifacts as artifact_service
-from server.services import jobs as job_service
 from server.services import policy_evaluations as evals
 
 MAX_SHARDS = 64
@@ -100,8 +98,21 @@ def _check_precision(path: Path, precision: Literal["bfloat16", "int8"]) -> None
         raise InvalidInputError("config.precision", str(exc)) from exc
 
 
-@register("evaluate", EvaluateConfig, "Roll a trained policy out on the task's test configurations.")
-def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
+class EvaluateResult(JobResult):
+    """The evaluation and the jobs queued to run it; its outcome is the summary job's result."""
+
+    evaluation_id: int
+    shard_job_ids: list[int]
+    summary_job_id: int
+
+
+class ShardResult(JobResult):
+    evaluation_id: int
+    rollouts: int = Field(description="Rollouts this attempt ran.")
+    skipped: int = Field(description="Rollouts of the shard already done (by an earlier attempt).")
+
+
+def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> EvaluateResult:
     """Create the evaluation and queue its shard jobs and summary job."""
     artifact_id, path, meta = _policy_artifact(config, ctx)
     if config.precision != "float32":
@@ -126,7 +137,7 @@ def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> dict[str, Any]:
         queued = _queue_shards(ctx, evaluation_id, shards)
     shard_ids, summary_id = queued
     ctx.log(f"evaluation {evaluation_id}: {config.rollouts} rollouts in {len(shard_ids)} shard job(s) {shard_ids}")
-    return {"evaluation_id": evaluation_id, "shard_job_ids": shard_ids, "summary_job_id": summary_id}
+    return EvaluateResult(evaluation_id=evaluation_id, shard_job_ids=shard_ids, summary_job_id=summary_id)
 
 
 def _own_evaluation(ctx: JobContext) -> tuple[int, int] | None:
@@ -163,26 +174,15 @@ def _queued_jobs(ctx: JobContext) -> tuple[list[int], int] | None:
 
 def _queue_shards(ctx: JobContext, evaluation_id: int, shards: int) -> tuple[list[int], int]:
     """Queue the shard jobs (after this one) and the summary job (after them), in one transaction."""
-    with ctx.db.write() as s:
+    with ctx.queue_jobs() as submit:
         shard_ids = [
-            job_service.submit(
-                s,
-                JobCreate(
-                    kind="evaluate_rollouts",
-                    config={"evaluation_id": evaluation_id, "shard": i, "shards": shards},
-                    depends_on=[ctx.job_id],
-                ),
-            ).id
+            submit("evaluate_rollouts", {"evaluation_id": evaluation_id, "shard": i, "shards": shards}, [ctx.job_id])
             for i in range(shards)
         ]
-        summary = job_service.submit(
-            s, JobCreate(kind="summarize_evaluation", config={"evaluation_id": evaluation_id}, depends_on=shard_ids)
-        )
-        return shard_ids, summary.id
+        return shard_ids, submit("summarize_evaluation", {"evaluation_id": evaluation_id}, shard_ids)
 
 
-@register("evaluate_rollouts", RolloutShardConfig, "One shard of an evaluation's rollouts (queued by evaluate).")
-def run_shard(config: RolloutShardConfig, ctx: JobContext) -> dict[str, Any]:
+def run_shard(config: RolloutShardConfig, ctx: JobContext) -> ShardResult:
     """Roll out this shard's configurations that have no rollout row yet."""
     from ml.evaluation.rollouts import RolloutRecord, run_rollouts
 
@@ -200,10 +200,34 @@ def run_shard(config: RolloutShardConfig, ctx: JobContext) -> dict[str, Any]:
 
     record_path = plan.record_path if plan.data_dir is not None else None
     run_rollouts(plan.policy_path, plan.task, todo, record_path, plan.disturbances, on_rollout, plan.precision)
-    return {"evaluation_id": config.evaluation_id, "rollouts": finished, "skipped": plan.done}
+    return ShardResult(evaluation_id=config.evaluation_id, rollouts=finished, skipped=plan.done)
 
 
-@register("summarize_evaluation", SummaryConfig, "Success rate, confidence interval and success map of an evaluation.")
-def run_summary(config: SummaryConfig, ctx: JobContext) -> dict[str, Any]:
+def run_summary(config: SummaryConfig, ctx: JobContext) -> evals.EvaluationSummary:
     """Aggregate the rollouts; write the success map (JSON and PNG) as artifacts."""
     return evals.summarize(ctx, config.evaluation_id)
+
+
+KINDS = (
+    JobKind(
+        "evaluate",
+        EvaluateConfig,
+        EvaluateResult,
+        run_evaluate,
+        "Roll a trained policy out on the task's test configurations.",
+    ),
+    JobKind(
+        "evaluate_rollouts",
+        RolloutShardConfig,
+        ShardResult,
+        run_shard,
+        "One shard of an evaluation's rollouts (queued by evaluate).",
+    ),
+    JobKind(
+        "summarize_evaluation",
+        SummaryConfig,
+        evals.EvaluationSummary,
+        run_summary,
+        "Success rate, confidence interval and success map of an evaluation.",
+    ),
+)

@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from server.jobs import preflight
 from server.queue.context import JobContext
-from server.queue.registry import register
-from server.services.demos import DemoProgress, GenerateDemosConfig, generate_demos
+from server.queue.kinds import JobKind
+from server.services.demos import DemoProgress, DemosResult, GenerateDemosConfig, generate_demos
 
 
-@register("generate_demos", GenerateDemosConfig, "Record expert demonstrations (episode i from seed + i).")
-def run(config: GenerateDemosConfig, ctx: JobContext) -> dict[str, Any]:
+def run(config: GenerateDemosConfig, ctx: JobContext) -> DemosResult:
     """Record the episodes; a restarted job skips the complete ones and re-records the cut-short one."""
     preflight.before_generate_demos(ctx, config)
 
@@ -24,3 +21,8 @@ def run(config: GenerateDemosConfig, ctx: JobContext) -> dict[str, Any]:
         return False
 
     return generate_demos(ctx.db, ctx.data_dir, config, f"job{ctx.job_id}", on_episode=report, should_stop=stop)
+
+
+KIND = JobKind(
+    "generate_demos", GenerateDemosConfig, DemosResult, run, "Record expert demonstrations (episode i from seed + i)."
+)

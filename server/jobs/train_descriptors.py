@@ -5,15 +5,35 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from pydantic import Field
+
 from ml.descriptors.config import DescriptorTrainingConfig
 from server.jobs import preflight
 from server.jobs.training_support import job_hooks, split_demonstrations
 from server.queue.context import JobContext
-from server.queue.registry import register
+from server.queue.kinds import JobKind, JobResult
 
 
-@register("train_descriptors", DescriptorTrainingConfig, "Train dense descriptors on demonstrations (no extra data).")
-def run(config: DescriptorTrainingConfig, ctx: JobContext) -> dict[str, Any]:
+class DescriptorResult(JobResult):
+    """The trained descriptor model, its quality on the held-out episodes, and what it was trained on."""
+
+    model_artifact_id: int
+    model_path: str
+    plot_artifact_id: int | None = None
+    plot_path: str | None = None
+    steps: int
+    train_episodes: int
+    held_out_episodes: int
+    initialized_from: str = Field(description='"imagenet" or "random".')
+    quality: dict[str, Any] | None = Field(
+        description="Correspondence quality on held-out pairs (None: none held out)."
+    )
+    train_episode_ids: list[int]
+    held_out_episode_ids: list[int]
+    config: dict[str, Any] = Field(description="The config as trained, every preset value filled in.")
+
+
+def run(config: DescriptorTrainingConfig, ctx: JobContext) -> DescriptorResult:
     """Train on the selected episodes minus the held-out ones, register the model and the quality plot."""
     from ml.descriptors.training import train_descriptors
 
@@ -31,6 +51,13 @@ def run(config: DescriptorTrainingConfig, ctx: JobContext) -> dict[str, Any]:
     )
     if result.get("plot_path"):
         result["plot_artifact_id"] = ctx.add_artifact("plot", Path(result["plot_path"]), {"what": "correspondence"})
-    result.update(lineage)
-    result["config"] = cfg.model_dump(mode="json")
-    return result
+    return DescriptorResult(**result, **lineage, config=cfg.model_dump(mode="json"))
+
+
+KIND = JobKind(
+    "train_descriptors",
+    DescriptorTrainingConfig,
+    DescriptorResult,
+    run,
+    "Train dense descriptors on demonstrations (no extra data).",
+)

@@ -6,12 +6,14 @@ import json
 from pathlib import Path
 from typing import Any
 
+from pydantic import Field
+
 from ml.policies.config import PolicyTrainingConfig
 from server.errors import InvalidInputError
 from server.jobs import preflight
 from server.jobs.training_support import job_hooks, split_demonstrations
 from server.queue.context import JobContext
-from server.queue.registry import register
+from server.queue.kinds import JobKind, JobResult
 from server.services import artifacts as artifact_service
 
 DESCRIPTOR_IMAGE_CACHE = Path("cache") / "descriptor_images"
@@ -62,8 +64,31 @@ def _descriptor_set(
     return [[float(v) for v in row] for row in descriptors]
 
 
-@register("train_policy", PolicyTrainingConfig, "Train a visuomotor policy (MLP or LSTM) on demonstrations.")
-def run(config: PolicyTrainingConfig, ctx: JobContext) -> dict[str, Any]:
+class PolicyResult(JobResult):
+    """The trained policy, how its training went, and what it was trained on."""
+
+    policy_artifact_id: int
+    model_path: str
+    method: str = Field(description='Representation and policy, e.g. "dd_2d/mlp".')
+    steps: int
+    train_frames: int
+    held_out_frames: int
+    final_loss: float | None = Field(description="Mean training loss of the last steps.")
+    held_out_loss: float | None
+    steps_per_second: float | None
+    keypoint_tracking: dict[str, float] | None = Field(
+        default=None, description="How well descriptor keypoints follow the object's ground truth (dd_2d, dd_3d)."
+    )
+    train_episode_ids: list[int]
+    held_out_episode_ids: list[int]
+    descriptor_model_artifact_id: int | None = None
+    descriptor_set_artifact_id: int | None = None
+    descriptor_set: list[list[float]] | None = Field(default=None, description="The descriptors the keypoints use.")
+    seed: int
+    config: dict[str, Any] = Field(description="The config as trained, every preset value filled in.")
+
+
+def run(config: PolicyTrainingConfig, ctx: JobContext) -> PolicyResult:
     """Train on the selected demonstrations minus the held-out ones; register the policy with its lineage."""
     import numpy as np
 
@@ -98,6 +123,13 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> dict[str, Any]:
     result["policy_artifact_id"] = ctx.add_artifact(
         "policy", Path(result["model_path"]), {"config": cfg.model_dump(mode="json"), "method": cfg.method, **lineage}
     )
-    result.update(lineage)
-    result["config"] = cfg.model_dump(mode="json")
-    return result
+    return PolicyResult(**result, **lineage, config=cfg.model_dump(mode="json"))
+
+
+KIND = JobKind(
+    "train_policy",
+    PolicyTrainingConfig,
+    PolicyResult,
+    run,
+    "Train a visuomotor policy (MLP or LSTM) on demonstrations.",
+)

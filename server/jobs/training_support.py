@@ -9,8 +9,8 @@ from server.errors import InvalidInputError
 from server.queue.context import JobContext
 from server.services.episode_sets import demo_episode_ids, select_episodes
 
-if TYPE_CHECKING:  # ml.descriptors.training imports torch; job registration must not
-    from ml.descriptors.training import TrainingHooks
+if TYPE_CHECKING:  # ml.training_loop imports torch; listing the job kinds must not
+    from ml.training_loop import TrainingHooks
 
 Episodes = list[tuple[int, Path]]
 
@@ -31,7 +31,7 @@ def split_demonstrations(ctx: JobContext, config: Any) -> tuple[Episodes, Episod
 
 def job_hooks(ctx: JobContext, steps: int, share: float) -> TrainingHooks:
     """Training hooks that report progress (up to `share`), metrics, checkpoints, stops and logs to the job."""
-    from ml.descriptors.training import TrainingHooks
+    from ml.training_loop import TrainingHooks
 
     def on_metrics(step: int, metrics: dict[str, float]) -> None:
         if "loss" in metrics:

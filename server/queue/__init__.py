@@ -1,1 +1,1 @@
-"""The durable job queue: kinds registry, claiming and leases, the handler context, workers."""
+"""The durable job queue: job kinds and catalogues, claiming and leases, the handler context, workers."""

@@ -5,11 +5,12 @@ from __future__ import annotations
 import pickle
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import delete
 from sqlalchemy.dialects import postgresql, sqlite
@@ -18,8 +19,13 @@ from server.db.base import utcnow
 from server.db.engine import Database
 from server.db.models import Artifact, Metric
 from server.queue import leases
+from server.schemas.jobs import JobCreate
 from server.services import artifacts
+from server.services import jobs as job_service
 from sim.atomic_io import atomic_open
+
+if TYPE_CHECKING:
+    from server.queue.kinds import JobCatalogue
 
 CHECKPOINTS_KEPT = 2
 FLUSH_MIN_SECONDS = 1.0
@@ -59,11 +65,14 @@ class JobContext:
         on_progress: Callable[[float, str | None], None] | None = None,
         on_beat: Callable[[JobContext], None] | None = None,
         workers: int = 1,
+        catalogue: JobCatalogue | None = None,
     ) -> None:
         """`workers`: how many local workers the server runs (`Settings.workers`), the default spread of a job
-        that splits its work into child jobs; handlers read it here rather than building their own settings."""
+        that splits its work into child jobs; handlers read it here rather than building their own settings.
+        `catalogue`: the kinds the jobs a handler queues (`queue_jobs`) may have."""
         self.db = db
         self.workers = workers
+        self.catalogue = catalogue
         self._on_progress = on_progress
         self._on_beat = on_beat
         self.data_dir = data_dir.resolve()
@@ -163,6 +172,21 @@ class JobContext:
         """
         with self.db.write() as session:
             return artifacts.register(session, self.data_dir, path, kind, job_id=self.job_id, meta=metadata).id
+
+    @contextmanager
+    def queue_jobs(self) -> Iterator[Callable[[str, dict[str, Any], list[int]], int]]:
+        """Queue further jobs, all in one transaction (all of them or none): yields `submit(kind, config,
+        depends_on) -> job id`, checked like any submission against the worker's catalogue."""
+        if self.catalogue is None:
+            raise RuntimeError("this job context has no catalogue to queue jobs from")
+        catalogue = self.catalogue
+        with self.db.write() as session:
+
+            def submit(kind: str, config: dict[str, Any], depends_on: list[int]) -> int:
+                body = JobCreate(kind=kind, config=config, depends_on=depends_on)
+                return job_service.submit(session, body, catalogue).id
+
+            yield submit
 
     # -- what the worker calls -----------------------------------------------------------------------------
     def request_stop(self, reason: StopReason) -> None:

@@ -22,7 +22,7 @@ from server.db.engine import Database
 from server.db.models import JobStatus
 from server.queue import leases
 from server.queue.context import RELEASING, JobContext, JobStopped, StopReason
-from server.queue.registry import get_kind
+from server.queue.kinds import JobCatalogue
 from server.settings import Settings
 
 log = logging.getLogger("vmc.worker")
@@ -43,9 +43,13 @@ class Worker:
         self,
         settings: Settings,
         db: Database,
+        catalogue: JobCatalogue,
         kinds: list[str] | None = None,
         on_progress: Callable[[float, str | None], None] | None = None,
     ) -> None:
+        """`catalogue`: the kinds this worker can run (the project's: `server.jobs.catalogue.BUILTIN`); `kinds`:
+        claim only jobs of these."""
+        self.catalogue = catalogue
         self.settings = settings
         self.db = db
         self.kinds = kinds
@@ -101,6 +105,7 @@ class Worker:
             on_progress=self.on_progress,
             on_beat=self._watch_parent if self.parent_pid is not None else None,
             workers=self.settings.workers,
+            catalogue=self.catalogue,
         )
         self._current = ctx
         if self._stopping.is_set():
@@ -116,9 +121,8 @@ class Worker:
     def _execute(self, claimed: leases.ClaimedJob, ctx: JobContext) -> None:
         status, result, error, message = JobStatus.failed, None, None, ""
         try:
-            kind = get_kind(claimed.kind)
-            config = kind.validate_config(claimed.config)
-            result = kind.handler(config, ctx) or {}
+            kind = self.catalogue.get(claimed.kind)
+            result = kind.run(kind.validate_config(claimed.config), ctx)
             status, message = JobStatus.succeeded, "succeeded"
         except JobStopped as stopped:
             ctx.stop_heartbeats()

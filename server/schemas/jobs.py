@@ -72,6 +72,7 @@ class JobKindPublic(Strict):
     name: str
     description: str
     config_schema: dict[str, Any]
+    result_schema: dict[str, Any] = Field(description="JSON schema of the result a succeeded job of this kind holds.")
 
 
 class MetricPublic(Orm):

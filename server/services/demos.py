@@ -17,6 +17,7 @@ from sqlalchemy import select
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
 from server.errors import InvalidInputError
+from server.queue.kinds import JobResult
 from server.schemas.common import MAX_ID
 from server.services import episodes, store_paths
 from server.services import tasks as task_service
@@ -96,6 +97,15 @@ def task_scenario(db: Database, config: GenerateDemosConfig) -> Any:
     return _scenario(config, task_row(db, config.task)[1])
 
 
+class DemosResult(JobResult):
+    """The episodes recorded (or found complete) for one run of `generate_demos`."""
+
+    task: str
+    episodes: int = Field(description="How many episodes there are now, recorded by this run or an earlier one.")
+    episode_ids: list[int]
+    recorded_successes: int = Field(description="How many of the episodes this run recorded ended in success.")
+
+
 def generate_demos(
     db: Database,
     data_dir: Path,
@@ -103,7 +113,7 @@ def generate_demos(
     prefix: str,
     on_episode: Callable[[DemoProgress], None] = lambda _p: None,
     should_stop: Callable[[], bool] = lambda: False,
-) -> dict[str, Any]:
+) -> DemosResult:
     """Record `config.episodes` expert episodes under `episodes/<task>/<prefix>/`; returns a summary."""
     from sim.simulation import StationSim
 
@@ -126,7 +136,7 @@ def _record_all(
     task_id: int,
     on_episode: Callable[[DemoProgress], None],
     should_stop: Callable[[], bool],
-) -> dict[str, Any]:
+) -> DemosResult:
     from sim.commands import ExecutionNoise
     from sim.episode_store import remove_leftovers
     from sim.episodes import run_episode
@@ -170,7 +180,7 @@ def _record_all(
         successes += result.outcome.success
         ids.append(episode_id)
         on_episode(DemoProgress(i + 1, config.episodes, result.outcome.success, episode_id))
-    return {"episodes": len(ids), "episode_ids": ids, "recorded_successes": successes, "task": config.task}
+    return DemosResult(task=config.task, episodes=len(ids), episode_ids=ids, recorded_successes=successes)
 
 
 def _episode_row(
@@ -190,3 +200,31 @@ def _episode_row(
                 **episodes.placement(object_config),
             )
         return episode.id, episode.status is EpisodeStatus.complete
+
+
+def check_expert(db: Database, task: str, rollouts: int, seed: int, disturbances: bool | None) -> dict[str, Any]:
+    """The expert on test configurations i = 0..rollouts-1 (from seed + i), run as a policy is evaluated: its
+    success with a 95 % interval and each failure's errors."""
+    from ml.evaluation.success_map import wilson_interval
+    from sim.expert_check import expert_as_policy
+
+    config = GenerateDemosConfig(task=task, episodes=rollouts, disturbances=disturbances, render=False)
+    scenario = task_scenario(db, config)
+    results = expert_as_policy(scenario, seed, rollouts)
+    successes = sum(r.success for r in results)
+    return {
+        "task": task,
+        "method": "expert",
+        "rollouts": len(results),
+        "successes": successes,
+        "success_rate": successes / len(results),
+        "ci95": list(wilson_interval(successes, len(results))),
+        "seed": seed,
+        "disturbances": scenario.task.disturbances.enabled,
+        "pushes": sum(r.pushes for r in results),
+        "failed": [
+            {"index": r.index, "translation_error_m": r.translation_error_m, "rotation_error_deg": r.rotation_error_deg}
+            for r in results
+            if not r.success
+        ],
+    }

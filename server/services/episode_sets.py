@@ -62,4 +62,6 @@ def demo_episode_ids(db: Database, demos_job_id: int | None, episode_ids: list[i
             raise InvalidInputError("config.demos_job_id", f"no generate_demos job with id {demos_job_id}")
         if job.status is not JobStatus.succeeded or not job.result:
             raise InvalidInputError("config.demos_job_id", f"generate_demos job {demos_job_id} is {job.status.value}")
-        return [int(i) for i in job.result.get("episode_ids", [])]
+        from server.services.demos import DemosResult  # the demos service records episodes, this one reads them
+
+        return DemosResult.model_validate(job.result).episode_ids

@@ -21,8 +21,8 @@ from sqlalchemy.orm import Session
 from server.db.base import utcnow
 from server.db.models import Artifact, Job, JobDependency, JobStatus, Metric
 from server.errors import ConflictError, InvalidInputError, NotFoundError
+from server.queue.kinds import JobCatalogue
 from server.queue.leases import fail_dependents
-from server.queue.registry import get_kind
 from server.schemas.jobs import JobCreate, JobPublic, WorkPublic
 from server.services.paging import page
 
@@ -106,23 +106,25 @@ def state_of(job: Job, work: WorkPublic | None) -> JobStatus:
     return work.status if work is not None and job.status is JobStatus.succeeded else job.status
 
 
-def preset_view(kind: str, config: dict[str, Any]) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+def preset_view(
+    catalogue: JobCatalogue, kind: str, config: dict[str, Any]
+) -> tuple[dict[str, Any] | None, dict[str, Any]]:
     """For a kind whose config has presets (`resolve()`): the config as it runs, and what the preset gives each
     field it decides. (None, {}) for other kinds, or a stored config the current model no longer reads."""
     try:
-        model = get_kind(kind).config_model.model_validate(config)
+        model = catalogue.get(kind).config_model.model_validate(config)
     except (InvalidInputError, ValidationError):
         return None, {}
     if not callable(getattr(model, "resolve", None)):
         return None, {}
-    resolved: BaseModel = model.resolve()  # type: ignore[attr-defined]
+    resolved: BaseModel = model.resolve()
     preset: dict[str, Any] = {}
     for name, info in type(model).model_fields.items():
         if info.default is not None:
             continue  # a field with a value of its own: no preset decides it
         try:
             # The preset's value: what resolve() gives this field when the job left it null (others as they are).
-            base = model.model_copy(update={name: None}).resolve()  # type: ignore[attr-defined]
+            base = model.model_copy(update={name: None}).resolve()
         except Exception:  # a field resolve() cannot do without is not one the preset decides
             continue
         if getattr(base, name) is not None:
@@ -158,10 +160,10 @@ def _relative(path: str, roots: list[str]) -> str:
 
 
 def to_public(
-    session: Session, jobs: list[Job], data_dir: Path | None = None, *, presets: bool = False
+    session: Session, jobs: list[Job], data_dir: Path | None = None, *, presets: JobCatalogue | None = None
 ) -> list[JobPublic]:
-    """Public views of `jobs`: parent ids, the state of their work; with `presets` (one job's page) the config as
-    it runs; with `data_dir` (the API) server paths in config, result, message and error hidden
+    """Public views of `jobs`: parent ids, the state of their work; with `presets`, the catalogue (one job's
+    page), the config as it runs; with `data_dir` (the API) server paths in config, result, message and error hidden
     (`hide_server_paths`)."""
     parents = parents_of(session, [j.id for j in jobs])
     work = work_of(session, jobs)
@@ -169,7 +171,7 @@ def to_public(
     out = []
     for job in jobs:
         public = JobPublic.model_validate(job)
-        resolved, preset = preset_view(job.kind, job.config) if presets else (None, {})
+        resolved, preset = preset_view(presets, job.kind, job.config) if presets else (None, {})
         mine = work.get(job.id)
         update: dict[str, Any] = {
             "depends_on": parents.get(job.id, []),
@@ -185,9 +187,10 @@ def to_public(
     return out
 
 
-def submit(session: Session, body: JobCreate) -> Job:
-    """Validate and queue a job; its stored config is the resolved one (every default filled in)."""
-    kind = get_kind(body.kind)
+def submit(session: Session, body: JobCreate, catalogue: JobCatalogue) -> Job:
+    """Validate and queue a job of one of `catalogue`'s kinds; its stored config is the resolved one (every default
+    filled in)."""
+    kind = catalogue.get(body.kind)
     config = kind.validate_config(body.config)
     parent_ids = sorted(set(body.depends_on))
     for index, parent_id in enumerate(parent_ids):

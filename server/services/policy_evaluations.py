@@ -7,13 +7,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus, Evaluation, Rollout
 from server.errors import InvalidInputError
+from server.queue.kinds import JobResult
 from server.services import artifacts as artifact_service
 from server.services import episodes, store_paths
 from server.services import tasks as task_service
@@ -168,7 +169,20 @@ def success_map_points(
     return rows, points, train_configs
 
 
-def summarize(ctx: JobContext, evaluation_id: int) -> dict[str, Any]:
+class EvaluationSummary(JobResult):
+    """An evaluation's outcome over its rollouts, and its success map."""
+
+    evaluation_id: int
+    rollouts: int
+    successes: int
+    success_rate: float | None
+    status: str
+    ci95: tuple[float, float] = Field(description="95 % Wilson interval of the success rate.")
+    success_map_artifact_id: int
+    success_map_png_artifact_id: int
+
+
+def summarize(ctx: JobContext, evaluation_id: int) -> EvaluationSummary:
     """Success count and rate with a 95 % Wilson interval, and the success map (JSON + PNG artifacts)."""
     from ml.evaluation.success_map import success_map_data, success_map_png, wilson_interval
     from sim.atomic_io import atomic_write_bytes
@@ -209,10 +223,6 @@ def summarize(ctx: JobContext, evaluation_id: int) -> dict[str, Any]:
         evaluation.success_count = successes
         evaluation.success_rate = rate
         evaluation.config = {**dict(evaluation.config), **summary}
-    return {
-        "evaluation_id": evaluation_id,
-        "rollouts": len(rows),
-        "successes": successes,
-        "success_rate": rate,
-        **summary,
-    }
+    return EvaluationSummary(
+        evaluation_id=evaluation_id, rollouts=len(rows), successes=successes, success_rate=rate, **summary
+    )

@@ -13,7 +13,8 @@ from pydantic import ValidationError
 
 from ml.descriptors.config import DescriptorTrainingConfig
 from ml.descriptors.model import DescriptorModelError, load_descriptor_model
-from ml.descriptors.training import TrainingHooks, train_descriptors
+from ml.descriptors.training import train_descriptors
+from ml.training_loop import TrainingHooks
 
 
 @pytest.fixture(scope="module")

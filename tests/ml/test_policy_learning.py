@@ -13,7 +13,6 @@ from pydrake.math import RigidTransform
 
 from ml.descriptors.cache import cached_descriptors, describe
 from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig
-from ml.descriptors.training import TrainingHooks
 from ml.evaluation.rollouts import rollout_scenario
 from ml.policies.config import NoiseConfig, PolicyTrainingConfig
 from ml.policies.data import GT_2D, GT_3D, RGB, PolicyDataset, Z, load_policy_episode
@@ -22,6 +21,7 @@ from ml.policies.runtime import Policy, PolicyFileError, load_policy, load_polic
 from ml.policies.spatial_softmax import SpatialSoftmaxEncoder
 from ml.policies.targets import actions_from_setpoints, bc_loss, keypoint_noise, perturb_hand, robot_observations
 from ml.policies.training import train_policy
+from ml.training_loop import TrainingHooks
 from sim.commands import setpoint_from_action
 from sim.episode_store import EpisodeReader
 from sim.scenario import scenario_for_task
@@ -72,9 +72,9 @@ def test_keypoint_noise_is_as_wide_as_asked_in_camera_pixels() -> None:
 
 
 def test_training_batches_carry_the_keypoint_noise_and_held_out_batches_do_not(reach_episodes: list[Path]) -> None:
+    from ml.policies.fitting import Fitter, Parts
     from ml.policies.representations import GroundTruthPoints
     from ml.policies.runtime import Normalization
-    from ml.policies.training import _Fitter, _Parts
 
     still_hand = NoiseConfig(translation_m=0.0, rotation_deg=0.0, gripper_m=0.0, keypoints_px=2.0)
     config = PolicyTrainingConfig(representation="gt_2d", noise=still_hand).resolve()
@@ -84,7 +84,7 @@ def test_training_batches_carry_the_keypoint_noise_and_held_out_batches_do_not(r
     o_robot, action = data.robot_and_action(everything)
     z = representation(data.features(everything)).numpy()
     norm = Normalization.fit(o_robot=o_robot, z=z, action=action)
-    fitter = _Fitter(config, _Parts(representation, torch.nn.Linear(45, 7)), norm)
+    fitter = Fitter(config, Parts(representation, torch.nn.Linear(45, 7)), norm)
     noisy, target = fitter._inputs(data, everything, np.random.default_rng(0))
     clean, clean_target = fitter._inputs(data, everything, None)
     torch.testing.assert_close(noisy[:, 32:], clean[:, 32:])  # o_robot: the hand noise is off here

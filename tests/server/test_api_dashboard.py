@@ -15,6 +15,7 @@ from PIL import Image
 from server.api.app import create_app
 from server.api.auth import COOKIE_NAME
 from server.db.engine import Database
+from server.jobs.catalogue import BUILTIN
 from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.settings import Settings
@@ -200,10 +201,14 @@ def test_success_map_and_comparison(client: TestClient, settings: Settings) -> N
 
 def test_job_lineage(client: TestClient, app_db: Database) -> None:
     with app_db.write() as s:
-        demos = jobs.submit(s, JobCreate(kind="generate_demos", config={"episodes": 1})).id
-        policy = jobs.submit(s, JobCreate(kind="train_policy", config={"demos_job_id": demos}, depends_on=[demos])).id
-        evaluate = jobs.submit(s, JobCreate(kind="evaluate", config={"policy_job_id": policy}, depends_on=[policy])).id
-        unrelated = jobs.submit(s, JobCreate(kind="count")).id
+        demos = jobs.submit(s, JobCreate(kind="generate_demos", config={"episodes": 1}), BUILTIN).id
+        policy = jobs.submit(
+            s, JobCreate(kind="train_policy", config={"demos_job_id": demos}, depends_on=[demos]), BUILTIN
+        ).id
+        evaluate = jobs.submit(
+            s, JobCreate(kind="evaluate", config={"policy_job_id": policy}, depends_on=[policy]), BUILTIN
+        ).id
+        unrelated = jobs.submit(s, JobCreate(kind="count"), BUILTIN).id
     lineage = client.get(f"/api/v1/jobs/{policy}/lineage").json()
     assert [n["id"] for n in lineage["nodes"]] == [demos, policy, evaluate]
     assert unrelated not in [n["id"] for n in lineage["nodes"]]

@@ -7,6 +7,7 @@ from pathlib import Path
 from fastapi.testclient import TestClient
 
 from server.db.engine import Database
+from server.jobs.catalogue import BUILTIN
 from server.queue.worker import Worker
 from server.settings import Settings
 
@@ -58,7 +59,7 @@ def test_cancel_queued_then_cancelling_again_is_a_conflict(client: TestClient) -
 def test_a_finished_job_has_metrics_artifacts_log_and_downloads(client: TestClient, settings: Settings) -> None:
     db: Database = client.app.state.db  # type: ignore[attr-defined]
     job = _submit(client, config={"steps": 3})
-    assert Worker(settings, db).run_one()
+    assert Worker(settings, db, BUILTIN).run_one()
     done = client.get(f"/api/v1/jobs/{job['id']}").json()
     assert done["status"] == "succeeded" and done["progress"] == 1.0
     assert done["result"] == {"counted": 3, "resumed_from": 0}
@@ -141,7 +142,7 @@ def test_an_evaluate_job_is_succeeded_only_when_its_shards_and_summary_are(
 
     db: Database = client.app.state.db  # type: ignore[attr-defined]
     job = _evaluate(client, settings, db)
-    assert Worker(settings, db).run_one(job["id"])
+    assert Worker(settings, db, BUILTIN).run_one(job["id"])
     shown = client.get(f"/api/v1/jobs/{job['id']}").json()
     shard_ids, summary_id = shown["result"]["shard_job_ids"], shown["result"]["summary_job_id"]
     # Its own part (the evaluation row, the queued shards) is done; the work it started has not begun.
@@ -169,7 +170,7 @@ def test_an_evaluate_job_is_succeeded_only_when_its_shards_and_summary_are(
 def test_an_evaluate_job_whose_shard_failed_reads_failed(client: TestClient, settings: Settings) -> None:
     db: Database = client.app.state.db  # type: ignore[attr-defined]
     job = _evaluate(client, settings, db, shards=1)
-    assert Worker(settings, db).run_one(job["id"])
+    assert Worker(settings, db, BUILTIN).run_one(job["id"])
     shard_id = client.get(f"/api/v1/jobs/{job['id']}").json()["result"]["shard_job_ids"][0]
     assert client.post(f"/api/v1/jobs/{shard_id}/cancel").status_code == 200
     shown = client.get(f"/api/v1/jobs/{job['id']}").json()
@@ -189,13 +190,15 @@ def test_a_resumed_evaluate_job_takes_up_its_own_evaluation(client: TestClient, 
 
     db: Database = client.app.state.db  # type: ignore[attr-defined]
     job = _evaluate(client, settings, db)
-    assert Worker(settings, db).run_one(job["id"])
+    assert Worker(settings, db, BUILTIN).run_one(job["id"])
     first = client.get(f"/api/v1/jobs/{job['id']}").json()["result"]
     with db.write() as s:
         row = s.get(Job, job["id"])
         assert row is not None
         row.status, row.worker_id, row.lease_expires_at = JobStatus.running, "gone", utcnow() - timedelta(seconds=1)
-    assert Worker(settings, db).run_one(job["id"])  # the expired lease puts it back in the queue; it runs again
+    assert Worker(settings, db, BUILTIN).run_one(
+        job["id"]
+    )  # the expired lease puts it back in the queue; it runs again
     again = client.get(f"/api/v1/jobs/{job['id']}").json()
     assert again["status"] == "succeeded" and again["attempts"] == 2
     assert again["result"] == first
@@ -217,7 +220,7 @@ def test_a_job_that_died_between_evaluation_and_shards_queues_them_once(client: 
     config = EvaluateConfig.model_validate({**job["config"], "task": "reach_tr"})
     artifact_id = int(job["config"]["policy_artifact_id"])
     own = policy_evaluations.create_evaluation(db, job["id"], "reach_tr", "m", artifact_id, config, {})
-    assert Worker(settings, db).run_one(job["id"])
+    assert Worker(settings, db, BUILTIN).run_one(job["id"])
     result = client.get(f"/api/v1/jobs/{job['id']}").json()["result"]
     assert result["evaluation_id"] == own and len(result["shard_job_ids"]) == 2
     with db.read() as s:

@@ -42,7 +42,7 @@ def _job(db: Database, kind: str, status: JobStatus, result: dict[str, Any] | No
         return job.id
 
 
-def _evaluation(db: Database, task: str, successes: int, rollouts: int, map_artifact: int) -> int:
+def _evaluation(db: Database, task: str, successes: int, rollouts: int, map_artifact: int | None) -> int:
     with db.write() as s:
         task_id = s.scalars(select(Task.id).where(Task.name == task)).one()
         evaluation = Evaluation(
@@ -51,7 +51,7 @@ def _evaluation(db: Database, task: str, successes: int, rollouts: int, map_arti
             config={"seed": 2000, "success_map_png_artifact_id": map_artifact},
             rollout_count=rollouts,
             success_count=successes,
-            success_rate=successes / rollouts,
+            success_rate=successes / rollouts if rollouts else None,
         )
         s.add(evaluation)
         s.flush()
@@ -62,11 +62,13 @@ def _cell(db: Database, task: str, successes: int | None, map_artifact: int = 0)
     """A train_policy job and its evaluate job (with shards and summary), succeeded or with a failed shard."""
     ok = JobStatus.succeeded
     policy = _job(db, "train_policy", ok, {"steps": 20000})
-    if successes is None:
+    if successes is None:  # the evaluation as its evaluate job created it, its summary failed with the shard
+        evaluation_id = _evaluation(db, task, 0, 0, None)
         shard = _job(db, "evaluate_rollouts", JobStatus.failed, error="rollout crashed\ntraceback")
-        return policy, _job(db, "evaluate", ok, {"evaluation_id": None, "shard_job_ids": [shard]})
-    evaluation_id = _evaluation(db, task, successes, 50, map_artifact)
-    shard, summary = _job(db, "evaluate_rollouts", ok), _job(db, "summarize_evaluation", ok)
+        summary = _job(db, "summarize_evaluation", JobStatus.failed, error=f"parent job {shard} failed")
+    else:
+        evaluation_id = _evaluation(db, task, successes, 50, map_artifact)
+        shard, summary = _job(db, "evaluate_rollouts", ok), _job(db, "summarize_evaluation", ok)
     result = {"evaluation_id": evaluation_id, "shard_job_ids": [shard], "summary_job_id": summary}
     return policy, _job(db, "evaluate", ok, result)
 

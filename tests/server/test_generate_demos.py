@@ -3,6 +3,7 @@ and a worker killed mid-job neither duplicates nor loses episodes."""
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from sqlalchemy import select
 
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeStatus, JobStatus
+from server.jobs.catalogue import BUILTIN
 from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.settings import Settings
@@ -26,7 +28,7 @@ CONFIG = {"task": "reach_t", "split": "train", "seed": 40, "resolution": [64, 48
 
 def _submit(db: Database, episodes: int) -> int:
     with db.write() as s:
-        return jobs.submit(s, JobCreate(kind="generate_demos", config={**CONFIG, "episodes": episodes})).id
+        return jobs.submit(s, JobCreate(kind="generate_demos", config={**CONFIG, "episodes": episodes}), BUILTIN).id
 
 
 def _worker(settings: Settings, *extra: str) -> subprocess.Popen[bytes]:
@@ -103,3 +105,14 @@ def test_vmc_demos_generate_refuses_what_the_disk_cannot_hold(
     assert main(args) == 2
     assert "config.episodes" in capsys.readouterr().err
     assert not (settings.data_dir / "episodes" / "reach_t").exists()
+
+
+def test_vmc_demos_check_expert_reports_the_expert_on_the_test_configurations(settings: Settings, db: Database) -> None:
+    from tests.vmc_in_process import vmc
+
+    ran = vmc(settings, "demos", "check-expert", "--task", "reach_t", "--rollouts", "2", "--seed", "1000")
+    assert ran.returncode == 0, ran.stderr
+    report = json.loads(ran.stdout)
+    assert report["task"] == "reach_t" and report["method"] == "expert" and report["seed"] == 1000
+    assert (report["rollouts"], report["successes"], report["failed"]) == (2, 2, [])
+    assert report["ci95"][0] < 1.0 == report["ci95"][1]

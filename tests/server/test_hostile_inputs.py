@@ -22,6 +22,7 @@ from server.db.engine import Database
 from server.db.models import Episode, Job, JobStatus
 from server.errors import InvalidInputError
 from server.jobs import preflight
+from server.jobs.catalogue import BUILTIN
 from server.queue.worker import Worker
 from server.schemas.common import MAX_JSON_BYTES, MAX_JSON_DEPTH
 from server.services.demos import GenerateDemosConfig
@@ -444,7 +445,7 @@ def test_a_demos_job_too_large_for_the_disk_fails_before_writing(settings: Setti
         s.add(job)
         s.flush()
         job_id = job.id
-    assert Worker(settings, db).run_one(job_id)
+    assert Worker(settings, db, BUILTIN).run_one(job_id)
     with db.read() as s:
         row = s.get(Job, job_id)
         assert row is not None

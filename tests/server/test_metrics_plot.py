@@ -8,6 +8,7 @@ from fastapi.testclient import TestClient
 
 from server.db.engine import Database
 from server.db.models import Metric
+from server.jobs.catalogue import BUILTIN
 from server.queue.worker import Worker
 from server.schemas.common import MAX_PAGE
 from server.settings import Settings
@@ -26,7 +27,7 @@ def test_the_curve_of_a_run_longer_than_a_page_reaches_its_last_step(client: Tes
     db: Database = client.app.state.db  # type: ignore[attr-defined]
     steps = MAX_PAGE * 2 + 200  # more rows than one page of /metrics holds
     job_id = _job(client, steps)
-    assert Worker(settings, db).run_one(job_id)
+    assert Worker(settings, db, BUILTIN).run_one(job_id)
     paged = client.get(f"/api/v1/jobs/{job_id}/metrics", params={"limit": MAX_PAGE}).json()
     assert paged["count"] == steps and paged["data"][-1]["step"] == MAX_PAGE - 1  # one page stops short
 

@@ -14,6 +14,7 @@ from sqlalchemy import select
 
 from server.db.engine import Database
 from server.db.models import Artifact, Episode, EpisodeSource, Evaluation, Job, JobStatus, Rollout
+from server.jobs.catalogue import BUILTIN
 from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.settings import Settings
@@ -28,7 +29,7 @@ FINISHED = (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
 
 def _submit(db: Database, kind: str, config: dict[str, object], depends_on: list[int]) -> int:
     with db.write() as s:
-        return jobs.submit(s, JobCreate(kind=kind, config=config, depends_on=depends_on)).id
+        return jobs.submit(s, JobCreate(kind=kind, config=config, depends_on=depends_on), BUILTIN).id
 
 
 def _wait_all(db: Database, timeout_s: float) -> list[Job]:

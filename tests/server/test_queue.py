@@ -7,6 +7,7 @@ import time
 
 from server.db.engine import Database
 from server.db.models import Job, JobStatus
+from server.jobs.catalogue import BUILTIN
 from server.queue import leases
 from server.queue.worker import Worker
 from server.schemas.jobs import JobCreate
@@ -16,7 +17,7 @@ from server.settings import Settings
 
 def submit(db: Database, **body: object) -> int:
     with db.write() as s:
-        return jobs.submit(s, JobCreate(kind="count", **body)).id
+        return jobs.submit(s, JobCreate(kind="count", **body), BUILTIN).id
 
 
 def status_of(db: Database, job_id: int) -> Job:
@@ -74,7 +75,7 @@ def test_expired_lease_requeues_then_gives_up_after_max_attempts(db: Database) -
 
 def test_handler_error_fails_the_job_with_its_traceback(db: Database, settings: Settings) -> None:
     job_id = submit(db, config={"steps": 5, "fail_at_step": 2})
-    assert Worker(settings, db).run_one()
+    assert Worker(settings, db, BUILTIN).run_one()
     job = status_of(db, job_id)
     assert job.status is JobStatus.failed
     assert "RuntimeError: asked to fail at step 2" in (job.error or "")
@@ -83,7 +84,7 @@ def test_handler_error_fails_the_job_with_its_traceback(db: Database, settings: 
 
 def test_running_job_sees_cancellation_at_next_heartbeat(db: Database, settings: Settings) -> None:
     job_id = submit(db, config={"steps": 100000, "step_seconds": 0.01})
-    worker = Worker(settings, db)
+    worker = Worker(settings, db, BUILTIN)
     thread = threading.Thread(target=worker.run_one)
     thread.start()
     wait_for(lambda: status_of(db, job_id).status is JobStatus.running)
@@ -97,7 +98,7 @@ def test_running_job_sees_cancellation_at_next_heartbeat(db: Database, settings:
 
 def test_stop_releases_the_job_with_a_checkpoint(db: Database, settings: Settings) -> None:
     job_id = submit(db, config={"steps": 100000, "step_seconds": 0.01, "checkpoint_every": 100000})
-    worker = Worker(settings, db)
+    worker = Worker(settings, db, BUILTIN)
     thread = threading.Thread(target=worker.run_one)
     thread.start()
     wait_for(lambda: status_of(db, job_id).progress > 0)
@@ -105,7 +106,7 @@ def test_stop_releases_the_job_with_a_checkpoint(db: Database, settings: Setting
     thread.join(timeout=30)
     job = status_of(db, job_id)
     assert job.status is JobStatus.queued and job.attempts == 0 and job.worker_id is None
-    resumed = Worker(settings, db)
+    resumed = Worker(settings, db, BUILTIN)
     thread = threading.Thread(target=resumed.run_one)
     thread.start()
     wait_for(lambda: status_of(db, job_id).status is JobStatus.running)

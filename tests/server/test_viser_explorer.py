@@ -21,6 +21,7 @@ from sqlalchemy import select
 
 from server.bench.heatmap_click import ExplorerWorld, explorer_world, register_untrained_model
 from server.db.models import Artifact, Job, JobStatus
+from server.jobs.catalogue import BUILTIN
 from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.services.descriptor_sets import load_descriptor_set
@@ -269,9 +270,9 @@ def test_picked_descriptors_are_an_artifact_train_policy_takes(app: ViserApp, wo
     # ... and a job that names another descriptor model with the same set fails, saying why
     _, other_job_id = register_untrained_model(world.db, world.settings.data_dir, world.episode_ids)
     with world.db.write() as s:
-        job_id = jobs.submit(s, JobCreate(kind="train_policy", config=config)).id
+        job_id = jobs.submit(s, JobCreate(kind="train_policy", config=config), BUILTIN).id
         mismatch_id = jobs.submit(
-            s, JobCreate(kind="train_policy", config={**config, "descriptor_job_id": other_job_id})
+            s, JobCreate(kind="train_policy", config={**config, "descriptor_job_id": other_job_id}), BUILTIN
         ).id
     for _ in range(2):
         subprocess.run(

@@ -18,6 +18,7 @@ from sqlalchemy import select
 
 from server.db.engine import Database
 from server.db.models import Job, JobStatus
+from server.jobs.catalogue import BUILTIN
 from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.settings import Settings
@@ -63,7 +64,7 @@ def workers(settings: Settings, db: Database) -> Iterator[Workers]:
 
 def submit(db: Database, count: int = 1, **body: object) -> list[int]:
     with db.write() as s:
-        return [jobs.submit(s, JobCreate(kind="count", **body)).id for _ in range(count)]
+        return [jobs.submit(s, JobCreate(kind="count", **body), BUILTIN).id for _ in range(count)]
 
 
 def get(db: Database, job_id: int) -> Job:

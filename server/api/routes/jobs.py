@@ -8,10 +8,9 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response, status
 from fastapi.responses import PlainTextResponse
 
-from server.api.deps import DbDep, Id, NameQuery, PageDep, SettingsDep
+from server.api.deps import CatalogueDep, DbDep, Id, NameQuery, PageDep, SettingsDep
 from server.api.errors import DECLARED_QUERY_ONLY, ERROR_RESPONSES
 from server.db.models import JobStatus
-from server.queue.registry import all_kinds
 from server.schemas.common import Page
 from server.schemas.jobs import (
     ArtifactPublic,
@@ -30,11 +29,16 @@ MAX_PLOT_POINTS = 20_000
 
 
 @router.get("/job-kinds")
-def list_job_kinds() -> list[JobKindPublic]:
-    """Every job kind with the JSON schema of its config (forms are built from it)."""
+def list_job_kinds(catalogue: CatalogueDep) -> list[JobKindPublic]:
+    """Every job kind with the JSON schemas of its config (forms are built from it) and of its result."""
     return [
-        JobKindPublic(name=k.name, description=k.description, config_schema=k.config_model.model_json_schema())
-        for k in all_kinds()
+        JobKindPublic(
+            name=k.name,
+            description=k.description,
+            config_schema=k.config_model.model_json_schema(),
+            result_schema=k.result_model.model_json_schema(),
+        )
+        for k in catalogue.kinds
     ]
 
 
@@ -52,21 +56,21 @@ def list_jobs(
 
 
 @router.post("/jobs", status_code=status.HTTP_201_CREATED)
-def submit_job(db: DbDep, settings: SettingsDep, body: JobCreate) -> JobPublic:
+def submit_job(db: DbDep, settings: SettingsDep, catalogue: CatalogueDep, body: JobCreate) -> JobPublic:
     with db.write() as s:
-        return jobs.to_public(s, [jobs.submit(s, body)], settings.data_dir, presets=True)[0]
+        return jobs.to_public(s, [jobs.submit(s, body, catalogue)], settings.data_dir, presets=catalogue)[0]
 
 
 @router.get("/jobs/{job_id}")
-def get_job(db: DbDep, settings: SettingsDep, job_id: Id) -> JobPublic:
+def get_job(db: DbDep, settings: SettingsDep, catalogue: CatalogueDep, job_id: Id) -> JobPublic:
     with db.read() as s:
-        return jobs.to_public(s, [jobs.get(s, job_id)], settings.data_dir, presets=True)[0]
+        return jobs.to_public(s, [jobs.get(s, job_id)], settings.data_dir, presets=catalogue)[0]
 
 
 @router.post("/jobs/{job_id}/cancel")
-def cancel_job(db: DbDep, settings: SettingsDep, job_id: Id) -> JobPublic:
+def cancel_job(db: DbDep, settings: SettingsDep, catalogue: CatalogueDep, job_id: Id) -> JobPublic:
     with db.write() as s:
-        return jobs.to_public(s, [jobs.cancel(s, job_id)], settings.data_dir, presets=True)[0]
+        return jobs.to_public(s, [jobs.cancel(s, job_id)], settings.data_dir, presets=catalogue)[0]
 
 
 @router.get("/jobs/{job_id}/metrics")

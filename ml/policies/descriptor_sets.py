@@ -1,0 +1,114 @@
+"""The descriptor set a dd_2d / dd_3d policy's keypoints use: picked by the user, kept by a checkpoint, or sampled
+over the object in a reference frame of the first training episode; and how well its keypoints track the object."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from ml.descriptors.cache import episode_descriptors
+from ml.descriptors.descriptor_set import erode_keeping, farthest_point_pixels
+from ml.descriptors.network import DenseDescriptorNet
+from ml.policies.config import PolicyTrainingConfig
+from ml.policies.data import PolicyDataset, PolicyEpisode
+from ml.policies.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
+from ml.training_loop import TrainingHooks
+from sim.episode_store import EpisodeReader
+
+
+def reference_descriptor_set(
+    des: np.ndarray, frame: int, episode: PolicyEpisode, config: PolicyTrainingConfig
+) -> tuple[torch.Tensor, np.ndarray]:
+    """P descriptors spread over the object in `des` (D, h, w), the descriptor image of frame `frame` of the
+    first training episode (masked by that frame's label), and their pixels in the recorded image (P, 2)."""
+    reader = EpisodeReader(episode.path)
+    cam = episode.camera.name
+    key = f"ground_truth/cameras/{cam}/label"
+    mask = torch.from_numpy(reader.frame(frame, [key])[key] == int(reader.attrs["labels"]["object"]))
+    reference = torch.from_numpy(des.astype(np.float32))
+    h, w = reference.shape[-2:]
+    rows = ((torch.arange(h) + 0.5) * (mask.shape[0] / h)).long()
+    cols = ((torch.arange(w) + 0.5) * (mask.shape[1] / w)).long()
+    coarse_mask = mask[rows[:, None], cols[None, :]]
+    if not coarse_mask.any():
+        raise ValueError(f"the object is not visible in frame {frame} of {episode.path} (camera {cam})")
+    assert config.reference_erosion is not None, "a resolved config"
+    coarse_mask = erode_keeping(coarse_mask, config.reference_erosion, config.keypoints)
+    generator = torch.Generator().manual_seed(config.seed)
+    uv = farthest_point_pixels(coarse_mask, config.keypoints, generator)
+    descriptors = reference[:, uv[:, 1], uv[:, 0]].t().contiguous()
+    return descriptors, map_to_image(uv.numpy(), (h, w), (int(mask.shape[0]), int(mask.shape[1])))
+
+
+def reference_frame_index(config: PolicyTrainingConfig, frames: int) -> int:
+    """The frame of the reference episode the descriptor set is sampled from (`reference_frame`, -1 = the last)."""
+    frame = config.reference_frame if config.reference_frame >= 0 else frames + config.reference_frame
+    if not 0 <= frame < frames:
+        raise ValueError(f"reference_frame {config.reference_frame} is outside the reference episode ({frames} frames)")
+    return frame
+
+
+def keypoint_tracking(
+    cfg: PolicyTrainingConfig,
+    data: PolicyDataset,
+    reference: PolicyEpisode,
+    frame: int,
+    uv: np.ndarray,
+    d_set: torch.Tensor,
+) -> dict[str, float]:
+    """Tracking error on `data` of the keypoints of the descriptor set sampled at pixels `uv` of frame `frame` of
+    `reference` (see ml.policies.keypoint_tracking)."""
+    points = reference_points(reference.path, reference.camera.name, uv, frame)
+    assert cfg.eta is not None, "a resolved config"
+    errors = [
+        tracking_errors_px(e.path, e.des, d_set, cfg.eta, points, e.robot) for e in data.episodes if e.des is not None
+    ]
+    return tracking_summary(errors, points.image_hw[1])
+
+
+def choose_descriptor_sets(
+    cfg: PolicyTrainingConfig,
+    train: PolicyDataset,
+    held_out: PolicyDataset | None,
+    descriptor_net: DenseDescriptorNet | None,
+    picked: np.ndarray | None,
+    resume: dict[str, Any] | None,
+    hooks: TrainingHooks,
+) -> tuple[torch.Tensor | None, torch.Tensor | None, dict[str, float] | None]:
+    """(the policy camera's set, the second camera's set, the keypoints' tracking on held-out frames): the user's
+    pick, else the checkpoint's, else sampled from the reference frame of the first training episode."""
+    if not cfg.uses_descriptors or cfg.descriptor_mode == "pretrained_channels":
+        return None, None, None
+    if picked is not None:
+        d_set = torch.as_tensor(picked, dtype=torch.float32)
+        return d_set, d_set.clone() if cfg.second_camera is not None else None, None  # view-invariant descriptors
+    if resume is not None:
+        second = resume.get("second_descriptor_set")
+        return (
+            torch.as_tensor(resume["descriptor_set"], dtype=torch.float32),
+            None if second is None else torch.as_tensor(second, dtype=torch.float32),
+            None,
+        )
+    first = train.episodes[0]
+    frame = reference_frame_index(cfg, len(first))
+    if first.des is not None:  # frozen network: the cached descriptor images
+        reference = first.des[frame]
+    else:  # dense: the network's own descriptor image of the reference frame
+        assert first.rgb is not None and descriptor_net is not None
+        reference = episode_descriptors(descriptor_net, first.rgb[frame : frame + 1], cfg.descriptor_resolution)[0]
+    d_set, reference_uv = reference_descriptor_set(reference, frame, first, cfg)
+    second_set = None
+    if first.second is not None:
+        assert first.second.des is not None, "a second camera goes with a frozen network"
+        second_set, _ = reference_descriptor_set(first.second.des[frame], frame, first.second, cfg)
+    tracking = None
+    if first.des is not None and cfg.representation == "dd_2d":
+        check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
+        tracking = keypoint_tracking(cfg, check, first, frame, reference_uv, d_set)
+        hooks.log(
+            f"descriptor-set keypoints vs ground truth on {len(check.episodes)} episode(s): "
+            f"median {tracking['median_px']:.1f} px, 90 % {tracking['p90_px']:.1f} px"
+        )
+    return d_set, second_set, tracking
