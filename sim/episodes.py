@@ -15,10 +15,9 @@ from pydrake.math import RigidTransform
 
 from sim.commands import ExecutionNoise
 from sim.disturbances import Disturber, Push
-from sim.episode_store import EpisodeWriter
 from sim.experts import Controller
 from sim.objects import object_dimensions
-from sim.recorder import camera_attrs, step_frame
+from sim.recorder import EpisodeRecording
 from sim.simulation import Observation, StationSim
 from sim.task_runtime import ObjectConfig, Outcome, judge
 
@@ -74,17 +73,7 @@ def run_episode(
     dt = sim.control_dt
     steps_max = round(task.time_limit_s / dt)
     quiet_after = task.disturbances.active_until_fraction * task.time_limit_s
-    writer = None
-    if record_to is not None:
-        meta = {
-            "task": task.kind,
-            "object_config": config.as_dict(),
-            "seed": seed,
-            "control_rate_hz": sim.scenario.controller.control_rate_hz,
-            **camera_attrs(sim.cameras, sim.station.label_object, sim.station.label_robot),
-            **(attrs or {}),
-        }
-        writer = EpisodeWriter.create(record_to, meta)
+    writer = None if record_to is None else EpisodeRecording(record_to, sim, config, seed, attrs)
     termination = "time_limit"
     steps = 0
     hold_steps = round(hold_after_done_s / dt)
@@ -101,7 +90,7 @@ def run_episode(
             if render and not controller.uses_images:
                 done_obs.cameras = sim.end_render()
             if writer is not None:
-                writer.append({**step_frame(done_obs, X_cmd, width, sim.cameras, task.object), **extras})
+                writer.append(done_obs, X_cmd, width, extras)
 
     try:
         for step in range(1, steps_max + 1):

@@ -1,5 +1,8 @@
 """Turn simulation steps into episode-store frames: what a policy may see, and ground truth kept apart.
 
+`EpisodeRecording` is the one way an episode is written as a station runs it (expert demonstrations, policy
+rollouts and teleop): the episode's attributes first, then one frame per control step.
+
 Keys (per frame):
   time, q, gripper_width_m, o_robot (13), X_WE (4x4), X_WE_cmd (4x4), action (7)
   cameras/<name>/rgb (H,W,3 uint8), depth_mm (H,W uint16), K (3x3), X_WC (4x4)
@@ -10,14 +13,17 @@ Keys (per frame):
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from pydrake.math import RigidTransform
 
 from sim.commands import action_from_setpoint
+from sim.episode_store import EpisodeWriter
 from sim.object_points import object_points_O, project
-from sim.simulation import Observation
+from sim.simulation import Observation, StationSim
 from sim.station import CameraSpec
+from sim.task_runtime import ObjectConfig
 
 GROUND_TRUTH = "ground_truth"
 
@@ -62,3 +68,43 @@ def camera_attrs(cameras: list[CameraSpec], label_object: int, label_robot: tupl
         "cameras": {c.name: {"width": c.width, "height": c.height} for c in cameras},
         "labels": {"object": label_object, "robot": list(label_robot)},
     }
+
+
+class EpisodeRecording:
+    """One episode written as `sim` runs it from `config`: its attributes (the task, the configuration and its seed,
+    the control rate, the cameras and label values, then `attrs`), then a frame per control step."""
+
+    def __init__(
+        self, path: Path, sim: StationSim, config: ObjectConfig, seed: int | None, attrs: dict[str, Any] | None = None
+    ) -> None:
+        task = sim.scenario.task
+        meta = {
+            "task": task.kind,
+            "object_config": config.as_dict(),
+            "seed": seed,
+            "control_rate_hz": sim.scenario.controller.control_rate_hz,
+            **camera_attrs(sim.cameras, sim.station.label_object, sim.station.label_robot),
+            **(attrs or {}),
+        }
+        self._writer = EpisodeWriter.create(path, meta)
+        self._cameras = sim.cameras
+        self._object = task.object
+
+    @property
+    def frame_count(self) -> int:
+        return self._writer.frame_count
+
+    def append(
+        self, obs: Observation, X_WE_cmd: RigidTransform, width_cmd_m: float, extras: dict[str, Any] | None = None
+    ) -> None:
+        """The frame of observation `obs` and the (clamped) command issued from it, with `extras` (a policy's
+        keypoints, say)."""
+        self._writer.append({**step_frame(obs, X_WE_cmd, width_cmd_m, self._cameras, self._object), **(extras or {})})
+
+    def finalize(self, attrs: dict[str, Any]) -> Path:
+        """Complete the episode with its outcome's attributes; returns its final path."""
+        return self._writer.finalize(attrs)
+
+    def abort(self) -> None:
+        """Delete what was written (an episode cut short by an error, or discarded)."""
+        self._writer.abort()

@@ -14,13 +14,14 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from pydrake.math import RigidTransform
+
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
 from server.services import episodes, store_paths
 from server.services import tasks as task_service
-from sim.episode_store import EpisodeWriter
-from sim.recorder import camera_attrs
-from sim.simulation import StationSim
+from sim.recorder import EpisodeRecording
+from sim.simulation import Observation, StationSim
 from sim.task_runtime import ObjectConfig
 from sim.tasks import TaskConfig
 
@@ -63,7 +64,7 @@ class TeleopRecorder:
     def __init__(self, db: Database, data_dir: Path) -> None:
         self.db = db
         self.data_dir = data_dir.resolve()
-        self._writer: EpisodeWriter | None = None
+        self._writer: EpisodeRecording | None = None
         self._episode_id: int | None = None
         self._store_path = ""
         self._started_sim_s = 0.0
@@ -96,20 +97,11 @@ class TeleopRecorder:
                 seed=seed,
                 **episodes.placement(config),
             ).id
-        attrs = {
-            "task": task.config.kind,
-            "object_config": config.as_dict(),
-            "seed": seed,
-            "control_rate_hz": sim.scenario.controller.control_rate_hz,
-            **camera_attrs(sim.cameras, sim.station.label_object, sim.station.label_robot),
-            "episode_id": episode_id,
-            "split": "train",
-            "source": "teleop",
-        }
+        attrs = {"episode_id": episode_id, "split": "train", "source": "teleop"}
         try:
             final = self.data_dir / rel
             final.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = EpisodeWriter.create(final, attrs)
+            self._writer = EpisodeRecording(final, sim, config, seed, attrs)
         except BaseException:
             self._delete_row(episode_id)
             raise
@@ -119,13 +111,13 @@ class TeleopRecorder:
         self.state = RecordingState.recording
         return episode_id
 
-    def append(self, frame: dict[str, Any], sim_time_s: float) -> None:
-        """Write one frame (while recording); stops by itself after MAX_RECORDING_S."""
+    def append(self, obs: Observation, X_WE_cmd: RigidTransform, width_cmd_m: float) -> None:
+        """Write the frame of one step (while recording); stops by itself after MAX_RECORDING_S."""
         if self.state is not RecordingState.recording or self._writer is None:
             return
-        self._writer.append(frame)
-        self._last_sim_s = sim_time_s
-        if sim_time_s - self._started_sim_s >= MAX_RECORDING_S:
+        self._writer.append(obs, X_WE_cmd, width_cmd_m)
+        self._last_sim_s = obs.time_s
+        if obs.time_s - self._started_sim_s >= MAX_RECORDING_S:
             self.stop()
 
     def stop(self) -> None:

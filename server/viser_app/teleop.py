@@ -27,7 +27,6 @@ from server.viser_app.drake_geometry import body_poses
 from server.viser_app.recording import RecordingState, TaskChoice, TeleopRecorder
 from sim.disturbances import Push
 from sim.objects import object_dimensions
-from sim.recorder import step_frame
 from sim.scenario import CPU_RESOLUTION, Scenario
 from sim.simulation import Observation, StationSim
 from sim.task_runtime import ObjectConfig, configurations, judge
@@ -357,8 +356,7 @@ class TeleopSession:
             self._X_cmd = self.sim.X_WE_cmd
         obs = self._obs
         if self.recorder is not None and self.recorder.state is RecordingState.recording:
-            frame = step_frame(obs, self.sim.X_WE_cmd, self.sim.width_cmd, self.sim.cameras, self.task.config.object)
-            self.recorder.append(frame, obs.time_s)
+            self.recorder.append(obs, self.sim.X_WE_cmd, self.sim.width_cmd)
         self._advance()
         self._obs = self.sim.observe(render=True)
         return self._snapshot(clamped, messages, command_times)
