@@ -32,8 +32,11 @@ typecheck: install
 docs: install
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -d site
 
+# Two test processes (pytest-xdist), each test file in one of them: its module-scoped fixtures are built once, and
+# the many tests that wait on servers, workers and browsers overlap. TEST_PROCESSES=0 runs them in this process.
+TEST_PROCESSES ?= 2
 test: lint typecheck docs
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_PROCESSES) --dist loadfile
 
 bench-queue: install
 	$(BIN)/vmc bench queue
