@@ -187,10 +187,14 @@ def cmd_jobs_cancel(args: argparse.Namespace) -> int:
 
 def cmd_demos_check_expert(args: argparse.Namespace) -> int:
     """Print the expert's success on the test configurations, run as `vmc eval` runs a policy, as JSON."""
+    from server.schemas.job_configs import EvaluateConfig, GenerateDemosConfig
     from server.services.demos import check_expert
 
     settings = _settings(args)
-    print(json.dumps(check_expert(_db(settings), args.task, args.rollouts, args.seed, args.disturbances)))
+    task = args.task or GenerateDemosConfig().task
+    rollouts = args.rollouts or EvaluateConfig().rollouts
+    seed = EvaluateConfig().seed if args.seed is None else args.seed
+    print(json.dumps(check_expert(_db(settings), task, rollouts, seed, args.disturbances)))
     return 0
 
 
@@ -199,20 +203,13 @@ def cmd_demos_generate(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from server.cli_flags import DEMOS_FLAGS, model_args
     from server.jobs.preflight import check_generate_demos
-    from server.services.demos import GenerateDemosConfig, generate_demos, task_row
+    from server.schemas.job_configs import GenerateDemosConfig
+    from server.services.demos import generate_demos, task_row
 
     settings = _settings(args)
-    config = GenerateDemosConfig(
-        task=args.task,
-        episodes=args.episodes,
-        split=args.split,
-        seed=args.seed,
-        resolution=tuple(args.resolution) if args.resolution else None,
-        disturbances=args.disturbances,
-        render=not args.no_render,
-        hold_after_done_s=args.hold_after_done,
-    )
+    config = GenerateDemosConfig.model_validate(model_args(args, DEMOS_FLAGS))
     check_generate_demos(config, task_row(_db(settings), config.task)[1], settings.data_dir)  # as the job does
     prefix = args.prefix or f"cli_{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
     with tqdm(total=config.episodes, desc=f"{config.task} demos", unit="episode") as bar:
@@ -256,9 +253,9 @@ def _run_here(settings: Settings, kind: str, config: dict[str, Any]) -> int:
 def cmd_train_descriptors(args: argparse.Namespace) -> int:
     config = json.loads(args.config) if args.config else {}
     config.update(_parse_set(args.set or []))
-    for key in ("task", "preset", "steps", "max_episodes", "seed"):
-        if getattr(args, key) is not None:
-            config[key] = getattr(args, key)
+    from server.cli_flags import DESCRIPTOR_FLAGS, model_args
+
+    config.update(model_args(args, DESCRIPTOR_FLAGS))
     return _run_here(_settings(args), "train_descriptors", config)
 
 
@@ -282,14 +279,11 @@ def cmd_train_ensemble(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from server.cli_flags import EVAL_FLAGS, model_args
     from server.cli_policy import cmd_eval as run
 
     settings = _settings(args)
-    config: dict[str, Any] = {"rollouts": args.rollouts, "seed": args.seed, "record": not args.no_record}
-    for key in ("policy_job_id", "policy_artifact_id", "task", "shards", "disturbances", "precision"):
-        if getattr(args, key) is not None:
-            config[key] = getattr(args, key)
-    return run(settings, _db(settings), config)
+    return run(settings, _db(settings), model_args(args, EVAL_FLAGS))
 
 
 def cmd_experiment_compare(args: argparse.Namespace) -> int:
@@ -327,6 +321,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ml.descriptors.config import DescriptorTrainingConfig
+    from ml.policies.config import PolicyTrainingConfig
+    from server.cli_flags import DEMOS_FLAGS, DESCRIPTOR_FLAGS, EVAL_FLAGS, POLICY_FLAGS, add_model_flags
+    from server.schemas.job_configs import EvaluateConfig, GenerateDemosConfig
+
     parser = argparse.ArgumentParser(prog="vmc", description="Visuomotor Correspondence: app, workers and tools.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -383,16 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     demos = sub.add_parser("demos", help="scripted-expert demonstrations", description="expert demonstrations")
     demos_sub = demos.add_subparsers(dest="demos_command", required=True, metavar="ACTION")
     p = add("generate", cmd_demos_generate, "record expert demonstrations (episode i from seed + i)", demos_sub)
-    p.add_argument("--task", default="reach_tr", help="task name (default reach_tr)")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--split", choices=["train", "test"], default="train")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--resolution", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"), help="camera resolution")
-    p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
-    p.add_argument("--no-render", action="store_true", help="record without camera images")
-    p.add_argument(
-        "--hold-after-done", type=float, default=2.0, metavar="SECONDS", help="keep recording once the expert is done"
-    )
+    add_model_flags(p, GenerateDemosConfig, DEMOS_FLAGS, {"resolution": ("WIDTH", "HEIGHT")})
     p.add_argument("--prefix", help="folder under episodes/<task>/ (re-using one resumes it)")
     p = add(
         "check-expert",
@@ -400,31 +390,18 @@ def build_parser() -> argparse.ArgumentParser:
         "run the expert as a policy is evaluated (test configurations, never stopped, pushed throughout)",
         demos_sub,
     )
-    p.add_argument("--task", default="reach_tr", help="task name (default reach_tr)")
-    p.add_argument("--rollouts", type=int, default=50, help="test configurations")
-    p.add_argument("--seed", type=int, default=1000, help="configuration i and its pushes use seed + i (as vmc eval)")
-    p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
+    add_model_flags(p, GenerateDemosConfig, {"task": None})
+    add_model_flags(p, EvaluateConfig, {"rollouts": None, "seed": None, "disturbances": None})
 
     train = sub.add_parser("train", help="train models here, as jobs", description="train models here, as jobs")
     train_sub = train.add_subparsers(dest="train_command", required=True, metavar="WHAT")
     p = add("descriptors", cmd_train_descriptors, "train dense descriptors on recorded demonstrations", train_sub)
-    p.add_argument("--task", help="task whose episodes to use (default reach_tr)")
-    p.add_argument("--preset", choices=["cpu", "paper"])
-    p.add_argument("--steps", type=int)
-    p.add_argument("--max-episodes", type=int)
-    p.add_argument("--seed", type=int)
+    add_model_flags(p, DescriptorTrainingConfig, DESCRIPTOR_FLAGS)
     p.add_argument("--config", help="the whole config as JSON")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any config field")
 
     p = add("policy", cmd_train_policy, "train a visuomotor policy on recorded demonstrations", train_sub)
-    p.add_argument("--task", help="task whose demonstrations to use (default reach_tr)")
-    p.add_argument("--representation", choices=["gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e", "e2e_resnet34"])
-    p.add_argument("--policy", choices=["mlp", "lstm"])
-    p.add_argument("--preset", choices=["cpu", "paper"])
-    p.add_argument("--steps", type=int)
-    p.add_argument("--seed", type=int)
-    p.add_argument("--descriptor-job", dest="descriptor_job_id", type=int, help="train_descriptors job (dd_*)")
-    p.add_argument("--demos-job", dest="demos_job_id", type=int, help="use the episodes of this generate_demos job")
+    add_model_flags(p, PolicyTrainingConfig, POLICY_FLAGS)
     p.add_argument("--no-noise", action="store_true", help="switch noise augmentation off")
     p.add_argument(
         "--ensemble",
@@ -440,19 +417,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-jobs", required=True, help="comma-separated train_policy job ids (2 or more)")
 
     p = add("eval", cmd_eval, "roll a trained policy out on the task's test configurations")
-    p.add_argument("--policy-job", dest="policy_job_id", type=int, help="train_policy job whose policy to evaluate")
-    p.add_argument("--policy-artifact", dest="policy_artifact_id", type=int, help="or the policy artifact id")
-    p.add_argument("--task", help="default: the policy's task")
-    p.add_argument("--rollouts", type=int, default=50)
-    p.add_argument("--seed", type=int, default=1000, help="test configuration i uses seed + i")
-    p.add_argument("--shards", type=int, help="parallel rollout jobs (default: VMC_WORKERS)")
-    p.add_argument("--disturbances", action=argparse.BooleanOptionalAction, default=None, help="override the task's")
-    p.add_argument("--no-record", action="store_true", help="do not record the rollouts as episodes")
-    p.add_argument(
-        "--precision",
-        choices=("float32", "bfloat16", "int8"),
-        help="how a frozen descriptor network runs in the loop (default float32; int8: the copy beside the policy)",
-    )
+    add_model_flags(p, EvaluateConfig, EVAL_FLAGS)
 
     experiment = sub.add_parser("experiment", help="method comparisons", description="method comparisons")
     experiment_sub = experiment.add_subparsers(dest="experiment_command", required=True, metavar="ACTION")

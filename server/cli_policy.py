@@ -42,9 +42,9 @@ def _submit(db: Database, kind: str, config: dict[str, Any], depends_on: list[in
 def policy_config_from_args(args: argparse.Namespace, parse_set: Any) -> dict[str, Any]:
     config: dict[str, Any] = json.loads(args.config) if args.config else {}
     config.update(parse_set(args.set or []))
-    for key in ("task", "representation", "policy", "preset", "steps", "seed", "descriptor_job_id", "demos_job_id"):
-        if getattr(args, key, None) is not None:
-            config[key] = getattr(args, key)
+    from server.cli_flags import POLICY_FLAGS, model_args
+
+    config.update(model_args(args, POLICY_FLAGS))
     if args.no_noise:
         config["noise"] = {**config.get("noise", {}), "enabled": False}
     return config

@@ -22,7 +22,8 @@ from server.settings import Settings
 
 def _episodes(settings: Settings, count: int, resolution: tuple[int, int]) -> list[tuple[int, Path]]:
     from server.db.engine import Database
-    from server.services.demos import GenerateDemosConfig, generate_demos
+    from server.schemas.job_configs import GenerateDemosConfig
+    from server.services.demos import generate_demos
     from server.services.episode_sets import select_episodes
     from server.startup import ensure_database
 

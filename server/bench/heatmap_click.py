@@ -84,7 +84,8 @@ def register_untrained_model(db: Database, data_dir: Path, episode_ids: list[int
 
 def explorer_world(root: Path, episodes: int = 2, seed: int = 3) -> ExplorerWorld:
     """Expert episodes of reach_tr at 160x120 and an untrained descriptor model in a fresh data folder `root`."""
-    from server.services.demos import GenerateDemosConfig, generate_demos
+    from server.schemas.job_configs import GenerateDemosConfig
+    from server.services.demos import generate_demos
     from server.startup import prepare
 
     settings = Settings(data_dir=root / "data", database_url=f"sqlite:///{root / 'vmc.db'}")

@@ -20,34 +20,10 @@ from server.errors import InvalidInputError
 from server.jobs import preflight
 from server.queue.context import JobContext
 from server.queue.kinds import JobKind, JobResult
-from server.schemas.common import MAX_ID, DbId
+from server.schemas.common import DbId
+from server.schemas.job_configs import MAX_SHARDS, EvaluateConfig
 from server.services import artifacts as artifact_service
 from server.services import policy_evaluations as evals
-
-MAX_SHARDS = 64
-
-
-class EvaluateConfig(BaseModel):
-    """Which policy, how many test configurations, how to spread them."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    policy_job_id: DbId | None = Field(default=None, description="train_policy job whose policy to evaluate.")
-    policy_artifact_id: DbId | None = Field(default=None, description="Or the policy artifact itself.")
-    task: str | None = Field(default=None, max_length=100, description="Default: the task the policy learned.")
-    rollouts: int = Field(default=50, ge=1, le=10_000, description="Test configurations (uniform test split).")
-    seed: int = Field(
-        default=1000, ge=0, le=MAX_ID - 10_000, description="Configuration i and its pushes use seed + i."
-    )
-    shards: int = Field(default=0, ge=0, le=MAX_SHARDS, description="Parallel shard jobs (0: one per local worker).")
-    disturbances: bool | None = Field(default=None, description="Override the task's pushes on/off.")
-    record: bool = Field(default=True, description="Record each rollout as an episode for replay.")
-    precision: Literal["float32", "bfloat16", "int8"] = Field(
-        default="float32",
-        description="How a frozen descriptor network runs in the loop: float32, bfloat16, or its int8 copy "
-        "(written beside the policy when it was trained).",
-    )
-    method: str | None = Field(default=None, max_length=100, description="Label in tables (default: the policy's).")
 
 
 class RolloutShardConfig(BaseModel):

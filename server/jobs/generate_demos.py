@@ -5,7 +5,8 @@ from __future__ import annotations
 from server.jobs import preflight
 from server.queue.context import JobContext
 from server.queue.kinds import JobKind
-from server.services.demos import DemoProgress, DemosResult, GenerateDemosConfig, generate_demos
+from server.schemas.job_configs import GenerateDemosConfig
+from server.services.demos import DemoProgress, DemosResult, generate_demos
 
 
 def run(config: GenerateDemosConfig, ctx: JobContext) -> DemosResult:

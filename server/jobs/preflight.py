@@ -24,7 +24,7 @@ from server.queue.context import JobContext
 if TYPE_CHECKING:
     from ml.descriptors.config import DescriptorTrainingConfig
     from ml.policies.config import PolicyTrainingConfig
-    from server.services.demos import GenerateDemosConfig
+    from server.schemas.job_configs import GenerateDemosConfig
     from sim.scenario import Scenario
 
 GiB = 1 << 30

@@ -9,52 +9,18 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from sqlalchemy import select
 
 from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
 from server.errors import InvalidInputError
 from server.queue.kinds import JobResult
-from server.schemas.common import MAX_ID
+from server.schemas.job_configs import GenerateDemosConfig
 from server.services import episodes, store_paths
 from server.services import tasks as task_service
-from sim.scenario import ImageSize
-
-
-class GenerateDemosConfig(BaseModel):
-    """Which demonstrations to record."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    task: str = Field(default="reach_tr", min_length=1, max_length=100, description="Task name.")
-    episodes: int = Field(default=10, ge=1, le=10_000)
-    split: Literal["train", "test"] = "train"
-    seed: int = Field(default=0, ge=0, le=MAX_ID - 10_000, description="Episode i uses seed + i.")
-    resolution: ImageSize | None = Field(default=None, description="(width, height) of both cameras, 16..4096 each.")
-    disturbances: bool | None = Field(default=None, description="Override the task's disturbances on/off.")
-    render: bool = Field(default=True, description="Record camera images (False: robot and object state only).")
-    parallel_render: bool = Field(default=True, description="Render each camera in its own process.")
-    hold_after_done_s: float = Field(
-        default=2.0, ge=0, le=600, description="Keep recording this long once the expert is done (holding still)."
-    )
-    to_time_limit: bool = Field(
-        default=False,
-        description="Record each demonstration to the task's time limit, pushed through the whole disturbance "
-        "window as an evaluation is, so the expert's recoveries after reaching the goal are in the data.",
-    )
-    execution_noise_m: float = Field(
-        default=0.0,
-        ge=0,
-        le=0.02,
-        description="Standard deviation (per axis, metres) of noise added to each executed step while the expert's "
-        "own step is recorded: the demonstrations show corrections from beside the expert's path (DART).",
-    )
-    execution_noise_deg: float = Field(
-        default=0.0, ge=0, le=5, description="The same for the hand's rotation (degrees per axis)."
-    )
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,8 @@ from ml.descriptors.config import DescriptorTrainingConfig
 from ml.descriptors.training import train_descriptors
 from server.api.app import create_app
 from server.db.models import Artifact
-from server.services.demos import GenerateDemosConfig, generate_demos
+from server.schemas.job_configs import GenerateDemosConfig
+from server.services.demos import generate_demos
 from server.services.episode_sets import select_episodes
 from server.services.heatmaps import service_for
 from server.settings import Settings

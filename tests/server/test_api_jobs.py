@@ -212,7 +212,7 @@ def test_a_job_that_died_between_evaluation_and_shards_queues_them_once(client: 
     from sqlalchemy import func, select
 
     from server.db.models import Evaluation, Job
-    from server.jobs.evaluate import EvaluateConfig
+    from server.schemas.job_configs import EvaluateConfig
     from server.services import policy_evaluations
 
     db: Database = client.app.state.db  # type: ignore[attr-defined]

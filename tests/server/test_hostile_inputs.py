@@ -25,7 +25,7 @@ from server.jobs import preflight
 from server.jobs.catalogue import BUILTIN
 from server.queue.worker import Worker
 from server.schemas.common import MAX_JSON_BYTES, MAX_JSON_DEPTH
-from server.services.demos import GenerateDemosConfig
+from server.schemas.job_configs import GenerateDemosConfig
 from server.settings import Settings
 from sim.tasks import TaskConfig, paper_tasks
 
