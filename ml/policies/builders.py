@@ -103,7 +103,7 @@ def _descriptor_keypoints(
 
 def make_net(config: PolicyTrainingConfig, z_dim: int) -> MLPPolicy | LSTMPolicy:
     """The policy network for inputs [z, o_robot]."""
-    return make_policy_net(config.policy, z_dim + O_ROBOT_DIM)
+    return make_policy_net(config.policy, z_dim + O_ROBOT_DIM, config.mlp_hidden, config.mlp_dropout)
 
 
 def build_policy_parts(

@@ -119,6 +119,14 @@ class PolicyTrainingConfig(BaseModel):
         description="(width, height) images are resized to for ae / e2e, 16..4096 each (default: as recorded).",
     )
     policy: PolicyKind = "mlp"
+    mlp_hidden: int = Field(
+        default=128,
+        ge=8,
+        le=4096,
+        description="Width of the MLP's two hidden layers (the paper: 128). push_plate gt_3d on 200 demonstrations: "
+        "3/30 at 128 with dropout, 12/30 at 512 without (docs/results/2026-12-21-push-plate-where-it-fails.md).",
+    )
+    mlp_dropout: float = Field(default=0.2, ge=0.0, lt=1.0, description="Dropout after each hidden layer of the MLP.")
     preset: Literal["cpu", "paper"] = "cpu"
     steps: int | None = Field(default=None, ge=1, le=MAX_STEPS)
     lr: float | None = Field(default=None, gt=0)

@@ -60,10 +60,10 @@ class LSTMPolicy(nn.Module):
         return self.head(out), new_state
 
 
-def make_policy_net(kind: str, in_dim: int) -> MLPPolicy | LSTMPolicy:
-    """The policy network named by a config's `policy` field."""
+def make_policy_net(kind: str, in_dim: int, mlp_hidden: int = 128, mlp_dropout: float = 0.2) -> MLPPolicy | LSTMPolicy:
+    """The policy network named by a config's `policy` field (the MLP `mlp_hidden` wide, with `mlp_dropout`)."""
     if kind == "mlp":
-        return MLPPolicy(in_dim)
+        return MLPPolicy(in_dim, hidden=mlp_hidden, dropout=mlp_dropout)
     if kind == "lstm":
         return LSTMPolicy(in_dim)
     raise ValueError(f"unknown policy {kind!r}: use 'mlp' or 'lstm'")

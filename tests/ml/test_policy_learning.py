@@ -219,6 +219,17 @@ def test_a_trained_policy_file_round_trips_and_needs_its_normalization(
         load_policy_model(tmp_path / "missing.pt")
 
 
+def test_the_mlps_width_and_dropout_are_trained_saved_and_loaded_as_configured(
+    reach_episodes: list[Path], tmp_path: Path
+) -> None:
+    result = _train(reach_episodes, tmp_path / "wide", mlp_hidden=48, mlp_dropout=0.0)
+    model = load_policy_model(Path(str(result["model_path"])))
+    linears = [m for m in model.net.modules() if isinstance(m, torch.nn.Linear)]
+    assert [m.out_features for m in linears] == [48, 48, 7]
+    assert all(m.p == 0.0 for m in model.net.modules() if isinstance(m, torch.nn.Dropout))
+    assert (model.config.mlp_hidden, model.config.mlp_dropout) == (48, 0.0)
+
+
 def test_lstm_windows_step_at_its_rate_and_the_policy_interpolates(reach_episodes: list[Path], tmp_path: Path) -> None:
     data = _dataset(reach_episodes, stride=2)
     idx, valid = data.sample_windows(np.random.default_rng(0), 4, 6)
