@@ -16,12 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.cm import ScalarMappable
-from matplotlib.colors import Normalize
-from matplotlib.figure import Figure
 from scipy.spatial import ConvexHull, QhullError
-from scipy.stats import norm
 
 from sim.atomic_io import atomic_write_bytes
 
@@ -31,28 +26,6 @@ COLORMAP = "viridis"
 
 _YAW_AXES = {"x": {"key": "yaw_deg", "label": "yaw (deg)"}, "y": {"key": "y", "label": "y (cm)"}}
 _XY_AXES = {"x": {"key": "x", "label": "x (cm)"}, "y": {"key": "y", "label": "y (cm)"}}
-
-
-def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval (low, high) for a success rate of `successes` out of `n` trials; (0, 1) when n == 0."""
-    successes, n = operator.index(successes), operator.index(n)
-    if n < 0 or successes < 0:
-        raise ValueError(f"successes and n must be non-negative, got successes={successes}, n={n}")
-    if successes > n:
-        raise ValueError(f"successes ({successes}) cannot exceed the number of trials n ({n})")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must lie strictly between 0 and 1, got {confidence}")
-    if n == 0:
-        return (0.0, 1.0)
-    z = float(norm.ppf(0.5 + confidence / 2.0))
-    p = successes / n
-    denom = 1.0 + z**2 / n
-    centre = (p + z**2 / (2 * n)) / denom
-    half = z * math.sqrt(p * (1.0 - p) / n + z**2 / (4 * n**2)) / denom
-    # At 0/n and n/n the bound is exactly 0 or 1; rounding would otherwise leave it a hair off.
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == n else min(1.0, centre + half)
-    return (low, high)
 
 
 def _field(item: Mapping[str, Any], key: str, what: str) -> Any:
@@ -156,6 +129,11 @@ def success_map_png(data: Mapping[str, Any], path: Path, title: str | None = Non
 
     The title reads "<title or task>: success k/n (xx%)" (a long title gets the count on a second line).
     """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # matplotlib only where a map is drawn
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(6.4, 4.8), dpi=100, layout="constrained")
     FigureCanvasAgg(fig)  # attaches itself to fig; no pyplot, no global backend
     ax = fig.add_subplot()

@@ -171,7 +171,7 @@ def _episode_row(
 def check_expert(db: Database, task: str, rollouts: int, seed: int, disturbances: bool | None) -> dict[str, Any]:
     """The expert on test configurations i = 0..rollouts-1 (from seed + i), run as a policy is evaluated: its
     success with a 95 % interval and each failure's errors."""
-    from ml.evaluation.success_map import wilson_interval
+    from ml.evaluation.intervals import wilson_interval
     from sim.expert_check import expert_as_policy
 
     config = GenerateDemosConfig(task=task, episodes=rollouts, disturbances=disturbances, render=False)

@@ -17,7 +17,8 @@ from server.services.policy_evaluations import success_map_points
 def success_map(session: Session, evaluation_id: int) -> dict[str, Any]:
     """The success map of an evaluation in the format of `ml.evaluation.success_map.success_map_data`, each point
     with its rollout id, episode id (the recording, if any) and termination."""
-    from ml.evaluation.success_map import success_map_data, wilson_interval
+    from ml.evaluation.intervals import wilson_interval
+    from ml.evaluation.success_map import success_map_data
     from sim.tasks import TaskConfig
 
     evaluation = evaluations.get(session, evaluation_id)
@@ -40,7 +41,7 @@ def success_map(session: Session, evaluation_id: int) -> dict[str, Any]:
 
 def comparison(session: Session, task_id: int | None = None) -> dict[str, Any]:
     """One row per evaluation (newest first): task, method, success rate with its 95 % Wilson interval, rollouts."""
-    from ml.evaluation.success_map import wilson_interval
+    from ml.evaluation.intervals import wilson_interval
 
     query = select(Evaluation, Task.name).join(Task, Task.id == Evaluation.task_id)
     if task_id is not None:

@@ -183,7 +183,7 @@ class Pooled:
 
 def pool(runs: Sequence[CellRun]) -> Pooled:
     """Pool the finished seeds of one (task, method) cell, with a 95 % Wilson interval over all their rollouts."""
-    from ml.evaluation.success_map import wilson_interval
+    from ml.evaluation.intervals import wilson_interval
 
     done = [r for r in runs if r.success_rate is not None]
     successes, rollouts = sum(r.successes for r in done), sum(r.rollouts for r in done)

@@ -184,7 +184,8 @@ class EvaluationSummary(JobResult):
 
 def summarize(ctx: JobContext, evaluation_id: int) -> EvaluationSummary:
     """Success count and rate with a 95 % Wilson interval, and the success map (JSON + PNG artifacts)."""
-    from ml.evaluation.success_map import success_map_data, success_map_png, wilson_interval
+    from ml.evaluation.intervals import wilson_interval
+    from ml.evaluation.success_map import success_map_data, success_map_png
     from sim.atomic_io import atomic_write_bytes
     from sim.scenario import scenario_for_task
 

@@ -12,7 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from ml.evaluation.success_map import success_map_data, success_map_png, wilson_interval
+from ml.evaluation.intervals import wilson_interval
+from ml.evaluation.success_map import success_map_data, success_map_png
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
