@@ -34,9 +34,13 @@ docs: install
 
 # Two test processes (pytest-xdist), each test file in one of them: its module-scoped fixtures are built once, and
 # the many tests that wait on servers, workers and browsers overlap. TEST_PROCESSES=0 runs them in this process.
+# The OpenAPI fuzz tests run on their own afterwards: under xdist schemathesis collapses its one test per API
+# operation into a single item that fuzzes only one of them.
 TEST_PROCESSES ?= 2
+FUZZ := tests/server/test_openapi_fuzz.py
 test: lint typecheck docs
-	$(BIN)/pytest -q -n $(TEST_PROCESSES) --dist loadfile
+	$(BIN)/pytest -q -n $(TEST_PROCESSES) --dist loadfile --ignore $(FUZZ)
+	$(BIN)/pytest -q $(FUZZ)
 
 bench-queue: install
 	$(BIN)/vmc bench queue
