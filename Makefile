@@ -32,15 +32,20 @@ typecheck: install
 docs: install
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict -d site
 
-# Two test processes (pytest-xdist), each test file in one of them: its module-scoped fixtures are built once, and
-# the many tests that wait on servers, workers and browsers overlap. TEST_PROCESSES=0 runs them in this process.
-# The OpenAPI fuzz tests run on their own afterwards: under xdist schemathesis collapses its one test per API
-# operation into a single item that fuzzes only one of them.
-TEST_PROCESSES ?= 2
+# TEST_PROCESSES=N runs the suite in N processes (pytest-xdist, each test file in one of them, so its module
+# fixtures are built once), then the OpenAPI fuzz tests on their own: under xdist schemathesis collapses its one test
+# per API operation into a single item that fuzzes only one of them. On this 2-core machine two processes were no
+# faster than one (the parallel part alone took 922 s against 806 s for the whole suite serially), so one is the
+# default.
+TEST_PROCESSES ?= 0
 FUZZ := tests/server/test_openapi_fuzz.py
 test: lint typecheck docs
+ifeq ($(TEST_PROCESSES),0)
+	$(BIN)/pytest -q
+else
 	$(BIN)/pytest -q -n $(TEST_PROCESSES) --dist loadfile --ignore $(FUZZ)
 	$(BIN)/pytest -q $(FUZZ)
+endif
 
 bench-queue: install
 	$(BIN)/vmc bench queue

@@ -102,6 +102,12 @@ CASES = [
     Case("nameless query parameter", "GET", "/tasks?=false", loc=("query", "")),
     Case("NUL in a query filter", "GET", "/jobs?kind=a%00b", loc=("query", "kind")),
     Case("NUL in a metric name", "GET", "/jobs/1/metrics?name=%00", loc=("query", "name")),
+    Case(
+        "NUL as a descriptor image's camera",
+        "GET",
+        "/descriptor-images?camera=%00&episode_id=1&frame=0&model_artifact_id=1",
+        loc=("query", "camera"),
+    ),
     # --- numbers
     Case("NaN duration", "POST", "/episodes", episode('"duration_s": NaN'), loc=("body", "duration_s")),
     Case("Infinity coordinate", "POST", "/episodes", episode('"object_x": Infinity'), loc=("body", "object_x")),

@@ -27,7 +27,7 @@ def descriptor_image(
     model_artifact_id: int = Query(ge=1, le=MAX_ID),
     episode_id: int = Query(ge=1, le=MAX_ID),
     frame: int = Query(ge=0, le=10_000_000),
-    camera: str = Query(min_length=1, max_length=64),
+    camera: str = Query(min_length=1, max_length=64, pattern=r"^[^\x00]*$"),  # no NUL, as ImageRef refuses
 ) -> Response:
     """False-colour PNG of a descriptor image (first three channels, or PCA to three)."""
     ref = ImageRef(episode_id=episode_id, frame=frame, camera=camera)
