@@ -36,8 +36,7 @@ docs: install
 # fixtures are built once), then the OpenAPI fuzz tests on their own: under xdist schemathesis collapses its one test
 # per API operation into a single item that fuzzes only one of them. On this 2-core machine two processes were no
 # faster than one (the parallel part alone took 922 s on a quiet day; the whole suite, serially, 806-1003 s on
-# earlier days), so one is the
-# default.
+# earlier days), so one is the default.
 TEST_PROCESSES ?= 0
 FUZZ := tests/server/test_openapi_fuzz.py
 test: lint typecheck docs
