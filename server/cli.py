@@ -192,7 +192,7 @@ def cmd_demos_check_expert(args: argparse.Namespace) -> int:
 
     settings = _settings(args)
     task = args.task or GenerateDemosConfig().task
-    rollouts = args.rollouts or EvaluateConfig().rollouts
+    rollouts = EvaluateConfig().rollouts if args.rollouts is None else args.rollouts
     seed = EvaluateConfig().seed if args.seed is None else args.seed
     print(json.dumps(check_expert(_db(settings), task, rollouts, seed, args.disturbances)))
     return 0
