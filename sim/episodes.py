@@ -37,6 +37,51 @@ class EpisodeResult:
     path: Path | None = None
 
 
+class _Frames:
+    """Frames on their way to the recording, waiting for their images.
+
+    A controller that acts on images gets them before it acts; one that does not lets rendering run up to
+    `render_slots - 1` steps behind physics, so the render processes, the physics and the writing of earlier
+    frames all run at once.
+    """
+
+    def __init__(self, sim: StationSim, writer: EpisodeRecording | None, render: bool, uses_images: bool) -> None:
+        self.sim, self.writer, self.render, self.uses_images = sim, writer, render, uses_images
+        self.lag = 0 if uses_images else sim.render_slots - 1
+        self.waiting: deque[tuple[Observation, RigidTransform, float, dict[str, Any]]] = deque()
+
+    def begin(self, obs: Observation) -> None:
+        """Start rendering `obs`'s step; a controller that acts on images has them in `obs` when this returns."""
+        if self.render:
+            self.sim.begin_render()
+            if self.uses_images:
+                obs.cameras = self.sim.end_render()
+
+    def add(self, obs: Observation, extras: dict[str, Any]) -> None:
+        self.waiting.append((obs, self.sim.X_WE_cmd, self.sim.width_cmd, extras))
+
+    def write_ready(self, keep: int | None = None) -> None:
+        """Write every frame but the newest `keep` (default: as many as rendering may lag)."""
+        while len(self.waiting) > (self.lag if keep is None else keep):
+            done_obs, X_cmd, width, extras = self.waiting.popleft()
+            if self.render and not self.uses_images:
+                done_obs.cameras = self.sim.end_render()
+            if self.writer is not None:
+                self.writer.append(done_obs, X_cmd, width, extras)
+
+
+def _advance(sim: StationSim, push: Push | None) -> None:
+    """One control step of physics, with `push`'s wrench on the object for its duration."""
+    if push is None:
+        sim.advance()
+        return
+    sim.set_object_wrench(push.wrench_W())
+    sim.advance(push.duration_s)
+    sim.set_object_wrench(np.zeros(6))
+    if sim.control_dt - push.duration_s > 1e-9:
+        sim.advance(sim.control_dt - push.duration_s)
+
+
 def run_episode(
     sim: StationSim,
     config: ObjectConfig,
@@ -71,68 +116,34 @@ def run_episode(
     render = bool(sim.cameras) and (record_to is not None or controller.uses_images)
     obs = sim.reset(config)
     dt = sim.control_dt
-    steps_max = round(task.time_limit_s / dt)
     quiet_after = task.disturbances.active_until_fraction * task.time_limit_s
     writer = None if record_to is None else EpisodeRecording(record_to, sim, config, seed, attrs)
+    frames = _Frames(sim, writer, render, controller.uses_images)
     termination = "time_limit"
     steps = 0
     hold_steps = round(hold_after_done_s / dt)
     done_steps = 0
-    # Frames wait here for their images: a controller that acts on images gets them before it acts, one that
-    # does not lets rendering run up to `render_slots - 1` steps behind physics, so the render processes, the
-    # physics and the writing of earlier frames all run at once.
-    waiting: deque[tuple[Observation, RigidTransform, float, dict[str, Any]]] = deque()
-    lag = 0 if controller.uses_images else sim.render_slots - 1
-
-    def write_ready(keep: int) -> None:
-        while len(waiting) > keep:
-            done_obs, X_cmd, width, extras = waiting.popleft()
-            if render and not controller.uses_images:
-                done_obs.cameras = sim.end_render()
-            if writer is not None:
-                writer.append(done_obs, X_cmd, width, extras)
-
     try:
-        for step in range(1, steps_max + 1):
+        for step in range(1, round(task.time_limit_s / dt) + 1):
             steps = step
-            if render:
-                sim.begin_render()
-                if controller.uses_images:
-                    obs.cameras = sim.end_render()
-            action = controller.select_action(obs)
-            sim.apply_action(action)
-            waiting.append((obs, sim.X_WE_cmd, sim.width_cmd, frame_extras() if frame_extras is not None else {}))
+            frames.begin(obs)
+            sim.apply_action(controller.select_action(obs))
+            frames.add(obs, frame_extras() if frame_extras is not None else {})
             if execution_noise is not None and execution_noise.enabled:
                 sim.command_setpoint(execution_noise.perturb(sim.X_WE_cmd, noise_rng), sim.width_cmd)
             quiet = obs.time_s >= quiet_after or (stop_when_done and controller.done)
-            push = None if quiet else disturber.maybe_push(obs.time_s, dt)
-            if push is not None:
-                sim.set_object_wrench(push.wrench_W())
-                sim.advance(push.duration_s)
-                sim.set_object_wrench(np.zeros(6))
-                if dt - push.duration_s > 1e-9:
-                    sim.advance(dt - push.duration_s)
-            else:
-                sim.advance()
-            write_ready(keep=lag)
+            _advance(sim, None if quiet else disturber.maybe_push(obs.time_s, dt))
+            frames.write_ready()
             obs = sim.observe(render=False)
             done_steps = done_steps + 1 if controller.done else 0
             if stop_when_done and controller.done and done_steps > hold_steps:
                 termination = "expert_done"
                 break
-        write_ready(keep=0)
+        frames.write_ready(keep=0)
         outcome = judge(task, sim.scenario.object_nominal_W, obs.X_WE, obs.X_WO, object_dimensions(task.object)[2])
         path = None
         if writer is not None:
-            path = writer.finalize(
-                {
-                    "success": outcome.success,
-                    "termination": termination,
-                    "translation_error_m": outcome.translation_error_m,
-                    "rotation_error_deg": outcome.rotation_error_deg,
-                    "pushes": [{"start_s": p.start_s, "force_W": p.force_W.tolist()} for p in disturber.pushes],
-                }
-            )
+            path = writer.finalize(_summary(outcome, termination, disturber))
             writer = None
     finally:
         sim.discard_renders()  # none in flight after an error either
@@ -149,3 +160,14 @@ def run_episode(
         termination=termination,
         path=path,
     )
+
+
+def _summary(outcome: Outcome, termination: str, disturber: Disturber) -> dict[str, Any]:
+    """What a recorded episode's attributes say of how it ended."""
+    return {
+        "success": outcome.success,
+        "termination": termination,
+        "translation_error_m": outcome.translation_error_m,
+        "rotation_error_deg": outcome.rotation_error_deg,
+        "pushes": [{"start_s": p.start_s, "force_W": p.force_W.tolist()} for p in disturber.pushes],
+    }

@@ -162,9 +162,11 @@ class ObjectWrench(LeafSystem):
         output.set_value([force])  # type: ignore[attr-defined]
 
 
-def build_station(scenario: Scenario) -> Station:
-    """Build the station diagram for `scenario`."""
-    builder = DiagramBuilder()
+def _add_plant(
+    builder: DiagramBuilder, scenario: Scenario
+) -> tuple[MultibodyPlant, SceneGraph, ModelInstanceIndex, ModelInstanceIndex, ModelInstanceIndex, Body]:
+    """The plant with the arm, the gripper on its flange, the table and the task's object:
+    (plant, scene graph, iiwa, wsg, object model, object body)."""
     plant, scene_graph = AddMultibodyPlant(
         MultibodyPlantConfig(time_step=scenario.physics_step_s, discrete_contact_approximation="sap"), builder
     )
@@ -174,16 +176,20 @@ def build_station(scenario: Scenario) -> Station:
     (iiwa,) = parser.AddModels(str(model_path("iiwa14")))
     (wsg,) = parser.AddModels(str(model_path("wsg50")))
     parser.AddModels(str(model_path("table")))  # static: no weld needed
-    object_name = scenario.task.object
-    (obj,) = parser.AddModels(str(model_path(object_name)))
+    (obj,) = parser.AddModels(str(model_path(scenario.task.object)))
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("iiwa_link_0", iiwa))
     plant.WeldFrames(plant.GetFrameByName("iiwa_link_7_flange", iiwa), plant.GetFrameByName("body", wsg))
     for robot in (iiwa, wsg):
         plant.set_gravity_enabled(robot, False)
     plant.Finalize()
     object_body = plant.GetBodyByName(_first_body_name(plant, obj), obj)
+    return plant, scene_graph, iiwa, wsg, obj, object_body
 
-    # Controller model: the arm alone, with the end-effector frame E where the gripper's grasp frame is.
+
+def _controller_plant(
+    plant: MultibodyPlant, iiwa: ModelInstanceIndex, wsg: ModelInstanceIndex
+) -> tuple[MultibodyPlant, Frame]:
+    """The controller's model: the arm alone, with the end-effector frame E where the gripper's grasp frame is."""
     controller_plant = MultibodyPlant(0.0)
     (ctrl_iiwa,) = Parser(controller_plant).AddModels(str(model_path("iiwa14")))
     controller_plant.WeldFrames(controller_plant.world_frame(), controller_plant.GetFrameByName("iiwa_link_0"))
@@ -192,7 +198,18 @@ def build_station(scenario: Scenario) -> Station:
         _fixed_frame("E", controller_plant.GetFrameByName("iiwa_link_7", ctrl_iiwa), X_7E)
     )
     controller_plant.Finalize()
+    return controller_plant, ee_frame
 
+
+def _add_arm_control(
+    builder: DiagramBuilder,
+    scenario: Scenario,
+    controller_plant: MultibodyPlant,
+    ee_frame: Frame,
+    plant: MultibodyPlant,
+    iiwa: ModelInstanceIndex,
+) -> tuple[DifferentialInverseKinematicsIntegrator, StateInterpolatorWithDiscreteDerivative]:
+    """Differential IK from the exported `X_WE_cmd` to the arm's desired state: (ik, its state interpolator)."""
     control = scenario.controller
     params = DifferentialInverseKinematicsParameters(IIWA_JOINTS, IIWA_JOINTS)
     v_max = controller_plant.GetVelocityUpperLimits() * control.joint_speed_fraction
@@ -212,6 +229,15 @@ def build_station(scenario: Scenario) -> Station:
     builder.Connect(ik.get_output_port(), to_state.get_input_port())
     builder.Connect(to_state.get_output_port(), plant.get_desired_state_input_port(iiwa))
     builder.ExportInput(ik.GetInputPort("X_AE_desired"), "X_WE_cmd")
+    return ik, to_state
+
+
+def build_station(scenario: Scenario) -> Station:
+    """Build the station diagram for `scenario`."""
+    builder = DiagramBuilder()
+    plant, scene_graph, iiwa, wsg, obj, object_body = _add_plant(builder, scenario)
+    controller_plant, ee_frame = _controller_plant(plant, iiwa, wsg)
+    ik, to_state = _add_arm_control(builder, scenario, controller_plant, ee_frame, plant, iiwa)
 
     gripper = builder.AddNamedSystem("wsg_command", GripperCommand())
     builder.Connect(gripper.get_output_port(), plant.get_desired_state_input_port(wsg))

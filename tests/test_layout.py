@@ -1,5 +1,6 @@
 """The source layout, read from the code (ast, nothing imported): imports point server -> ml -> sim, ml's modules
-import each other without loops, ml's folders stay cheap to import, and no module grows past a ceiling."""
+import each other without loops, ml's folders stay cheap to import, and no module or function grows past a
+ceiling."""
 
 from __future__ import annotations
 
@@ -11,11 +12,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("server", "ml", "sim")
 MAX_LINES = 500
+MAX_FUNCTION_LINES = 80
+# A migration spells out the schema as it was at its revision, table by table: one long function by design.
+LONG_FUNCTIONS_ALLOWED_UNDER = ("server/migrations/",)
 
 # Modules already longer than MAX_LINES, with their length when the ceiling was set: they may shrink, not grow.
 LONG_MODULES = {
     "sim/episode_store.py": 520,
-    "server/cli.py": 549,
     "server/viser_app/explorer_tool.py": 501,
 }
 
@@ -191,3 +194,17 @@ def test_no_module_grows_past_the_ceiling() -> None:
         if lines > ceiling:
             too_long.append(f"{name}: {lines} lines (ceiling {ceiling})")
     assert not too_long, f"modules longer than {MAX_LINES} lines (or than their listed length):\n" + "\n".join(too_long)
+
+
+def test_no_function_grows_past_the_ceiling() -> None:
+    too_long = []
+    for path in MODULES.values():
+        name = path.relative_to(REPO).as_posix()
+        if name.startswith(LONG_FUNCTIONS_ALLOWED_UNDER):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), filename=name)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    too_long.append(f"{name}:{node.lineno} {node.name}: {lines} lines")
+    assert not too_long, f"functions longer than {MAX_FUNCTION_LINES} lines:\n" + "\n".join(too_long)

@@ -26,7 +26,7 @@ class Ran:
 
 def vmc(settings: Settings, *args: str) -> Ran:
     """`vmc <args> --data-dir ... --database-url ...` for `settings`; process-wide state is put back after."""
-    from server.cli import main
+    from server.cli.main import main
 
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     threads, omp = torch.get_num_threads(), os.environ.get("OMP_NUM_THREADS")

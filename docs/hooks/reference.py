@@ -201,7 +201,7 @@ def _leaf_parsers(parser: argparse.ArgumentParser, path: str) -> Iterator[tuple[
 def cli_reference() -> str:
     """Every `vmc` verb: a summary table, then each verb's `--help` as it prints."""
     _import_project()
-    from server.cli import build_parser
+    from server.cli.parser import build_parser
 
     saved = os.environ.get("COLUMNS")
     os.environ["COLUMNS"] = HELP_COLUMNS

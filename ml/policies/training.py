@@ -51,6 +51,29 @@ class _Fitted:
     seconds: float = 0.0
 
 
+@dataclass
+class _Data:
+    """The loaded training and held-out frames, and the int8 descriptor copy written from them."""
+
+    train: PolicyDataset
+    held_out: PolicyDataset | None
+    control_rate_hz: float
+    int8: Any = None
+
+
+@dataclass
+class _Built:
+    """The representation and the policy network, and what they were built from."""
+
+    representation: nn.Module
+    net: nn.Module
+    normalization: Normalization
+    descriptor_set: np.ndarray | None
+    second_set: np.ndarray | None
+    tracking: Any
+    encoder: Any
+
+
 def train_policy(
     config: PolicyTrainingConfig,
     train_paths: list[Path],
@@ -77,64 +100,34 @@ def train_policy(
         raise ValueError("no training episodes")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    control_rate = float(EpisodeReader(train_paths[0]).attrs.get("control_rate_hz", 10.0))
-    stride = max(1, round(control_rate / cfg.lstm_rate_hz)) if cfg.policy == "lstm" else 1
     descriptors = _descriptor_model(cfg, descriptor_model_path)
-    t_load = time.perf_counter()
-    # Descriptor networks see the images at the size they were trained on; the other encoders at cfg.image_size.
-    image_size = descriptors.image_size if cfg.uses_descriptors else cfg.image_size
-    load = (cfg, stride, descriptors.frozen, descriptors.sha, cache_dir, image_size)
-    train = load_dataset(train_paths, *load)
-    held_out = load_dataset(eval_paths, *load) if eval_paths else None
-    hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
-    int8 = None
-    if descriptors.frozen is not None and cfg.int8_copy:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        int8 = write_int8(descriptors.frozen, train, out_dir / INT8_FILE)
-        hooks.log(f"int8 descriptor network written ({len(train.episodes)} episodes' frames calibrate it)")
-    d_set, second_set, tracking = choose_descriptor_sets(
-        cfg, train, held_out, descriptors.net, descriptor_set, resume, hooks
-    )
+    data = _load(cfg, train_paths, eval_paths, descriptors, cache_dir, out_dir, hooks)
     pretrain_steps = cfg.ae_pretrain_steps if cfg.representation == "ae" else 0  # counted in the progress
-    encoder = _pretrain_autoencoder(cfg, train, resume, hooks, pretrain_steps + cfg.steps) if pretrain_steps else None
-    representation = make_representation(
-        cfg, train.camera, descriptors.net, d_set, encoder, train.second_camera, second_set
-    )
-    if resume is not None:
-        representation.load_state_dict(resume["representation"])
-        normalization = Normalization.from_json(resume["normalization"], Path("checkpoint"))
-    else:
-        normalization = fit_normalization(train, representation, rng)
-    net = make_net(cfg, int(normalization.stats["z"][0].shape[0]))
-    if not any(p.requires_grad for p in representation.parameters()):
-        representation.eval()
-        for data in (train, held_out):
-            if data is not None:
-                data.precompute_z(representation)
-        hooks.log("the representation has nothing to train: z computed once per frame")
+    built = _build(cfg, data, descriptors, descriptor_set, resume, hooks, rng, pretrain_steps)
 
     def extra() -> dict[str, Any]:
         return {
-            "normalization": normalization.to_json(),
-            "descriptor_set": None if d_set is None else d_set.tolist(),
-            "second_descriptor_set": None if second_set is None else second_set.tolist(),
-            "encoder": None if encoder is None else encoder.state_dict(),
+            "normalization": built.normalization.to_json(),
+            "descriptor_set": None if built.descriptor_set is None else built.descriptor_set.tolist(),
+            "second_descriptor_set": None if built.second_set is None else built.second_set.tolist(),
+            "encoder": None if built.encoder is None else built.encoder.state_dict(),
         }
 
-    parts = Parts(representation, net)
-    fitted = _fit(cfg, parts, normalization, train, held_out, rng, resume, hooks, extra, pretrain_steps)
+    parts = Parts(built.representation, built.net)
+    train, held_out = data.train, data.held_out
+    fitted = _fit(cfg, parts, built.normalization, train, held_out, rng, resume, hooks, extra, pretrain_steps)
     model = PolicyModel(
         config=cfg,
-        representation=representation,
-        net=net,
-        normalization=normalization,
+        representation=built.representation,
+        net=built.net,
+        normalization=built.normalization,
         camera=train.camera,
         object_name=_object_of(train_paths[0]),
-        control_rate_hz=control_rate,
+        control_rate_hz=data.control_rate_hz,
         descriptor_net=descriptors.frozen,
         descriptor_model_path=descriptors.path,
         second_camera=train.second_camera,
-        int8_descriptor=int8,
+        int8_descriptor=data.int8,
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     path = save_policy(model, out_dir / "policy.pt")
@@ -147,9 +140,72 @@ def train_policy(
         "final_loss": float(np.mean(fitted.losses[-LOG_EVERY:])) if fitted.losses else None,
         "held_out_loss": fitted.held_out_loss,
         "steps_per_second": (cfg.steps - fitted.start) / fitted.seconds if fitted.seconds > 0 else None,
-        "descriptor_set": None if d_set is None else d_set.tolist(),
-        "keypoint_tracking": tracking,
+        "descriptor_set": None if built.descriptor_set is None else built.descriptor_set.tolist(),
+        "keypoint_tracking": built.tracking,
     }
+
+
+def _load(
+    cfg: PolicyTrainingConfig,
+    train_paths: list[Path],
+    eval_paths: list[Path],
+    descriptors: _Descriptors,
+    cache_dir: Path | None,
+    out_dir: Path,
+    hooks: TrainingHooks,
+) -> _Data:
+    """The frames (at the LSTM's rate for an LSTM); with a frozen descriptor network, its int8 copy beside them."""
+    control_rate = float(EpisodeReader(train_paths[0]).attrs.get("control_rate_hz", 10.0))
+    stride = max(1, round(control_rate / cfg.lstm_rate_hz)) if cfg.policy == "lstm" else 1
+    t_load = time.perf_counter()
+    # Descriptor networks see the images at the size they were trained on; the other encoders at cfg.image_size.
+    image_size = descriptors.image_size if cfg.uses_descriptors else cfg.image_size
+    load = (cfg, stride, descriptors.frozen, descriptors.sha, cache_dir, image_size)
+    train = load_dataset(train_paths, *load)
+    held_out = load_dataset(eval_paths, *load) if eval_paths else None
+    hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
+    data = _Data(train, held_out, control_rate)
+    if descriptors.frozen is not None and cfg.int8_copy:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        data.int8 = write_int8(descriptors.frozen, train, out_dir / INT8_FILE)
+        hooks.log(f"int8 descriptor network written ({len(train.episodes)} episodes' frames calibrate it)")
+    return data
+
+
+def _build(
+    cfg: PolicyTrainingConfig,
+    data: _Data,
+    descriptors: _Descriptors,
+    descriptor_set: np.ndarray | None,
+    resume: dict[str, Any] | None,
+    hooks: TrainingHooks,
+    rng: np.random.Generator,
+    pretrain_steps: int,
+) -> _Built:
+    """The descriptor sets, the (pre-trained) encoder, the representation, its normalization and the network;
+    z is computed once per frame when nothing of the representation trains."""
+    assert cfg.steps
+    train, held_out = data.train, data.held_out
+    d_set, second_set, tracking = choose_descriptor_sets(
+        cfg, train, held_out, descriptors.net, descriptor_set, resume, hooks
+    )
+    encoder = _pretrain_autoencoder(cfg, train, resume, hooks, pretrain_steps + cfg.steps) if pretrain_steps else None
+    representation = make_representation(
+        cfg, train.camera, descriptors.net, d_set, encoder, train.second_camera, second_set
+    )
+    if resume is not None:
+        representation.load_state_dict(resume["representation"])
+        normalization = Normalization.from_json(resume["normalization"], Path("checkpoint"))
+    else:
+        normalization = fit_normalization(train, representation, rng)
+    net = make_net(cfg, int(normalization.stats["z"][0].shape[0]))
+    if not any(p.requires_grad for p in representation.parameters()):
+        representation.eval()
+        for dataset in (train, held_out):
+            if dataset is not None:
+                dataset.precompute_z(representation)
+        hooks.log("the representation has nothing to train: z computed once per frame")
+    return _Built(representation, net, normalization, d_set, second_set, tracking, encoder)
 
 
 def _descriptor_model(cfg: PolicyTrainingConfig, path: Path | None) -> _Descriptors:

@@ -7,7 +7,7 @@ import typing
 import pytest
 
 from ml.policies.config import Representation
-from server.cli import build_parser
+from server.cli.parser import build_parser
 from server.cli_flags import DEMOS_FLAGS, EVAL_FLAGS, POLICY_FLAGS, model_args
 from server.schemas.job_configs import EvaluateConfig, GenerateDemosConfig
 

@@ -7,9 +7,9 @@ from typing import Any
 
 import pytest
 
-from server.cli_policy import compare_table
 from server.db.engine import Database
 from server.db.models import JobStatus
+from server.services.comparisons import compare_table
 
 pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # no evaluation rows involved
 

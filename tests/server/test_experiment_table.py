@@ -12,10 +12,10 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from server.cli_policy import load_cells, reuse_or_submit
 from server.db.engine import Database
 from server.db.models import Evaluation, Job, JobStatus, Task
 from server.services import experiment_table as et
+from server.services.experiment_runs import load_cells, reuse_or_submit
 from server.settings import Settings
 from tests.vmc_in_process import vmc
 

@@ -98,7 +98,7 @@ def test_vmc_demos_generate_refuses_what_the_disk_cannot_hold(
     settings: Settings, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The command checks free space as the job does, before it records anything."""
-    from server.cli import main
+    from server.cli.main import main
 
     common = ["--data-dir", str(settings.data_dir), "--database-url", settings.resolved_database_url]
     args = ["demos", "generate", *common, "--task", "reach_t", "--episodes", "10000", "--resolution", "4096", "4096"]

@@ -133,7 +133,7 @@ def test_experiment_compare_prints_and_stores_a_table(settings: Settings, db: Da
 def test_evaluating_a_cancelled_policy_job_is_refused_before_anything_is_queued(
     settings: Settings, db: Database, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from server.cli import main
+    from server.cli.main import main
 
     train = _submit(db, "train_policy", {"task": "reach_tr", "representation": "gt_2d", "steps": 40}, [])
     with db.write() as s:
@@ -154,6 +154,12 @@ def test_an_ensemble_of_policy_seeds_trains_and_evaluates_from_the_command_line(
 ) -> None:
     demos = _vmc(settings, "demos", "generate", "--episodes", "3", "--seed", "7", "--resolution", "64", "48")
     assert demos.returncode == 0, demos.stderr[-3000:]
+    # Recorded as every verb runs work: a job of its own, which the dashboard lists like any other.
+    recorded = json.loads(demos.stdout.strip().splitlines()[-1])
+    assert recorded["status"] == "succeeded" and len(recorded["result"]["episode_ids"]) == 3
+    with db.read() as s:
+        demos_job = s.get(Job, recorded["job"])
+        assert demos_job is not None and demos_job.kind == "generate_demos" and demos_job.config["seed"] == 7
     policy_args = ["--representation", "gt_2d", "--steps", "20", "--set", "held_out_episodes=1"]
     trained = _vmc(settings, "train", "policy", *policy_args, "--seed", "3", "--ensemble", "2")
     assert trained.returncode == 0, trained.stdout[-3000:] + trained.stderr[-3000:]

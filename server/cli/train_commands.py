@@ -1,0 +1,111 @@
+"""`vmc train descriptors | policy | ensemble` and `vmc eval`: training and evaluation jobs run here."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from server.cli.common import (
+    add_config_flags,
+    add_group,
+    add_verb,
+    config_from,
+    job_line,
+    open_db,
+    run_jobs,
+    run_verb_jobs,
+    settings_from,
+    submit,
+)
+
+
+def cmd_train_descriptors(args: argparse.Namespace) -> int:
+    from server.cli_flags import DESCRIPTOR_FLAGS
+
+    settings = settings_from(args)
+    return run_verb_jobs(settings, open_db(settings), "train_descriptors", [config_from(args, DESCRIPTOR_FLAGS)])
+
+
+def policy_config(args: argparse.Namespace) -> dict[str, Any]:
+    from server.cli_flags import POLICY_FLAGS
+
+    config = config_from(args, POLICY_FLAGS)
+    if args.no_noise:
+        config["noise"] = {**config.get("noise", {}), "enabled": False}
+    return config
+
+
+def cmd_train_policy(args: argparse.Namespace) -> int:
+    """One policy; with `--ensemble K` > 1, K policies (seeds seed .. seed + K - 1) and the ensemble of them."""
+    if args.ensemble < 1:
+        raise SystemExit("--ensemble must be at least 1")
+    settings = settings_from(args)
+    db = open_db(settings)
+    config = policy_config(args)
+    if args.ensemble == 1:
+        return run_verb_jobs(settings, db, "train_policy", [config])
+    seed = int(config.get("seed", 0))
+    ids = [submit(db, "train_policy", {**config, "seed": seed + i}) for i in range(args.ensemble)]
+    ids.append(submit(db, "ensemble_policy", {"policy_job_ids": ids}, ids))
+    ran = run_jobs(settings, db, ids, max(0, min(args.ensemble, settings.workers) - 1))
+    for job_id in ids:
+        print(job_line(ran[job_id]))
+    return 0 if all(ran[j].status == "succeeded" for j in ids) else 1
+
+
+def cmd_train_ensemble(args: argparse.Namespace) -> int:
+    """The ensemble of trained (or still training) policies: waits for them, then combines them."""
+    try:
+        ids = [int(v) for v in args.policy_jobs.split(",") if v.strip()]
+    except ValueError:
+        raise SystemExit(f"--policy-jobs takes comma-separated job ids, got {args.policy_jobs!r}") from None
+    settings = settings_from(args)
+    db = open_db(settings)
+    job_id = submit(db, "ensemble_policy", {"policy_job_ids": ids}, ids)
+    job = run_jobs(settings, db, [job_id])[job_id]
+    print(job_line(job))
+    return 0 if job.status == "succeeded" else 1
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from server.cli_flags import EVAL_FLAGS
+
+    settings = settings_from(args)
+    db = open_db(settings)
+    config = config_from(args, EVAL_FLAGS)
+    config["shards"] = shards = int(config.get("shards") or max(1, settings.workers))
+    # Waits for a policy job still training; a failed or cancelled one is refused before anything is queued.
+    parents = [int(config["policy_job_id"])] if config.get("policy_job_id") is not None else []
+    job_id = submit(db, "evaluate", config, parents)
+    ran = run_jobs(settings, db, [job_id], shards - 1)
+    summaries = [j for j in ran.values() if j.kind == "summarize_evaluation"]
+    summary = dict(summaries[-1].result) if summaries and summaries[-1].result is not None else None
+    failed = [f"job {j.id} ({j.kind}): {j.error or j.status}" for j in ran.values() if j.status != "succeeded"]
+    print(json.dumps({"job": job_id, "summary": summary, "failed": failed}, default=str))
+    return 0 if summary is not None and not failed else 1
+
+
+def register(sub: Any) -> None:
+    from ml.descriptors.config import DescriptorTrainingConfig
+    from ml.policies.config import PolicyTrainingConfig
+    from server.cli_flags import DESCRIPTOR_FLAGS, EVAL_FLAGS, POLICY_FLAGS, add_model_flags
+    from server.schemas.job_configs import EvaluateConfig
+
+    group = add_group(sub, "train", "train models here, as jobs")
+    p = add_verb(group, "descriptors", cmd_train_descriptors, "train dense descriptors on recorded demonstrations")
+    add_model_flags(p, DescriptorTrainingConfig, DESCRIPTOR_FLAGS)
+    add_config_flags(p)
+
+    p = add_verb(group, "policy", cmd_train_policy, "train a visuomotor policy on recorded demonstrations")
+    add_model_flags(p, PolicyTrainingConfig, POLICY_FLAGS)
+    p.add_argument("--no-noise", action="store_true", help="switch noise augmentation off")
+    ensemble_help = "train K policies (seeds seed..seed+K-1) and their ensemble"
+    p.add_argument("--ensemble", type=int, default=1, metavar="K", help=ensemble_help)
+    add_config_flags(p)
+
+    p = add_verb(group, "ensemble", cmd_train_ensemble, "average the actions of trained policies (one policy)")
+    p.add_argument("--policy-jobs", required=True, help="comma-separated train_policy job ids (2 or more)")
+
+    p = add_verb(sub, "eval", cmd_eval, "roll a trained policy out on the task's test configurations")
+    add_model_flags(p, EvaluateConfig, EVAL_FLAGS)
