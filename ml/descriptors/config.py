@@ -112,21 +112,27 @@ class DescriptorTrainingConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> DescriptorTrainingConfig:
-        resolved = self.resolve()
-        check_stride(resolved.output_stride, resolved.stride8)
+        for name, value in self._from_preset().items():  # resolved here, so a stored config says what ran
+            setattr(self, name, value)
+        check_stride(self.output_stride, self.stride8)
         # A crop larger than the images is refused where pairs are built (ml/correspondence/pairs), not here:
         # configs stored beside trained models must keep loading.
         return self
 
-    def resolve(self) -> DescriptorTrainingConfig:
-        """A copy with every preset-dependent field filled in."""
+    def _from_preset(self) -> dict[str, object]:
+        """The values the preset gives the fields left None."""
         preset = PRESETS[self.preset]
         filled = {k: preset[k] for k in preset if getattr(self, k) is None}
         if "crop_size" in filled:  # the preset's window, never larger than the images asked for
             size = cast(tuple[int, int], filled.get("image_size", self.image_size))
             crop = cast(tuple[int, int], filled["crop_size"])
             filled["crop_size"] = (min(size[0], crop[0]), min(size[1], crop[1]))
-        return self.model_copy(update=filled)
+        return filled
+
+    def resolve(self) -> DescriptorTrainingConfig:
+        """A copy with every preset-dependent field filled in (a validated config already is: this fills a copy
+        made with fields set back to None, as the job view does to show what the preset gives)."""
+        return self.model_copy(update=self._from_preset())
 
     def network(self) -> DescriptorNetConfig:
         """The network config of a resolved training config."""

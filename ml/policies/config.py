@@ -1,6 +1,6 @@
 """The `train_policy` config: which episodes, which representation z and policy, a preset (cpu / paper), the seed.
 
-`resolve()` fills every preset-dependent field, so the stored config says exactly what ran.
+Validation fills every preset-dependent field left None (`resolve()`), so a stored config says exactly what ran.
 """
 
 from __future__ import annotations
@@ -177,17 +177,24 @@ class PolicyTrainingConfig(BaseModel):
                 "exclude_robot goes with dd_2d / dd_3d and a fixed or optimized descriptor set "
                 f"(got {self.representation} with descriptor_mode {self.descriptor_mode!r})"
             )
+        for name, value in self._from_preset().items():  # resolved here, so a stored config says what ran
+            setattr(self, name, value)
         return self
 
-    def resolve(self) -> PolicyTrainingConfig:
-        """A copy with every preset-dependent field filled in."""
+    def _from_preset(self) -> dict[str, object]:
+        """The values the preset gives the fields left None."""
         preset = {**PRESETS[self.preset][self.policy], **PRESETS[self.preset]["common"]}
         filled: dict[str, object] = {k: v for k, v in preset.items() if getattr(self, k) is None}
         if self.exclude_robot is None and not self.frozen_descriptors:
             filled["exclude_robot"] = False  # only descriptor-set keypoints can leave cells out
         if self.grad_clip is None and self.policy == "lstm":
             filled["grad_clip"] = 1.0
-        return self.model_copy(update=filled)
+        return filled
+
+    def resolve(self) -> PolicyTrainingConfig:
+        """A copy with every preset-dependent field filled in (a validated config already is: this fills a copy
+        made with fields set back to None, as the job view does to show what the preset gives)."""
+        return self.model_copy(update=self._from_preset())
 
     @property
     def uses_descriptors(self) -> bool:

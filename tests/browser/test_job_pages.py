@@ -88,8 +88,8 @@ def test_the_config_shows_the_presets_values_and_marks_what_differs(
     expect(steps).to_contain_text("≠ cpu preset: 20000")
     batch = page.locator("#job-config tr[data-field='batch_size']")
     expect(batch).to_have_attribute("data-preset", "from-preset")
-    expect(batch.locator("td").first).to_have_text("16")  # the preset's value, not the stored null
-    expect(page.locator("#job-config-stored")).to_contain_text('"batch_size": null')  # what is stored, unchanged
+    expect(batch.locator("td").first).to_have_text("16")  # the preset's value, resolved when the job was queued
+    expect(page.locator("#job-config-stored")).to_contain_text('"batch_size": 16')  # stored as it runs
     screenshot(page, screenshot_dir, "job-config-presets")
     httpx.post(f"{live_server.base}/api/v1/jobs/{gate}/cancel", timeout=10)
 

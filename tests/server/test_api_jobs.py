@@ -232,9 +232,10 @@ def test_the_job_shows_its_config_as_it_runs_and_what_differs_from_the_preset(cl
     from ml.policies.config import PRESETS
 
     job = _submit(client, kind="train_policy", config={"steps": 100, "representation": "gt_2d", "lr": 0.001})
-    assert job["config"]["batch_size"] is None  # what is stored is unchanged: the preset decides at run time
     resolved, preset = job["resolved_config"], job["preset_values"]
     cpu = PRESETS["cpu"]["mlp"]
+    # The preset is resolved when the job is submitted: what is stored is what runs.
+    assert job["config"] == resolved and job["config"]["batch_size"] == cpu["batch_size"]
     assert resolved["steps"] == 100 and resolved["batch_size"] == cpu["batch_size"] and resolved["lr"] == 0.001
     assert preset["steps"] == cpu["steps"] and preset["batch_size"] == cpu["batch_size"] and preset["lr"] == cpu["lr"]
     assert "representation" not in preset and "seed" not in preset  # fields with a value of their own

@@ -150,8 +150,8 @@ function shown(value) {
   return typeof value === "object" ? JSON.stringify(value) : String(value);
 }
 
-// The config as the job runs it. Where the kind has presets, each field the preset decides is marked: "preset"
-// (left null, the preset's value shown) or "≠ preset" (set to something else than the preset gives).
+// The config as the job runs it (stored resolved). Where the kind has presets, each field the preset decides is
+// marked: "from the preset" (its value) or "≠ preset" (set to something else than the preset gives).
 function configView(job) {
   const stored = el("pre", { id: "job-config-stored" }, JSON.stringify(job.config, null, 2));
   if (!job.resolved_config) {
@@ -163,17 +163,15 @@ function configView(job) {
   const rows = Object.entries(job.resolved_config).map(([field, value]) => {
     let mark = "", kind = "";
     if (field in preset) {
-      const set = job.config[field] !== null && job.config[field] !== undefined;
-      kind = !set ? "from-preset" : shown(value) !== shown(preset[field]) ? "differs" : "same";
-      mark = kind === "from-preset" ? `from the ${name}`
-        : kind === "differs" ? `≠ ${name}: ${shown(preset[field])}` : `= ${name}`;
+      kind = shown(value) !== shown(preset[field]) ? "differs" : "from-preset";
+      mark = kind === "from-preset" ? `from the ${name}` : `≠ ${name}: ${shown(preset[field])}`;
     }
     return el("tr", { dataset: { field, preset: kind || "none" }, class: kind },
       el("th", {}, field), el("td", {}, shown(value)), el("td", { class: "preset-mark" }, mark));
   });
   return el("details", { open: true }, el("summary", {}, "config (as it runs)"),
     el("table", { class: "kv config", id: "job-config" }, el("tbody", {}, rows)),
-    el("p", { class: "muted" }, `Fields the ${name} decides are marked; the stored config keeps null for them.`),
+    el("p", { class: "muted" }, `Fields the ${name} decides are marked: its value, or what the job set instead (stored resolved, as it ran).`),
     el("details", {}, el("summary", {}, "stored config"), stored));
 }
 
