@@ -49,6 +49,7 @@ nav:
       - Dense correspondence: guide/correspondence.md
       - Policies and evaluation: guide/policies.md
       - Episode store: guide/episode-store.md
+      - The real arm over LCM: guide/real-robot.md
   - Reference:
       - Command line: reference/cli.md
       - Settings: reference/settings.md

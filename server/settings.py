@@ -9,6 +9,8 @@ from typing import Annotated, Any
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from sim.lcm.driver_rules import DEFAULT_LCM_URL
+
 LOOPBACK_NAMES = {"localhost", "localhost.localdomain", "ip6-localhost"}
 
 
@@ -64,6 +66,20 @@ class Settings(BaseSettings):
     )
     teleop_resolution: tuple[int, int] = Field(
         default=(160, 120), description="(width, height) of both cameras in the teleop app (cpu preset's size)."
+    )
+    lcm_url: str = Field(
+        default=DEFAULT_LCM_URL,
+        pattern=r"^(udpm://[0-9.]+:[0-9]+(\?ttl=[0-9]+)?|memq://)$",
+        description="LCM bus of the real arm's drivers (Drake's default: multicast that stays on this host, ttl=0).",
+    )
+    lcm_channel_suffix: str = Field(
+        default="",
+        pattern=r"^[A-Za-z0-9_]*$",
+        max_length=40,
+        description="Appended to the drivers' channel names (IIWA_STATUS, IIWA_COMMAND), e.g. _LEFT.",
+    )
+    iiwa_speed_fraction: float = Field(
+        default=0.5, gt=0, le=1, description="Each joint moves at most this fraction of its velocity limit."
     )
 
     allowed_hosts: Annotated[list[str], NoDecode] = Field(

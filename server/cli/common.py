@@ -17,7 +17,7 @@ Verb = Callable[[argparse.Namespace], int]
 def settings_from(args: argparse.Namespace) -> Settings:
     overrides = {
         key: getattr(args, key)
-        for key in ("data_dir", "database_url", "host", "port", "api_token", "workers", "viser_port")
+        for key in ("data_dir", "database_url", "host", "port", "api_token", "workers", "viser_port", "lcm_url")
         if getattr(args, key, None) is not None
     }
     return Settings(**overrides)

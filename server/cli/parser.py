@@ -4,9 +4,25 @@ from __future__ import annotations
 
 import argparse
 
-from server.cli import app_commands, bench_command, demos_commands, experiment_commands, job_commands, train_commands
+from server.cli import (
+    app_commands,
+    bench_command,
+    demos_commands,
+    experiment_commands,
+    job_commands,
+    robot_commands,
+    train_commands,
+)
 
-GROUPS = (app_commands, job_commands, demos_commands, train_commands, experiment_commands, bench_command)
+GROUPS = (
+    app_commands,
+    job_commands,
+    demos_commands,
+    train_commands,
+    experiment_commands,
+    robot_commands,
+    bench_command,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

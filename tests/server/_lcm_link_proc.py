@@ -1,0 +1,67 @@
+"""The arm over LCM across two processes: `vmc robot sim-driver` and the arm client, over UDP multicast.
+
+    unshare -n bash -c "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec python _lcm_link_proc.py"
+
+Run inside a private network namespace (loopback only), so no packet leaves the machine. Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import numpy as np
+from pydrake.lcm import DrakeLcm
+
+from sim.lcm.iiwa_arm import ArmFault, IiwaArm
+
+URL = "udpm://239.255.76.67:7667?ttl=0"
+
+
+def _drive(lcm: DrakeLcm, arm: IiwaArm, target: np.ndarray | None, seconds: float) -> int:
+    """Command `target` (the first measured position plus a joint-7 turn when None) for `seconds`; commands sent."""
+    sent = 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        lcm.HandleSubscriptions(10)
+        if arm.status is not None and arm.command(target if target is not None else arm.measured) is not None:
+            sent += 1
+    return sent
+
+
+def main() -> None:
+    command = [sys.executable, "-m", "server.cli", "robot", "sim-driver", "--lcm-url", URL]
+    driver = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
+    assert driver.stdout is not None
+    report: dict[str, object] = {"driver_started": json.loads(driver.stdout.readline())}
+    try:
+        lcm = DrakeLcm(URL)
+        arm = IiwaArm(lcm)
+        deadline = time.monotonic() + 60
+        while arm.status is None and time.monotonic() < deadline:
+            lcm.HandleSubscriptions(100)
+        start = arm.measured
+        target = start + np.deg2rad([0, 0, 0, 0, 0, 0, 10.0])
+        report["holding_commands"] = _drive(lcm, arm, start, 0.6)
+        report["moving_commands"] = _drive(lcm, arm, target, 1.5)
+        report["joint7_moved_deg"] = float(np.rad2deg(arm.measured[6] - start[6]))
+        driver.terminate()
+        report["driver_stopped"] = json.loads(driver.communicate(timeout=30)[0].strip().splitlines()[-1])
+        try:
+            _drive(lcm, arm, target, 0.2)
+            report["fault"] = None
+        except ArmFault as exc:
+            report["fault"] = str(exc)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    print(json.dumps(report), flush=True)
+
+
+if __name__ == "__main__":
+    main()

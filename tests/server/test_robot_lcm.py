@@ -1,0 +1,23 @@
+"""`vmc robot sim-driver` and the arm client as two processes over UDP multicast, in a private network namespace
+(`unshare -n`, loopback only): the client waits for the driver, commands it without a refusal, the simulated arm
+moves, and a driver that goes away faults the client."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+
+def test_the_arm_moves_through_the_simulated_driver_over_udp_multicast() -> None:
+    script = Path(__file__).with_name("_lcm_link_proc.py")
+    inside = f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {sys.executable} {script}"
+    ran = subprocess.run(["unshare", "-n", "bash", "-c", inside], capture_output=True, text=True, timeout=180)
+    assert ran.returncode == 0, ran.stderr[-3000:]
+    report = json.loads(ran.stdout.strip().splitlines()[-1])
+    assert report["driver_started"]["status_channel"] == "IIWA_STATUS"
+    assert report["holding_commands"] > 0 and report["moving_commands"] > 0
+    assert 5.0 < report["joint7_moved_deg"] <= 10.5  # towards the 10 degree target, at half speed
+    assert report["driver_stopped"]["aborted"] is None  # no command the driver would refuse
+    assert report["fault"] is not None and "ms old" in report["fault"]
