@@ -1,4 +1,5 @@
-"""`vmc robot sim-driver`: the real arm's LCM interface without a robot (a simulated Drake iiwa driver)."""
+"""`vmc robot sim-driver | jog`: the arm's LCM link without a robot (a simulated Drake iiwa driver), and a
+first check of a real one."""
 
 from __future__ import annotations
 
@@ -8,13 +9,14 @@ import signal
 import threading
 from typing import Any
 
+import numpy as np
+
 from server.cli.common import add_group, add_verb, settings_from
 
 
 def cmd_robot_sim_driver(args: argparse.Namespace) -> int:
     """Run the simulated driver on the configured LCM bus until SIGINT / SIGTERM, or until it aborts as the real
     driver would; prints one JSON line when it stops."""
-    import numpy as np
     from pydrake.lcm import DrakeLcm
 
     from sim.lcm.sim_driver import SimulatedIiwaDriver
@@ -34,7 +36,47 @@ def cmd_robot_sim_driver(args: argparse.Namespace) -> int:
     return 0 if driver.aborted is None else 1
 
 
+def _pose(X: Any) -> dict[str, list[float]]:
+    from pydrake.math import RollPitchYaw
+
+    rpy = np.rad2deg(RollPitchYaw(X.rotation()).vector())
+    return {"xyz_m": [round(float(v), 5) for v in X.translation()], "rpy_deg": [round(float(v), 3) for v in rpy]}
+
+
+def cmd_robot_jog(args: argparse.Namespace) -> int:
+    """Move the hand by a small, checked offset through the configured arm; print the hand pose before and after."""
+    from pydrake.lcm import DrakeLcm
+
+    from server.errors import InvalidInputError
+    from sim.lcm.hand_kinematics import HandKinematics
+    from sim.lcm.iiwa_arm import IiwaArm
+    from sim.lcm.jog import check_offset, jog
+
+    dp_W = np.array([args.dx, args.dy, args.dz])
+    try:
+        check_offset(dp_W, args.dyaw)
+    except ValueError as exc:
+        raise InvalidInputError("--dx/--dy/--dz/--dyaw", str(exc)) from None
+    settings = settings_from(args)
+    lcm = DrakeLcm(settings.lcm_url)
+    arm = IiwaArm(lcm, settings.iiwa_speed_fraction, settings.lcm_channel_suffix)
+    moved = jog(lcm, arm, HandKinematics(), dp_W, args.dyaw)
+    miss = np.asarray(moved.after.translation(), float) - np.asarray(moved.target.translation(), float)
+    error_mm = 1000 * float(np.linalg.norm(miss))
+    report = {"before": _pose(moved.before), "target": _pose(moved.target), "after": _pose(moved.after)}
+    print(json.dumps({**report, "error_mm": round(error_mm, 2), "q_after_rad": moved.q_after.round(5).tolist()}))
+    return 0
+
+
 def register(sub: Any) -> None:
     group = add_group(sub, "robot", "the real arm over LCM (Drake's iiwa driver)")
     p = add_verb(group, "sim-driver", cmd_robot_sim_driver, "a simulated iiwa driver on VMC_LCM_URL (no robot needed)")
     p.add_argument("--lcm-url", help="LCM URL (VMC_LCM_URL, default Drake's udpm://239.255.76.67:7667?ttl=0)")
+    jog_help = (
+        "move the hand by a small offset (at most 0.1 m per axis, 20 degrees) and print its pose before and after"
+    )
+    p = add_verb(group, "jog", cmd_robot_jog, jog_help)
+    p.add_argument("--lcm-url", help="LCM URL (VMC_LCM_URL)")
+    for axis in ("x", "y", "z"):
+        p.add_argument(f"--d{axis}", type=float, default=0.0, metavar="M", help=f"offset along world {axis} (metres)")
+    p.add_argument("--dyaw", type=float, default=0.0, metavar="DEG", help="turn about world z (degrees)")

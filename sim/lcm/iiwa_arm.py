@@ -2,9 +2,10 @@
 
 The rules (drake-iiwa-driver's and the project's own): never command before the first status, nor within 0.3 s of
 it (the driver aborts on a command within 0.25 s); seed the first command from `joint_position_measured`; move each
-joint at most its velocity limit times a speed fraction per status period, and stay 1 degree inside the joint
-limits; holding means sending the held setpoint again; a status older than 50 ms, or an external torque beyond half
-the driver's limits, is a fault: nothing is commanded until `rearm()`.
+joint at most its velocity limit times a speed fraction per status period from the position the driver reports it
+holds, and stay 1 degree inside the joint limits; holding means sending the held setpoint again; a status older
+than 50 ms, or an external torque beyond half the driver's limits, is a fault: nothing is commanded until
+`rearm()`.
 """
 
 from __future__ import annotations
@@ -46,13 +47,14 @@ class IiwaArm:
         self.lcm = lcm
         self.clock = clock
         self.command_channel = rules.channel(rules.COMMAND_CHANNEL, suffix)
+        self.status_channel = rules.channel(rules.STATUS_CHANNEL, suffix)
         self.max_step_rad = rules.JOINT_VELOCITY_LIMITS_RAD_S * speed_fraction * rules.STATUS_PERIOD_S
         self.status: lcmt_iiwa_status | None = None
         self.status_at: float | None = None
         self.first_status_at: float | None = None
         self.setpoint: np.ndarray | None = None
         self.fault: str | None = None
-        lcm.Subscribe(rules.channel(rules.STATUS_CHANNEL, suffix), self._on_status)
+        lcm.Subscribe(self.status_channel, self._on_status)
 
     def _on_status(self, data: bytes) -> None:
         self.status = lcmt_iiwa_status.decode(data)
@@ -74,6 +76,15 @@ class IiwaArm:
             if np.any(torque > TORQUE_FRACTION * rules.EXTERNAL_TORQUE_LIMITS_NM):
                 joint = int(np.argmax(torque / rules.EXTERNAL_TORQUE_LIMITS_NM))
                 self.fault = f"external torque {torque[joint]:.1f} Nm on joint {joint + 1}: stopped"
+
+    def wait_for_status(self, timeout_s: float) -> None:
+        """Take in statuses until one has just arrived (after a pause of this process's own, say); TimeoutError
+        when none comes within `timeout_s` (seconds of `time.monotonic`)."""
+        deadline = time.monotonic() + timeout_s
+        while self.status_at is None or self.clock() - self.status_at > 2 * rules.STATUS_PERIOD_S:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no status on {self.status_channel} in {timeout_s:g} s")
+            self.lcm.HandleSubscriptions(10)
 
     def ready(self) -> bool:
         """Whether a command would be sent now (status seen, waited after the first one, fresh, no fault)."""
@@ -97,10 +108,13 @@ class IiwaArm:
             raise ArmFault(self.fault)
         if now - self.first_status_at < FIRST_COMMAND_WAIT_S:
             return None
-        if self.setpoint is None:
-            self.setpoint = self.measured  # the first command is where the arm is
-        step = np.clip(np.asarray(q_target, float) - self.setpoint, -self.max_step_rad, self.max_step_rad)
-        self.setpoint = rules.clamp_to_limits(self.setpoint + step)
+        # One step from where the driver is: the measured position for the first command, then the position the
+        # driver reports it was commanded (it takes only the newest command of a cycle, so a step from the last one
+        # sent could add up to more than the joint may move in a cycle).
+        assert self.status is not None
+        base = self.measured if self.setpoint is None else np.asarray(self.status.joint_position_commanded, float)
+        step = np.clip(np.asarray(q_target, float) - base, -self.max_step_rad, self.max_step_rad)
+        self.setpoint = rules.clamp_to_limits(base + step)
         message = lcmt_iiwa_command()
         message.utime = round(now * 1e6)
         message.num_joints = rules.JOINTS

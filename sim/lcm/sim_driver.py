@@ -33,7 +33,7 @@ class SimulatedIiwaDriver:
         lcm: DrakeLcm,
         q0: np.ndarray,
         suffix: str = "",
-        physics_step_s: float = 0.001,
+        physics_step_s: float = rules.STATUS_PERIOD_S,
     ) -> None:
         self.lcm = lcm
         self.status_channel = rules.channel(rules.STATUS_CHANNEL, suffix)
@@ -60,7 +60,6 @@ class SimulatedIiwaDriver:
         self.aborted: str | None = None  # why the driver stopped, as the real one prints before it exits
         self._stalled_until = -1.0
         self._external_torque = np.zeros(rules.JOINTS)
-        self._commanded: np.ndarray | None = None
 
     @property
     def q(self) -> np.ndarray:
@@ -100,11 +99,9 @@ class SimulatedIiwaDriver:
         if q.shape != (rules.JOINTS,) or not np.all(np.isfinite(q)):
             self.aborted = f"command with {q.size} joint positions (or not finite)"
             return
-        previous = self.q if self._commanded is None else self._commanded
-        if np.any(np.abs(q - previous) > rules.JOINT_VELOCITY_LIMITS_RAD_S * rules.STATUS_PERIOD_S):
+        if np.any(np.abs(q - self._held) > rules.JOINT_VELOCITY_LIMITS_RAD_S * rules.STATUS_PERIOD_S):
             self.aborted = "commanded joint step beyond what the joint can move in one cycle"
             return
-        self._commanded = q
         self._held = rules.clamp_to_limits(q)
 
     def _publish(self) -> None:

@@ -1,4 +1,4 @@
-"""The arm over LCM across two processes: `vmc robot sim-driver` and the arm client, over UDP multicast.
+"""The arm over LCM across processes: `vmc robot sim-driver`, the arm client and `vmc robot jog`, over UDP multicast.
 
     unshare -n bash -c "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec python _lcm_link_proc.py"
 
@@ -50,6 +50,12 @@ def main() -> None:
         report["holding_commands"] = _drive(lcm, arm, start, 0.6)
         report["moving_commands"] = _drive(lcm, arm, target, 1.5)
         report["joint7_moved_deg"] = float(np.rad2deg(arm.measured[6] - start[6]))
+        jog = [sys.executable, "-m", "server.cli", "robot", "jog", "--lcm-url", URL, "--dx", "0.05", "--dyaw", "5"]
+        jogged = subprocess.run(jog, capture_output=True, text=True, timeout=120)
+        report["jog"] = json.loads(jogged.stdout.strip().splitlines()[-1]) if jogged.returncode == 0 else jogged.stderr
+        refused = [sys.executable, "-m", "server.cli", "robot", "jog", "--lcm-url", URL, "--dz", "0.5"]
+        too_far = subprocess.run(refused, capture_output=True, text=True, timeout=120)
+        report["too_far"] = {"returncode": too_far.returncode, "stderr": too_far.stderr[-500:]}
         driver.terminate()
         report["driver_stopped"] = json.loads(driver.communicate(timeout=30)[0].strip().splitlines()[-1])
         try:

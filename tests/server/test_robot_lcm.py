@@ -1,6 +1,7 @@
 """`vmc robot sim-driver` and the arm client as two processes over UDP multicast, in a private network namespace
 (`unshare -n`, loopback only): the client waits for the driver, commands it without a refusal, the simulated arm
-moves, and a driver that goes away faults the client."""
+moves, `vmc robot jog` moves the hand by what it was asked (and refuses more than a jog may move), and a driver
+that goes away faults the client."""
 
 from __future__ import annotations
 
@@ -9,8 +10,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
 
-def test_the_arm_moves_through_the_simulated_driver_over_udp_multicast() -> None:
+
+def test_the_arm_moves_and_jogs_through_the_simulated_driver_over_udp_multicast() -> None:
     script = Path(__file__).with_name("_lcm_link_proc.py")
     inside = f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {sys.executable} {script}"
     ran = subprocess.run(["unshare", "-n", "bash", "-c", inside], capture_output=True, text=True, timeout=180)
@@ -19,5 +23,12 @@ def test_the_arm_moves_through_the_simulated_driver_over_udp_multicast() -> None
     assert report["driver_started"]["status_channel"] == "IIWA_STATUS"
     assert report["holding_commands"] > 0 and report["moving_commands"] > 0
     assert 5.0 < report["joint7_moved_deg"] <= 10.5  # towards the 10 degree target, at half speed
+    jog = report["jog"]
+    assert isinstance(jog, dict), jog  # `vmc robot jog` failed: its stderr
+    moved = np.subtract(jog["after"]["xyz_m"], jog["before"]["xyz_m"])
+    np.testing.assert_allclose(moved, [0.05, 0.0, 0.0], atol=0.002)  # measured, through the driver
+    assert jog["after"]["rpy_deg"][2] - jog["before"]["rpy_deg"][2] == pytest.approx(5.0, abs=0.2)
+    assert jog["error_mm"] < 2.0
+    assert report["too_far"]["returncode"] == 2 and "at most 0.1 m" in report["too_far"]["stderr"]
     assert report["driver_stopped"]["aborted"] is None  # no command the driver would refuse
     assert report["fault"] is not None and "ms old" in report["fault"]
