@@ -120,10 +120,14 @@ def job_line(job: Any) -> str:
     return json.dumps({"job": job.id, **outcome}, default=str)
 
 
-def run_verb_jobs(settings: Settings, db: Any, kind: str, configs: list[dict[str, Any]], helpers: int = 0) -> int:
-    """Queue one `kind` job per config, run them here, print a line per job; 0 when every one succeeded."""
-    ids = [submit(db, kind, config) for config in configs]
+def run_and_print(settings: Settings, db: Any, ids: list[int], helpers: int = 0) -> int:
+    """Run the queued jobs `ids` (and their dependants) here, print a line per job; 0 when every one succeeded."""
     ran = run_jobs(settings, db, ids, helpers)
     for job_id in ids:
         print(job_line(ran[job_id]))
     return 0 if all(ran[j].status == "succeeded" for j in ids) else 1
+
+
+def run_verb_jobs(settings: Settings, db: Any, kind: str, configs: list[dict[str, Any]], helpers: int = 0) -> int:
+    """Queue one `kind` job per config and run them here (`run_and_print`)."""
+    return run_and_print(settings, db, [submit(db, kind, config) for config in configs], helpers)

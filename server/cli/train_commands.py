@@ -11,8 +11,8 @@ from server.cli.common import (
     add_group,
     add_verb,
     config_from,
-    job_line,
     open_db,
+    run_and_print,
     run_jobs,
     run_verb_jobs,
     settings_from,
@@ -48,10 +48,7 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     seed = int(config.get("seed", 0))
     ids = [submit(db, "train_policy", {**config, "seed": seed + i}) for i in range(args.ensemble)]
     ids.append(submit(db, "ensemble_policy", {"policy_job_ids": ids}, ids))
-    ran = run_jobs(settings, db, ids, max(0, min(args.ensemble, settings.workers) - 1))
-    for job_id in ids:
-        print(job_line(ran[job_id]))
-    return 0 if all(ran[j].status == "succeeded" for j in ids) else 1
+    return run_and_print(settings, db, ids, max(0, min(args.ensemble, settings.workers) - 1))
 
 
 def cmd_train_ensemble(args: argparse.Namespace) -> int:
@@ -62,10 +59,7 @@ def cmd_train_ensemble(args: argparse.Namespace) -> int:
         raise SystemExit(f"--policy-jobs takes comma-separated job ids, got {args.policy_jobs!r}") from None
     settings = settings_from(args)
     db = open_db(settings)
-    job_id = submit(db, "ensemble_policy", {"policy_job_ids": ids}, ids)
-    job = run_jobs(settings, db, [job_id])[job_id]
-    print(job_line(job))
-    return 0 if job.status == "succeeded" else 1
+    return run_and_print(settings, db, [submit(db, "ensemble_policy", {"policy_job_ids": ids}, ids)])
 
 
 def cmd_eval(args: argparse.Namespace) -> int:

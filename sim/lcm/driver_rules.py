@@ -2,7 +2,7 @@
 
 From drake-iiwa-driver's `kuka_driver.cc`: status every 5 ms on `IIWA_STATUS`; commands on `IIWA_COMMAND`, of which
 only the newest counts; a command within 0.25 s of the first status aborts the driver (a controller left running
-from an earlier session); without a command it holds the position it had when commanding began; commanded
+from before the driver started); without a command it holds the position it had when commanding began; commanded
 positions are clamped 1 degree inside the joint limits; an external torque beyond 60 Nm (scaled per joint) stops it.
 """
 

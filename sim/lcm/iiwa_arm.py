@@ -86,14 +86,6 @@ class IiwaArm:
                 raise TimeoutError(f"no status on {self.status_channel} in {timeout_s:g} s")
             self.lcm.HandleSubscriptions(10)
 
-    def ready(self) -> bool:
-        """Whether a command would be sent now (status seen, waited after the first one, fresh, no fault)."""
-        self.poll()
-        if self.fault is not None or self.status_at is None or self.first_status_at is None:
-            return False
-        now = self.clock()
-        return now - self.first_status_at >= FIRST_COMMAND_WAIT_S and now - self.status_at <= STALE_STATUS_S
-
     def command(self, q_target: np.ndarray) -> np.ndarray | None:
         """One step towards `q_target`; returns the command sent, or None while it must still wait for the driver.
         Raises ArmFault when the arm is faulted (a stale status faults it here)."""

@@ -17,7 +17,7 @@ import numpy as np
 from drake import lcmt_iiwa_command, lcmt_iiwa_status
 from pydrake.lcm import DrakeLcm
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import MultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
@@ -39,7 +39,7 @@ class SimulatedIiwaDriver:
         self.status_channel = rules.channel(rules.STATUS_CHANNEL, suffix)
         builder = DiagramBuilder()
         config = MultibodyPlantConfig(time_step=physics_step_s, discrete_contact_approximation="sap")
-        plant: MultibodyPlant = builder.AddSystem(MultibodyPlant(config.time_step))
+        plant, _ = AddMultibodyPlant(config, builder)
         (self._iiwa,) = Parser(plant).AddModels(str(model_path("iiwa14")))
         plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("iiwa_link_0", self._iiwa))
         plant.set_gravity_enabled(self._iiwa, False)

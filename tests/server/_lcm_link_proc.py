@@ -24,7 +24,7 @@ URL = "udpm://239.255.76.67:7667?ttl=0"
 
 
 def _drive(lcm: DrakeLcm, arm: IiwaArm, target: np.ndarray | None, seconds: float) -> int:
-    """Command `target` (the first measured position plus a joint-7 turn when None) for `seconds`; commands sent."""
+    """Command `target` (the measured position, i.e. hold, when None) for `seconds`; returns the commands sent."""
     sent = 0
     end = time.monotonic() + seconds
     while time.monotonic() < end:
