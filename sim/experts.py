@@ -50,7 +50,9 @@ BOX_RETREAT_STEP_M = 0.01
 BOX_RETREAT_STEPS = 5
 
 # Push plate
-GOAL_TOL_M = 0.004  # plate centre this close to the goal and the hand still: done (the success threshold is 1 cm)
+GOAL_TOL_M = 0.006  # plate centre this close to the goal and the hand still: done (the success threshold is 1 cm)
+HOLD_START_M, HOLD_FULL_M = 0.005, 0.002  # the hand lifts clear of the plate as its centre comes from this close to
+HOLD_LIFT_M, HOLD_CLEAR_M = 0.03, 0.01  # the goal to this close: this far up (tips 1.7 cm over the rim) and out
 ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while going round the plate: rim + finger + 1.5 cm
 ORBIT_STEP_M = 0.012  # arc length per step going round (about the 4 degree per-step turn of the hand)
 RADIAL_STEP_M = 0.01  # the most the hand-to-centre distance changes per step
@@ -217,9 +219,13 @@ class PushPlateExpert:
     - hand low: the bearing goes towards 0 by up to `ORBIT_STEP_M` of arc per step, and r towards a blend of
       contact minus the push depth (on the push line) and `ORBIT_RADIUS_M` (off it), by how far off the line the
       hand is (`PUSH_CONE_RAD`). Near the goal (`BEARING_FADE_M`), where the push line turns with every millimetre,
-      the hand stops going round and pushes where it is; the push depth falls with d, so at the goal the hand
-      rests against the rim. A plate pushed away is followed from wherever the hand is.
-    No region switches beyond high/low: a cloned policy has no decision boundary to average across.
+      the hand stops going round and pushes where it is; the push depth falls with d, and from `HOLD_START_M` to
+      `HOLD_FULL_M` the hand lifts `HOLD_LIFT_M` and backs `HOLD_CLEAR_M` off the rim: holding (hand up, clear of
+      the plate) and pushing (hand down, against the rim) lie far apart in the hand's own state, so a cloned policy
+      does not average them into a hand that nudges the plate off the goal. A plate pushed off the goal leaves a
+      lifted hand high: it flies round to the ready point and comes down again, as at the start.
+    No region switches beyond high/low (where "low" rises with the lift): a cloned policy has no decision boundary
+    to average across.
     `done` once the plate is within `GOAL_TOL_M` of the goal and the hand still for `SETTLE_STEPS` steps.
     """
 
@@ -258,7 +264,8 @@ class PushPlateExpert:
         self, plate: np.ndarray, u: np.ndarray, dist: float, hand: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """The hand's next position, and the direction its fingers face (towards the plate's centre)."""
-        if hand[2] >= PUSH_HEIGHT_M + LOW_TOL_M:
+        hold = float(np.clip((HOLD_START_M - dist) / (HOLD_START_M - HOLD_FULL_M), 0.0, 1.0))
+        if hand[2] >= PUSH_HEIGHT_M + HOLD_LIFT_M * hold + LOW_TOL_M:
             ready_xy = plate - ORBIT_RADIUS_M * u
             d = float(np.linalg.norm(hand[:2] - ready_xy))
             glide = PUSH_HEIGHT_M + GLIDE_SLOPE * max(0.0, d - DESCEND_TOL_M)
@@ -269,12 +276,12 @@ class PushPlateExpert:
         turn = float(np.clip(bearing, -ORBIT_STEP_M / r, ORBIT_STEP_M / r)) * min(1.0, dist / BEARING_FADE_M)
         bearing_next = bearing - turn
         on_line = max(0.0, 1.0 - abs(bearing) / PUSH_CONE_RAD)
-        push = min(PUSH_GAIN * dist, PUSH_STEP_MAX_M)
+        push = min(PUSH_GAIN * dist, PUSH_STEP_MAX_M) * (1.0 - hold) - HOLD_CLEAR_M * hold
         r_goal = on_line * (self.contact - push) + (1.0 - on_line) * ORBIT_RADIUS_M
         r_next = r + float(np.clip(r_goal - r, -RADIAL_STEP_M, RADIAL_STEP_M))
         c, s = np.cos(bearing_next), np.sin(bearing_next)
         out = np.array([-u[0] * c + u[1] * s, -u[0] * s - u[1] * c])  # -u turned by the new bearing
-        return np.array([*(plate + r_next * out), PUSH_HEIGHT_M]), -out
+        return np.array([*(plate + r_next * out), PUSH_HEIGHT_M + HOLD_LIFT_M * hold]), -out
 
 
 def hand_yaw(X_WE: RigidTransform) -> float:

@@ -167,3 +167,39 @@ def test_the_plate_experts_action_is_a_continuous_function_of_the_state() -> Non
             actions.append(expert.select_action(obs))
         worst = max(worst, float(np.linalg.norm(actions[0][:3] - actions[1][:3])))
     assert worst < 0.006, f"a 1 mm change of the hand moved the commanded step by {worst * 1000:.1f} mm"
+
+
+def test_the_plate_expert_holds_with_the_hand_lifted_clear_and_pushes_with_it_down() -> None:
+    """At the goal the hand lifts off the rim and backs away, a plate 2 cm off is pushed with the hand down: holding
+    and pushing lie apart in the hand's own state, so a cloned policy does not average them into a nudge."""
+    from pydrake.math import RigidTransform
+
+    from sim.experts import HOLD_CLEAR_M, HOLD_LIFT_M, PUSH_HEIGHT_M, down_pose
+
+    scenario = scenario_for_task("push_plate", render=False)
+    expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
+    goal = expert.goal
+
+    def step(plate_off_m: float, hand_height_m: float) -> tuple[np.ndarray, float]:
+        plate = goal + np.array([plate_off_m, 0.0])
+        hand = np.array([plate[0] - expert.contact, plate[1], hand_height_m])  # touching the rim, behind the plate
+        obs = Observation(
+            time_s=0.0,
+            q=np.zeros(7),
+            gripper_width_m=0.0,
+            X_WE=down_pose(hand, 0.0),
+            o_robot=np.zeros(13),
+            X_WO=RigidTransform([*plate, 0.01]),
+        )
+        expert.reset()
+        target = hand + expert.select_action(obs)[:3]
+        return target, float(np.linalg.norm(target[:2] - plate))
+
+    held, held_r = step(0.0, PUSH_HEIGHT_M)
+    assert held[2] == pytest.approx(PUSH_HEIGHT_M + HOLD_LIFT_M)
+    assert held_r == pytest.approx(expert.contact + HOLD_CLEAR_M)
+    lifted, lifted_r = step(0.0, PUSH_HEIGHT_M + HOLD_LIFT_M)  # already up: stays up, it does not fly off
+    assert lifted[2] == pytest.approx(PUSH_HEIGHT_M + HOLD_LIFT_M) and lifted_r == pytest.approx(held_r)
+    pushed, pushed_r = step(-0.02, PUSH_HEIGHT_M)  # the plate short of the goal, the hand behind it
+    assert pushed[2] == pytest.approx(PUSH_HEIGHT_M)
+    assert pushed_r < expert.contact, "the hand does not press into the rim"
