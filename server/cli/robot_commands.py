@@ -1,5 +1,5 @@
-"""`vmc robot sim-driver | jog`: the arm's LCM link without a robot (a simulated Drake iiwa driver), and a
-first check of a real one."""
+"""`vmc robot sim-driver | jog`: the arm's and gripper's LCM link without a robot (simulated Drake iiwa and WSG
+drivers), and a first check of a real one."""
 
 from __future__ import annotations
 
@@ -20,18 +20,20 @@ def cmd_robot_sim_driver(args: argparse.Namespace) -> int:
     from pydrake.lcm import DrakeLcm
 
     from sim.lcm.sim_driver import SimulatedIiwaDriver
+    from sim.lcm.sim_wsg import SimulatedWsgDriver
     from sim.scenario import Scenario
 
     settings = settings_from(args)
     lcm = DrakeLcm(settings.lcm_url)
     q0 = np.deg2rad(Scenario.model_fields["q0_deg"].default)  # the station's home configuration
     driver = SimulatedIiwaDriver(lcm, q0, suffix=settings.lcm_channel_suffix)
+    gripper = SimulatedWsgDriver(lcm, suffix=settings.lcm_channel_suffix)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    started = {"driver": "sim", "lcm_url": settings.lcm_url, "status_channel": driver.status_channel}
-    print(json.dumps(started), flush=True)
-    driver.run(stop)
+    channels = {"status_channel": driver.status_channel, "gripper_status_channel": gripper.status_channel}
+    print(json.dumps({"driver": "sim", "lcm_url": settings.lcm_url, **channels}), flush=True)
+    driver.run(stop, gripper)
     print(json.dumps({"stopped_at_s": round(driver.time_s, 3), "aborted": driver.aborted}), flush=True)
     return 0 if driver.aborted is None else 1
 
@@ -44,13 +46,12 @@ def _pose(X: Any) -> dict[str, list[float]]:
 
 
 def cmd_robot_jog(args: argparse.Namespace) -> int:
-    """Move the hand by a small, checked offset through the configured arm; print the hand pose before and after."""
+    """Move the hand by a small, checked offset through the configured arm, then open or close the gripper if asked;
+    print the hand pose (and the fingers' opening) before and after."""
     from pydrake.lcm import DrakeLcm
 
     from server.errors import InvalidInputError
-    from sim.lcm.hand_kinematics import HandKinematics
-    from sim.lcm.iiwa_arm import IiwaArm
-    from sim.lcm.jog import check_offset, jog
+    from sim.lcm.jog import check_offset
 
     dp_W = np.array([args.dx, args.dy, args.dz])
     try:
@@ -59,18 +60,43 @@ def cmd_robot_jog(args: argparse.Namespace) -> int:
         raise InvalidInputError("--dx/--dy/--dz/--dyaw", str(exc)) from None
     settings = settings_from(args)
     lcm = DrakeLcm(settings.lcm_url)
+    report: dict[str, Any] = {}
+    if np.any(dp_W != 0.0) or args.dyaw != 0.0 or args.grip is None:
+        report.update(_jog_hand(lcm, settings, dp_W, args.dyaw))
+    if args.grip is not None:
+        report["gripper"] = _jog_gripper(lcm, settings, args.grip)
+    print(json.dumps(report))
+    return 0
+
+
+def _jog_hand(lcm: Any, settings: Any, dp_W: np.ndarray, dyaw_deg: float) -> dict[str, Any]:
+    from sim.lcm.hand_kinematics import HandKinematics
+    from sim.lcm.iiwa_arm import IiwaArm
+    from sim.lcm.jog import jog
+
     arm = IiwaArm(lcm, settings.iiwa_speed_fraction, settings.lcm_channel_suffix)
-    moved = jog(lcm, arm, HandKinematics(), dp_W, args.dyaw)
+    moved = jog(lcm, arm, HandKinematics(), dp_W, dyaw_deg)
     miss = np.asarray(moved.after.translation(), float) - np.asarray(moved.target.translation(), float)
     error_mm = 1000 * float(np.linalg.norm(miss))
     report = {"before": _pose(moved.before), "target": _pose(moved.target), "after": _pose(moved.after)}
-    print(json.dumps({**report, "error_mm": round(error_mm, 2), "q_after_rad": moved.q_after.round(5).tolist()}))
-    return 0
+    return {**report, "error_mm": round(error_mm, 2), "q_after_rad": moved.q_after.round(5).tolist()}
+
+
+def _jog_gripper(lcm: Any, settings: Any, grip_to: str) -> dict[str, float]:
+    from sim.lcm import driver_rules as rules
+    from sim.lcm.jog import grip
+    from sim.lcm.wsg_gripper import WsgGripper
+
+    width_m = rules.WSG_STROKE_MM / 1000.0 if grip_to == "open" else 0.0
+    done = grip(lcm, WsgGripper(lcm, settings.lcm_channel_suffix), width_m)
+    mm = {"before_mm": done.before_m, "target_mm": done.target_m, "after_mm": done.after_m}
+    return {**{k: round(1000 * v, 2) for k, v in mm.items()}, "force_n": round(done.force_n, 2)}
 
 
 def register(sub: Any) -> None:
     group = add_group(sub, "robot", "the real arm over LCM (Drake's iiwa driver)")
-    p = add_verb(group, "sim-driver", cmd_robot_sim_driver, "a simulated iiwa driver on VMC_LCM_URL (no robot needed)")
+    sim_help = "a simulated iiwa and WSG driver on VMC_LCM_URL (no robot needed)"
+    p = add_verb(group, "sim-driver", cmd_robot_sim_driver, sim_help)
     p.add_argument("--lcm-url", help="LCM URL (VMC_LCM_URL, default Drake's udpm://239.255.76.67:7667?ttl=0)")
     jog_help = (
         "move the hand by a small offset (at most 0.1 m per axis, 20 degrees) and print its pose before and after"
@@ -80,3 +106,6 @@ def register(sub: Any) -> None:
     for axis in ("x", "y", "z"):
         p.add_argument(f"--d{axis}", type=float, default=0.0, metavar="M", help=f"offset along world {axis} (metres)")
     p.add_argument("--dyaw", type=float, default=0.0, metavar="DEG", help="turn about world z (degrees)")
+    fingers = p.add_mutually_exclusive_group()
+    fingers.add_argument("--open", dest="grip", action="store_const", const="open", help="open the gripper fully")
+    fingers.add_argument("--close", dest="grip", action="store_const", const="close", help="close the gripper")

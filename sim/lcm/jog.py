@@ -12,10 +12,12 @@ from pydrake.math import RigidTransform, RotationMatrix
 
 from sim.lcm.hand_kinematics import HandKinematics
 from sim.lcm.iiwa_arm import IiwaArm
+from sim.lcm.wsg_gripper import WsgGripper
 
 MAX_OFFSET_M = 0.10  # per axis
 MAX_YAW_DEG = 20.0
 SETTLED_RAD = 5e-4  # every joint this close to its target: arrived
+SETTLED_MM = 0.5  # the fingers this close to their target, or stopped on something: arrived
 
 
 @dataclass
@@ -62,3 +64,33 @@ def jog(
         arm.command(q_target)
     q_after = arm.measured
     return Jog(before, target, kinematics.hand_pose(q_after), q_before, q_after)
+
+
+@dataclass
+class Grip:
+    """The fingers' opening before, asked for and after (metres), and the force the gripper reported after."""
+
+    before_m: float
+    target_m: float
+    after_m: float
+    force_n: float
+
+
+def grip(lcm: DrakeLcm, gripper: WsgGripper, width_m: float, timeout_s: float = 10.0) -> Grip:
+    """Open or close the fingers to `width_m`; returns once they are there or stopped on an object."""
+    gripper.wait_for_status(timeout_s)
+    before = gripper.width_m
+    gripper.command(width_m)
+    deadline = time.monotonic() + timeout_s
+    moved = False
+    while True:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the gripper did not reach {width_m} m in {timeout_s:g} s")
+        lcm.HandleSubscriptions(10)
+        gripper.poll()
+        status = gripper.status
+        assert status is not None
+        moved = moved or (gripper.pending is None and abs(status.actual_speed_mm_per_s) > 0)
+        there = abs(1000.0 * (gripper.width_m - width_m)) < SETTLED_MM
+        if gripper.pending is None and (there or (moved and status.actual_speed_mm_per_s == 0)):
+            return Grip(before, width_m, gripper.width_m, abs(float(status.actual_force)))

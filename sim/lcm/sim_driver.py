@@ -22,6 +22,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from sim.lcm import driver_rules as rules
+from sim.lcm.sim_wsg import SimulatedWsgDriver
 from sim.models import model_path
 
 
@@ -120,11 +121,17 @@ class SimulatedIiwaDriver:
         if self.first_status_s is None:
             self.first_status_s = self.time_s
 
-    def run(self, stop: threading.Event) -> None:
-        """Step in real time until `stop` is set or the driver aborts (`vmc robot sim-driver`)."""
+    def run(self, stop: threading.Event, gripper: SimulatedWsgDriver | None = None) -> None:
+        """Step in real time until `stop` is set or the driver aborts (`vmc robot sim-driver`), and the gripper's
+        driver, if given, once every 50 ms."""
         start = time.monotonic()
+        per_gripper_cycle = round(rules.WSG_PERIOD_S / rules.STATUS_PERIOD_S)
+        cycle = 0
         while not stop.is_set() and self.aborted is None:
             self.step()
+            cycle += 1
+            if gripper is not None and cycle % per_gripper_cycle == 0:
+                gripper.step()
             wait = start + self.time_s - time.monotonic()
             if wait > 0:
                 stop.wait(wait)

@@ -56,6 +56,10 @@ def main() -> None:
         refused = [sys.executable, "-m", "server.cli", "robot", "jog", "--lcm-url", URL, "--dz", "0.5"]
         too_far = subprocess.run(refused, capture_output=True, text=True, timeout=120)
         report["too_far"] = {"returncode": too_far.returncode, "stderr": too_far.stderr[-500:]}
+        for fingers in ("--close", "--open"):
+            gripped = subprocess.run([*jog[:7], fingers], capture_output=True, text=True, timeout=120)
+            out = gripped.stdout.strip().splitlines()
+            report[fingers] = json.loads(out[-1]) if gripped.returncode == 0 else gripped.stderr
         driver.terminate()
         report["driver_stopped"] = json.loads(driver.communicate(timeout=30)[0].strip().splitlines()[-1])
         try:

@@ -1,7 +1,7 @@
 """`vmc robot sim-driver` and the arm client as two processes over UDP multicast, in a private network namespace
 (`unshare -n`, loopback only): the client waits for the driver, commands it without a refusal, the simulated arm
-moves, `vmc robot jog` moves the hand by what it was asked (and refuses more than a jog may move), and a driver
-that goes away faults the client."""
+moves, `vmc robot jog` moves the hand by what it was asked (and refuses more than a jog may move) and closes and
+opens the gripper, and a driver that goes away faults the client."""
 
 from __future__ import annotations
 
@@ -30,5 +30,9 @@ def test_the_arm_moves_and_jogs_through_the_simulated_driver_over_udp_multicast(
     assert jog["after"]["rpy_deg"][2] - jog["before"]["rpy_deg"][2] == pytest.approx(5.0, abs=0.2)
     assert jog["error_mm"] < 2.0
     assert report["too_far"]["returncode"] == 2 and "at most 0.1 m" in report["too_far"]["stderr"]
+    closed, opened = report["--close"], report["--open"]
+    assert isinstance(closed, dict) and isinstance(opened, dict), (closed, opened)  # the gripper jogs' stderr
+    assert closed["gripper"]["after_mm"] == pytest.approx(0.0, abs=0.5) and "before" not in closed  # fingers only
+    assert opened["gripper"]["after_mm"] == pytest.approx(110.0, abs=0.5)  # the WSG 50's stroke, measured
     assert report["driver_stopped"]["aborted"] is None  # no command the driver would refuse
     assert report["fault"] is not None and "ms old" in report["fault"]
