@@ -67,6 +67,11 @@ class Settings(BaseSettings):
     teleop_resolution: tuple[int, int] = Field(
         default=(160, 120), description="(width, height) of both cameras in the teleop app (cpu preset's size)."
     )
+    calibration_file: Path | None = Field(
+        default=None,
+        description="The cameras' calibration (YAML: K, distortion, X_WC per camera), written by "
+        "`vmc calibrate cameras`; unset: calibration.yaml in the data folder.",
+    )
     lcm_url: str = Field(
         default=DEFAULT_LCM_URL,
         pattern=r"^(udpm://[0-9.]+:[0-9]+(\?ttl=[0-9]+)?|memq://)$",

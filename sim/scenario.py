@@ -82,6 +82,10 @@ class Scenario(_Config):
     q0_deg: tuple[float, float, float, float, float, float, float] = (0.0, 40.0, 0.0, -80.0, 0.0, 60.0, 0.0)
     initial_gripper_width_m: float = Field(default=0.05, ge=0, le=0.11)
     seed: int = Field(default=0, ge=0, le=2**63 - 1)
+    calibration_board: bool = Field(
+        default=False,
+        description="Put the ChArUco calibration board on the hand (`vmc calibrate cameras`; visual only).",
+    )
 
     @model_validator(mode="after")
     def _unique_cameras(self) -> Scenario:

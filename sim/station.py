@@ -113,6 +113,7 @@ class Station:
     cameras: list[CameraSpec]
     label_object: int
     label_robot: tuple[int, ...]
+    board: ModelInstanceIndex | None = None  # the calibration board on the hand, when the scenario asks for it
 
     def q0(self) -> np.ndarray:
         """The arm's home configuration in radians."""
@@ -181,9 +182,21 @@ def _add_plant(
     plant.WeldFrames(plant.GetFrameByName("iiwa_link_7_flange", iiwa), plant.GetFrameByName("body", wsg))
     for robot in (iiwa, wsg):
         plant.set_gravity_enabled(robot, False)
+    if scenario.calibration_board:
+        _add_calibration_board(plant, parser, wsg)
     plant.Finalize()
     object_body = plant.GetBodyByName(_first_body_name(plant, obj), obj)
     return plant, scene_graph, iiwa, wsg, obj, object_body
+
+
+def _add_calibration_board(plant: MultibodyPlant, parser: Parser, wsg: ModelInstanceIndex) -> ModelInstanceIndex:
+    """The ChArUco board welded to the gripper's body below the finger tips (sim/calibration/board.py)."""
+    from sim.calibration.board import X_GB
+
+    (board,) = parser.AddModels(str(model_path("charuco_board")))
+    plant.WeldFrames(plant.GetFrameByName("body", wsg), plant.GetFrameByName("board", board), X_GB)
+    plant.set_gravity_enabled(board, False)  # held by the gripper's controller, which has no gravity either
+    return board
 
 
 def _controller_plant(
@@ -201,15 +214,11 @@ def _controller_plant(
     return controller_plant, ee_frame
 
 
-def _add_arm_control(
-    builder: DiagramBuilder,
-    scenario: Scenario,
-    controller_plant: MultibodyPlant,
-    ee_frame: Frame,
-    plant: MultibodyPlant,
-    iiwa: ModelInstanceIndex,
-) -> tuple[DifferentialInverseKinematicsIntegrator, StateInterpolatorWithDiscreteDerivative]:
-    """Differential IK from the exported `X_WE_cmd` to the arm's desired state: (ik, its state interpolator)."""
+def differential_ik(
+    scenario: Scenario, controller_plant: MultibodyPlant, ee_frame: Frame
+) -> DifferentialInverseKinematicsIntegrator:
+    """The differential IK integrator every hand setpoint goes through, in the simulation and on the real arm: joint
+    speeds at the controller's fraction of the iiwa's limits, inside its joint limits, centred on the home pose."""
     control = scenario.controller
     params = DifferentialInverseKinematicsParameters(IIWA_JOINTS, IIWA_JOINTS)
     v_max = controller_plant.GetVelocityUpperLimits() * control.joint_speed_fraction
@@ -219,10 +228,22 @@ def _add_arm_control(
     )
     params.set_nominal_joint_position(np.deg2rad(np.asarray(scenario.q0_deg, float)))
     params.set_joint_centering_gain(0.02 * np.eye(IIWA_JOINTS))
-    ik_dt = 1.0 / control.ik_rate_hz
-    ik = DifferentialInverseKinematicsIntegrator(
-        controller_plant, ee_frame, ik_dt, params, log_only_when_result_state_changes=True
+    return DifferentialInverseKinematicsIntegrator(
+        controller_plant, ee_frame, 1.0 / control.ik_rate_hz, params, log_only_when_result_state_changes=True
     )
+
+
+def _add_arm_control(
+    builder: DiagramBuilder,
+    scenario: Scenario,
+    controller_plant: MultibodyPlant,
+    ee_frame: Frame,
+    plant: MultibodyPlant,
+    iiwa: ModelInstanceIndex,
+) -> tuple[DifferentialInverseKinematicsIntegrator, StateInterpolatorWithDiscreteDerivative]:
+    """Differential IK from the exported `X_WE_cmd` to the arm's desired state: (ik, its state interpolator)."""
+    ik = differential_ik(scenario, controller_plant, ee_frame)
+    ik_dt = 1.0 / scenario.controller.ik_rate_hz
     builder.AddNamedSystem("diff_ik", ik)
     to_state = StateInterpolatorWithDiscreteDerivative(IIWA_JOINTS, ik_dt, suppress_initial_transient=True)
     builder.AddNamedSystem("iiwa_command", to_state)
@@ -262,6 +283,7 @@ def build_station(scenario: Scenario) -> Station:
     diagram = builder.Build()
     diagram.set_name("station")
     robot_labels = tuple(int(b) for m in (iiwa, wsg) for b in plant.GetBodyIndices(m))
+    board = plant.GetModelInstanceByName("charuco_board") if scenario.calibration_board else None
     return Station(
         scenario=scenario,
         diagram=diagram,
@@ -278,6 +300,7 @@ def build_station(scenario: Scenario) -> Station:
         cameras=cameras,
         label_object=int(object_body.index()),
         label_robot=robot_labels,
+        board=board,
     )
 
 

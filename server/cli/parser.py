@@ -7,6 +7,7 @@ import argparse
 from server.cli import (
     app_commands,
     bench_command,
+    calibrate_commands,
     demos_commands,
     experiment_commands,
     job_commands,
@@ -21,6 +22,7 @@ GROUPS = (
     train_commands,
     experiment_commands,
     robot_commands,
+    calibrate_commands,
     bench_command,
 )
 

@@ -7,6 +7,8 @@ same numpy and Pillow versions reproduces the same files.
   texture is dense, high-contrast and non-repeating (blobs, stripes and glyph-like strokes at several scales, a
   different pattern on every face) so that dense visual correspondence has something to latch onto.
 - `table.obj` + `.mtl` + `table_texture.png`: the table top with a subtle, low-contrast wood grain.
+- `charuco_board.obj` + `.mtl` + `charuco_board_texture.png`: the calibration plate (sim/calibration/board.py),
+  the ChArUco pattern on its printed face (-z), white elsewhere; drawn by OpenCV, so exact with any version.
 """
 
 from __future__ import annotations
@@ -246,22 +248,41 @@ def wood_texture(seed: int = 7, w: int = 512, h: int = 512) -> Image.Image:
     return Image.fromarray((rgb * 255).astype(np.uint8), "RGB")
 
 
+def charuco_plate() -> tuple[tuple[float, float, float], Image.Image, dict[str, PixelRect]]:
+    """The calibration plate: its size (metres), its texture and the texture's rectangle of every face.
+
+    The printed face (-z: u along +x, v along -y, so the image's top row is at -y, the pattern's first row) takes
+    the whole image; the other faces a corner of its white margin."""
+    from sim.calibration.board import BOARD
+
+    image = Image.fromarray(BOARD.image(), "L").convert("RGB")
+    width_m, height_m = BOARD.size_m
+    size = (round(width_m + 2 * BOARD.margin_m, 9), round(height_m + 2 * BOARD.margin_m, 9), BOARD.thickness_m)
+    rects = {f.name: (1, 1, 2, 2) for f in FACES}
+    rects["-z"] = (0, 0, image.width, image.height)
+    return size, image, rects
+
+
 def write_all(out_dir: Path = MODELS_DIR) -> list[Path]:
     """Write every generated mesh, material and texture into `out_dir`; returns the paths written."""
     atlas, rects = sugar_box_atlas()
     wood = wood_texture()
     table_rects = {f.name: (0, 0, wood.width, wood.height) for f in FACES}
+    plate_size, board, plate_rects = charuco_plate()
     outputs = {
         "sugar_box.obj": box_obj(SUGAR_BOX_SIZE, rects, atlas.size, "sugar_box.mtl", "sugar_box"),
         "sugar_box.mtl": mtl("sugar_box", "sugar_box_texture.png"),
         "table.obj": box_obj(TABLE_SIZE, table_rects, wood.size, "table.mtl", "table"),
         "table.mtl": mtl("table", "table_texture.png"),
+        "charuco_board.obj": box_obj(plate_size, plate_rects, board.size, "charuco_board.mtl", "charuco_board"),
+        "charuco_board.mtl": mtl("charuco_board", "charuco_board_texture.png"),
     }
     written = []
     for name, text in outputs.items():
         (out_dir / name).write_text(text)
         written.append(out_dir / name)
-    for name, img in (("sugar_box_texture.png", atlas), ("table_texture.png", wood)):
+    images = (("sugar_box_texture.png", atlas), ("table_texture.png", wood), ("charuco_board_texture.png", board))
+    for name, img in images:
         img.save(out_dir / name, optimize=True)
         written.append(out_dir / name)
     return written
