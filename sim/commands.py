@@ -84,6 +84,14 @@ def clamp_setpoint(X_WE: RigidTransform, X_WE_cmd: RigidTransform, width_m: floa
     return Clamped(RigidTransform(R_new, p_new), width, changed)
 
 
+def ramp_point(start: RigidTransform, target: RigidTransform, s: float) -> RigidTransform:
+    """The pose a fraction `s` (0..1) of the way from `start` to `target`: straight in position, about one axis in
+    rotation (how a setpoint ramp moves the tracked pose over a control period)."""
+    w = rotation_vector(target.rotation() @ start.rotation().inverse())
+    p = start.translation() + s * (target.translation() - start.translation())
+    return RigidTransform(rotation_from_vector(s * w) @ start.rotation(), p)
+
+
 def robot_observation(X_WE: RigidTransform, R_WE_start: RotationMatrix, width_m: float) -> np.ndarray:
     """o_robot (13): three hand points in world (9), hand rotation relative to its start (3), gripper width (1)."""
     points_W = (X_WE.rotation().matrix() @ HAND_POINTS_E.T).T + X_WE.translation()

@@ -140,7 +140,8 @@ def run_episode(
                 termination = "expert_done"
                 break
         frames.write_ready(keep=0)
-        outcome = judge(task, sim.scenario.object_nominal_W, obs.X_WE, obs.X_WO, object_dimensions(task.object)[2])
+        height = object_dimensions(task.object)[2]
+        outcome = judge(task, sim.scenario.object_nominal_W, obs.X_WE, obs.object_pose(), height)
         path = None
         if writer is not None:
             path = writer.finalize(_summary(outcome, termination, disturber))

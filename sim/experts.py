@@ -102,7 +102,7 @@ class ReachExpert:
         self._settled = 0
 
     def select_action(self, obs: Observation) -> np.ndarray:
-        target = reach_target(obs.X_WO, self.height)
+        target = reach_target(obs.object_pose(), self.height)
         d_t = float(np.linalg.norm(obs.X_WE.translation() - target.translation()))
         d_r = float((target.rotation().inverse() @ obs.X_WE.rotation()).ToAngleAxis().angle())
         self._settled = self._settled + 1 if d_t < 0.003 and np.rad2deg(d_r) < 0.5 else 0
@@ -157,8 +157,8 @@ class PushBoxExpert:
         return np.array([corner[0] - FINGER_HALF_M, corner[1] - side * self.back_corner_B[1]])
 
     def select_action(self, obs: Observation) -> np.ndarray:
-        p_box = obs.X_WO.translation()
-        box_yaw = float(np.deg2rad(yaw_deg(obs.X_WO)))
+        p_box = obs.object_pose().translation()
+        box_yaw = float(np.deg2rad(yaw_deg(obs.object_pose())))
         hand = obs.X_WE.translation()
         place = self.place(p_box, box_yaw)
         ready = place - np.array([BOX_STANDOFF_M, 0.0])
@@ -244,7 +244,7 @@ class PushPlateExpert:
         self._last_hand: np.ndarray | None = None
 
     def select_action(self, obs: Observation) -> np.ndarray:
-        plate = obs.X_WO.translation()[:2]
+        plate = obs.object_pose().translation()[:2]
         hand = obs.X_WE.translation()
         to_goal = self.goal - plate
         dist = float(np.linalg.norm(to_goal))

@@ -44,10 +44,12 @@ def step_frame(
         "X_WE": obs.X_WE.GetAsMatrix4(),
         "X_WE_cmd": X_WE_cmd.GetAsMatrix4(),
         "action": action_from_setpoint(obs.X_WE, X_WE_cmd, width_cmd_m),
-        f"{GROUND_TRUTH}/X_WO": obs.X_WO.GetAsMatrix4(),
     }
-    points_W = (obs.X_WO.rotation().matrix() @ object_points_O(object_name).T).T + obs.X_WO.translation()
-    frame[f"{GROUND_TRUTH}/object_points_W"] = points_W
+    points_W = None
+    if obs.X_WO is not None:  # a simulation: its ground truth too (the real robot records none)
+        frame[f"{GROUND_TRUTH}/X_WO"] = obs.X_WO.GetAsMatrix4()
+        points_W = (obs.X_WO.rotation().matrix() @ object_points_O(object_name).T).T + obs.X_WO.translation()
+        frame[f"{GROUND_TRUTH}/object_points_W"] = points_W
     for cam in cameras:
         images = obs.cameras.get(cam.name)
         if images is None:
@@ -56,7 +58,8 @@ def step_frame(
         frame[f"cameras/{cam.name}/depth_mm"] = images.depth_mm
         frame[f"cameras/{cam.name}/K"] = cam.K
         frame[f"cameras/{cam.name}/X_WC"] = cam.X_WC
-        frame[f"{GROUND_TRUTH}/cameras/{cam.name}/object_points_uv"] = project(points_W, cam.K, cam.X_WC)
+        if points_W is not None:
+            frame[f"{GROUND_TRUTH}/cameras/{cam.name}/object_points_uv"] = project(points_W, cam.K, cam.X_WC)
         if images.label is not None:
             frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label
     return frame

@@ -14,11 +14,15 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.analysis import Simulator
 
-from sim.commands import clamp_setpoint, robot_observation, rotation_from_vector, rotation_vector, setpoint_from_action
+from sim.commands import clamp_setpoint, ramp_point, robot_observation, setpoint_from_action
 from sim.render_pool import RenderPool
 from sim.scenario import Scenario
 from sim.station import CameraSpec, Station, build_station, camera_spec
 from sim.task_runtime import ObjectConfig
+
+
+class NoGroundTruthError(ValueError):
+    """Something that needs the object's true pose ran where it is not known (the real robot)."""
 
 
 @dataclass
@@ -32,15 +36,24 @@ class CameraFrame:
 
 @dataclass
 class Observation:
-    """Everything known at one control step (ground truth included; recorders keep it apart)."""
+    """Everything known at one control step (ground truth included in a simulation; recorders keep it apart)."""
 
     time_s: float
     q: np.ndarray  # (7,) arm joint positions
     gripper_width_m: float
     X_WE: RigidTransform
     o_robot: np.ndarray  # (13,)
-    X_WO: RigidTransform  # object pose
+    X_WO: RigidTransform | None  # the object's true pose; None on the real robot, where nobody knows it
     cameras: dict[str, CameraFrame] = field(default_factory=dict)
+
+    def object_pose(self) -> RigidTransform:
+        """The object's true pose, which only a simulation knows (the experts and ground-truth methods need it)."""
+        if self.X_WO is None:
+            raise NoGroundTruthError(
+                "the object's true pose is not known on the real robot: scripted experts, gt_2d and gt_3d run in the "
+                "simulation only"
+            )
+        return self.X_WO
 
 
 class StationSim:
@@ -139,11 +152,7 @@ class StationSim:
         s = (time_s - self._ramp_t0) / self.control_dt
         if not self.scenario.ramps_setpoints or s >= 1.0:
             return self.X_WE_cmd
-        s = max(s, 0.0)
-        start = self._ramp_from
-        w = rotation_vector(self.X_WE_cmd.rotation() @ start.rotation().inverse())
-        p = start.translation() + s * (self.X_WE_cmd.translation() - start.translation())
-        return RigidTransform(rotation_from_vector(s * w) @ start.rotation(), p)
+        return ramp_point(self._ramp_from, self.X_WE_cmd, max(s, 0.0))
 
     def set_object_wrench(self, wrench_W: np.ndarray) -> None:
         """Apply a wrench [tau; f] (world frame, at the object's centre of mass) until changed."""

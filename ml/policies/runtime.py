@@ -279,7 +279,8 @@ class Policy:
         cam = self.model.camera
         batch: dict[str, Tensor] = {}
         if GT_3D in self._needs or GT_2D in self._needs:
-            points_W = (obs.X_WO.GetAsMatrix4() @ np.c_[self._points_O, np.ones(len(self._points_O))].T).T[:, :3]
+            X_WO = obs.object_pose().GetAsMatrix4()
+            points_W = (X_WO @ np.c_[self._points_O, np.ones(len(self._points_O))].T).T[:, :3]
             batch[GT_3D] = torch.tensor(points_W[None], dtype=torch.float32)
             if GT_2D in self._needs:
                 uv = normalize_uv(project(points_W, cam.K, cam.X_WC), cam.width, cam.height)

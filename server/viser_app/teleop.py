@@ -304,7 +304,8 @@ class TeleopSession:
             return "no frames yet"
         obs = self._obs
         task = self.task.config
-        outcome = judge(task, self.sim.scenario.object_nominal_W, obs.X_WE, obs.X_WO, object_dimensions(task.object)[2])
+        height = object_dimensions(task.object)[2]
+        outcome = judge(task, self.sim.scenario.object_nominal_W, obs.X_WE, obs.object_pose(), height)
         saved = self.recorder.save(
             success,
             {

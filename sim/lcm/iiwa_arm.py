@@ -46,6 +46,7 @@ class IiwaArm:
             raise ValueError(f"speed_fraction must be in (0, 1], got {speed_fraction}")
         self.lcm = lcm
         self.clock = clock
+        self.speed_fraction = speed_fraction
         self.command_channel = rules.channel(rules.COMMAND_CHANNEL, suffix)
         self.status_channel = rules.channel(rules.STATUS_CHANNEL, suffix)
         self.max_step_rad = rules.JOINT_VELOCITY_LIMITS_RAD_S * speed_fraction * rules.STATUS_PERIOD_S

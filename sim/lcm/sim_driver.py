@@ -4,8 +4,9 @@ It publishes `lcmt_iiwa_status` every 5 ms of its clock, holds the newest `lcmt_
 when it started until one comes), clamps commands 1 degree inside the joint limits, and aborts, as the real driver
 process exits, on a command within 0.25 s of its first status, on a command that jumps further than the arm can
 move in one cycle, and on an external torque beyond the driver's limits. Tests can stall its status and make it
-report an external torque. The arm is the project's iiwa model under its own joint PD control (desired state driven,
-gravity off as in the station), stepped by Drake's discrete solver.
+report an external torque. The arm is the project's iiwa model under its own joint PD control (desired state driven:
+the held position and its change over the last cycle, as the robot's own interpolator tracks it; gravity off as in
+the station), stepped by Drake's discrete solver.
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ class SimulatedIiwaDriver:
         plant.SetPositions(self._context, self._iiwa, np.asarray(q0, float))
         self._desired = plant.get_desired_state_input_port(self._iiwa)
         self._held = rules.clamp_to_limits(q0)  # what it holds: the start, then the newest command
-        self._desired.FixValue(self._context, np.concatenate([self._held, np.zeros(rules.JOINTS)]))
+        self._held_velocity = np.zeros(rules.JOINTS)  # the held position's change over the last cycle
+        self._desired.FixValue(self._context, np.concatenate([self._held, self._held_velocity]))
         self._simulator.Initialize()
         self._inbox: list[bytes] = []
         lcm.Subscribe(rules.channel(rules.COMMAND_CHANNEL, suffix), self._inbox.append)
@@ -79,6 +81,7 @@ class SimulatedIiwaDriver:
         if self.aborted is not None:
             return  # the process has exited: nothing is published any more
         self.lcm.HandleSubscriptions(0)
+        self._held_velocity = np.zeros(rules.JOINTS)  # a cycle without a command holds still
         if self._inbox:
             self._take(lcmt_iiwa_command.decode(self._inbox[-1]))
             self._inbox.clear()
@@ -86,7 +89,7 @@ class SimulatedIiwaDriver:
             self.aborted = "the robot is in an unsafe state: external torque beyond the driver's limit"
         if self.aborted is not None:
             return
-        self._desired.FixValue(self._context, np.concatenate([self._held, np.zeros(rules.JOINTS)]))
+        self._desired.FixValue(self._context, np.concatenate([self._held, self._held_velocity]))
         self.time_s += rules.STATUS_PERIOD_S
         self._simulator.AdvanceTo(self.time_s)
         if self.time_s >= self._stalled_until:
@@ -103,7 +106,9 @@ class SimulatedIiwaDriver:
         if np.any(np.abs(q - self._held) > rules.JOINT_VELOCITY_LIMITS_RAD_S * rules.STATUS_PERIOD_S):
             self.aborted = "commanded joint step beyond what the joint can move in one cycle"
             return
-        self._held = rules.clamp_to_limits(q)
+        held = rules.clamp_to_limits(q)
+        self._held_velocity = (held - self._held) / rules.STATUS_PERIOD_S
+        self._held = held
 
     def _publish(self) -> None:
         q, v = self.q, np.asarray(self._plant.GetVelocities(self._context, self._iiwa), float)

@@ -80,7 +80,8 @@ few = settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck
 @given(config=configs)
 def test_true_object_points_project_onto_the_object_label(sim: StationSim, config: ObjectConfig) -> None:
     obs = _observe(sim, config)
-    points_W = (obs.X_WO.rotation().matrix() @ object_points_O("sugar_box").T).T + obs.X_WO.translation()
+    X_WO = obs.object_pose()
+    points_W = (X_WO.rotation().matrix() @ object_points_O("sugar_box").T).T + X_WO.translation()
     for cam in sim.cameras:
         frame = obs.cameras[cam.name]
         seen = _visible(points_W, frame.depth_mm, cam.K, cam.X_WC)
@@ -115,7 +116,7 @@ def test_depth_reprojection_from_one_camera_lands_on_the_same_object_point_in_th
     assert np.mean(fb.label[px_b[:, 1], px_b[:, 0]] == sim.station.label_object) > 0.95
     # B's own depth at the projected pixel gives back the same object point, to within a pixel's footprint.
     q_W = _backproject(fb.depth_mm, b.K, b.X_WC, px_b)
-    X_OW = obs.X_WO.inverse().GetAsMatrix4()
+    X_OW = obs.object_pose().inverse().GetAsMatrix4()
     p_O = (X_OW[:3, :3] @ p_W[seen].T).T + X_OW[:3, 3]
     q_O = (X_OW[:3, :3] @ q_W.T).T + X_OW[:3, 3]
     depth_b = np.linalg.norm(q_W - b.X_WC[:3, 3], axis=1)

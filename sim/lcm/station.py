@@ -1,0 +1,169 @@
+"""The real station behind Drake's LCM drivers, with the interface teleoperation, recording and rollouts use on the
+simulation (`StationSim`): the hand pose and gripper width as measured, setpoints through the same clamps and the
+same differential IK, time advanced by the driver's status (one 5 ms cycle each), observations without ground truth.
+
+Every joint command goes through `IiwaArm` (speed-limited steps from what the driver holds, a stale status or an
+external torque is a fault) and every width through `WsgGripper` (at most one command per gripper cycle). The
+station never moves on its own: `advance` streams the IK solution of the current setpoint, so with no new setpoint
+it holds the last one.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+from pydrake.lcm import DrakeLcm
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.analysis import Simulator
+
+from sim.commands import clamp_setpoint, ramp_point, robot_observation, setpoint_from_action
+from sim.lcm import driver_rules as rules
+from sim.lcm.iiwa_arm import IiwaArm
+from sim.lcm.wsg_gripper import WsgGripper
+from sim.scenario import Scenario
+from sim.simulation import CameraFrame, Observation
+from sim.station import build_station, differential_ik
+
+STATUS_TIMEOUT_S = 1.0
+
+CameraSource = Callable[[], dict[str, CameraFrame]]
+
+
+class LcmStation:
+    """The arm and gripper of a real (or simulated-driver) setup, stepped at the controller's rate.
+
+    `next_cycle` waits for the arm's next status (default: take in LCM messages until one arrives); a test passes
+    one that steps the simulated drivers. `cameras` gives the newest images of each camera (none: no images).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        lcm: DrakeLcm,
+        arm: IiwaArm,
+        gripper: WsgGripper,
+        next_cycle: Callable[[], None] | None = None,
+        cameras: CameraSource | None = None,
+    ) -> None:
+        # The IK plans joint speeds the arm client will pass, so that the hand keeps to its path when it is slowed.
+        fraction = min(scenario.controller.joint_speed_fraction, arm.speed_fraction)
+        controller = scenario.controller.model_copy(update={"joint_speed_fraction": fraction})
+        self.scenario = scenario.model_copy(update={"render": False, "controller": controller})
+        self.lcm, self.arm, self.gripper = lcm, arm, gripper
+        self._next_cycle = next_cycle or self._wait_for_status
+        self._cameras = cameras
+        station = build_station(self.scenario)  # the controller's arm model and hand frame E, as in the simulation
+        self._plant, self._frame = station.controller_plant, station.ee_frame
+        self._plant_context = self._plant.CreateDefaultContext()
+        self._ik = differential_ik(self.scenario, self._plant, self._frame)
+        self._ik_sim = Simulator(self._ik)
+        self._ik_context = self._ik_sim.get_mutable_context()
+        self._ik_input = self._ik.GetInputPort("X_AE_desired")
+        self.control_dt = 1.0 / self.scenario.controller.control_rate_hz
+        self.ik_dt = 1.0 / self.scenario.controller.ik_rate_hz
+        self.X_WE_cmd = RigidTransform()
+        self.width_cmd = self.scenario.initial_gripper_width_m
+        self._ramp_from, self._ramp_t0 = RigidTransform(), 0.0
+        self._R_WE_start = RotationMatrix()
+        self._t0 = 0.0
+        self._q_target: np.ndarray | None = None
+
+    # -- state -----------------------------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        """Seconds since `start`, on the arm client's clock."""
+        return self.arm.clock() - self._t0
+
+    def hand_pose(self) -> RigidTransform:
+        """X_WE of the measured joints (the controller model's hand frame)."""
+        self._plant.SetPositions(self._plant_context, self.arm.measured)
+        return self._frame.CalcPoseInWorld(self._plant_context)
+
+    def gripper_width(self) -> float:
+        return self.gripper.width_m
+
+    def start(self) -> Observation:
+        """Take the robot as it is: wait for both drivers, hold the measured hand pose and width; time starts at 0.
+        The real robot is never reset by the app: putting the object (and the arm) where an episode starts is the
+        operator's."""
+        self.arm.wait_for_status(STATUS_TIMEOUT_S)
+        self.gripper.wait_for_status(STATUS_TIMEOUT_S)
+        self._t0 = self.arm.clock()
+        q = self.arm.measured
+        self._ik.SetPositions(self._ik_context, q)
+        self._ik_context.SetTime(0.0)
+        self._q_target = q
+        X_WE = self.hand_pose()
+        self.X_WE_cmd, self._ramp_from, self._ramp_t0 = X_WE, X_WE, 0.0
+        self.width_cmd = self.gripper.width_m
+        self._R_WE_start = X_WE.rotation()
+        return self.observe(render=False)
+
+    # -- commands --------------------------------------------------------------------------------------------
+    def command_setpoint(self, X_WE_cmd: RigidTransform, width_m: float) -> bool:
+        """Set the hand setpoint and width through the simulation's clamps; returns whether a clamp changed them."""
+        clamped = clamp_setpoint(self.hand_pose(), X_WE_cmd, width_m, self.scenario.controller)
+        now = self.time_s
+        self._ramp_from, self._ramp_t0 = self._reference_at(now), now
+        self.X_WE_cmd, self.width_cmd = clamped.X_WE_cmd, clamped.width_m
+        self.gripper.command(self.width_cmd)
+        return clamped.clamped
+
+    def apply_action(self, action: np.ndarray) -> bool:
+        X_WE_cmd, width = setpoint_from_action(self.hand_pose(), action)
+        return self.command_setpoint(X_WE_cmd, width)
+
+    def _reference_at(self, time_s: float) -> RigidTransform:
+        s = (time_s - self._ramp_t0) / self.control_dt
+        if not self.scenario.ramps_setpoints or s >= 1.0:
+            return self.X_WE_cmd
+        return ramp_point(self._ramp_from, self.X_WE_cmd, max(s, 0.0))
+
+    def advance(self, duration_s: float | None = None) -> None:
+        """Stream the setpoint's joint positions to the arm for `duration_s` (default: one control period), one
+        command per driver status; the IK integrates at its own rate as in the simulation."""
+        if self._q_target is None:
+            raise RuntimeError("start() the station first")
+        cycles = max(1, round((self.control_dt if duration_s is None else duration_s) / rules.STATUS_PERIOD_S))
+        for _ in range(cycles):
+            self._next_cycle()
+            now = self.time_s
+            if now >= self._ik_context.get_time() + self.ik_dt - 1e-9:
+                self._ik_input.FixValue(self._ik_context, self._reference_at(now + self.ik_dt))
+                self._ik_sim.AdvanceTo(now)
+                self._q_target = np.asarray(self._ik.get_output_port().Eval(self._ik_context), float)
+            self.arm.command(self._q_target)
+            self.gripper.poll()
+
+    def step(self, action: np.ndarray, render: bool = True) -> Observation:
+        self.apply_action(action)
+        self.advance()
+        return self.observe(render=render)
+
+    # -- observation -----------------------------------------------------------------------------------------
+    def observe(self, render: bool = True) -> Observation:
+        """What the robot measures now, and the cameras' newest images when `render`; no ground truth."""
+        X_WE = self.hand_pose()
+        width = self.gripper.width_m
+        return Observation(
+            time_s=self.time_s,
+            q=self.arm.measured,
+            gripper_width_m=width,
+            X_WE=X_WE,
+            o_robot=robot_observation(X_WE, self._R_WE_start, width),
+            X_WO=None,
+            cameras=self._cameras() if render and self._cameras is not None else {},
+        )
+
+    def _wait_for_status(self) -> None:
+        before = self.arm.status_at
+        deadline = time.monotonic() + STATUS_TIMEOUT_S
+        while self.arm.status_at == before:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no status on {self.arm.status_channel} in {STATUS_TIMEOUT_S:g} s")
+            self.lcm.HandleSubscriptions(10)
+
+    def close(self) -> None:
+        """Nothing to release: the drivers hold the last command (the arm's hold is the driver's own)."""
