@@ -45,6 +45,7 @@ nav:
       - Web dashboard: guide/dashboard.md
       - REST API: guide/rest-api.md
       - How the queue works: guide/queue.md
+      - Scaling out: guide/scaling-out.md
       - Simulation: guide/simulation.md
       - Dense correspondence: guide/correspondence.md
       - Policies and evaluation: guide/policies.md

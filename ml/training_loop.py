@@ -3,7 +3,9 @@
 A run is stepped from its first step or from a checkpoint's; `hooks.check` may stop it between steps (saving
 the state it is handed first), `hooks.save_state` keeps a checkpoint every `checkpoint_every` steps, and every
 step's metrics go to `hooks.on_metrics`. A checkpoint holds the step, the modules, the optimizer, the learning-rate
-schedule and the random streams, so a resumed run takes the same steps as one that was never stopped.
+schedule and the random streams, so a resumed run takes the same steps as one that was never stopped. Its tensors
+are CPU copies whatever device the run is on, so a run checkpointed on a GPU resumes on any machine (`restore` loads
+them into the modules and the optimizer where those are).
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+
+from ml.device import cpu_state
 
 
 def _noop_metrics(step: int, metrics: dict[str, float]) -> None:
@@ -56,7 +60,7 @@ class Optimization:
     extra: Callable[[], dict[str, Any]] = dict
 
     def state(self, step: int) -> dict[str, Any]:
-        """The checkpoint of the run about to take `step`."""
+        """The checkpoint of the run about to take `step` (CPU tensors)."""
         state: dict[str, Any] = {"step": step}
         state.update({name: module.state_dict() for name, module in self.modules.items()})
         state["optimizer"] = self.optimizer.state_dict()
@@ -67,7 +71,7 @@ class Optimization:
         else:
             state["torch_rng"] = torch.get_rng_state()
         state.update(self.extra())
-        return state
+        return cpu_state(state)
 
     def restore(self, resume: dict[str, Any] | None) -> int:
         """Load a checkpoint's state (None: start fresh); the step to go on from."""

@@ -26,7 +26,7 @@ DEMOS_FLAGS = {
     "render": None,
     "hold_after_done_s": "--hold-after-done",
 }
-DESCRIPTOR_FLAGS = {"task": None, "preset": None, "steps": None, "max_episodes": None, "seed": None}
+DESCRIPTOR_FLAGS = {"task": None, "preset": None, "steps": None, "max_episodes": None, "seed": None, "device": None}
 POLICY_FLAGS = {
     "task": None,
     "representation": None,
@@ -36,7 +36,9 @@ POLICY_FLAGS = {
     "seed": None,
     "descriptor_job_id": "--descriptor-job",
     "demos_job_id": "--demos-job",
+    "device": None,
 }
+DEVICE_FLAGS = {"device": None}  # the same field in every config of a kind that runs networks
 EVAL_FLAGS = {
     "policy_job_id": "--policy-job",
     "policy_artifact_id": "--policy-artifact",
@@ -47,6 +49,7 @@ EVAL_FLAGS = {
     "disturbances": None,
     "record": None,
     "precision": None,
+    "device": None,
 }
 
 

@@ -69,7 +69,8 @@ def run_tree(
         if on_progress is not None:
             on_progress(int(current["id"]), str(current["kind"]), fraction, message)  # type: ignore[call-overload]
 
-    worker = Worker(settings, db, BUILTIN, on_progress=show)
+    # This process runs the tree's jobs whatever they need (it was asked to run them here); helpers claim by offers.
+    worker = Worker(settings, db, BUILTIN, on_progress=show, claim_any=True)
     worker.install_signal_handlers()
     if pool is not None:
         pool.start()
@@ -92,5 +93,6 @@ def run_tree(
             if not ran:
                 time.sleep(POLL_S)  # the rest is running in a helper, or waits for a parent there
     finally:
+        worker.close()
         if pool is not None:
             pool.stop()

@@ -9,6 +9,8 @@ from typing import Annotated, Any
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from ml.device import DeviceSpec
+from server.queue import offers
 from sim.lcm.driver_rules import DEFAULT_LCM_URL
 
 LOOPBACK_NAMES = {"localhost", "localhost.localdomain", "ip6-localhost"}
@@ -57,6 +59,11 @@ class Settings(BaseSettings):
         default=5.0, gt=0, description="Heartbeat period (shorter than the lease); a worker whose parent is gone stops."
     )
     worker_poll_seconds: float = Field(default=1.0, gt=0, description="Idle wait between claim attempts.")
+    worker_offers: Annotated[list[str] | None, NoDecode] = Field(
+        default=None,
+        description="What this machine's workers offer (comma-separated: gpu, render; empty: neither): they claim only "
+        "jobs that need no more. Unset: render, plus gpu when torch sees a CUDA device.",
+    )
     max_body_bytes: int = Field(default=1_048_576, gt=0, description="Larger request bodies get 413.")
     viser_port: int = Field(
         default=8001, ge=0, le=65535, description="Port of the viser teleop app `vmc serve` starts; 0 = none."
@@ -86,6 +93,12 @@ class Settings(BaseSettings):
     iiwa_speed_fraction: float = Field(
         default=0.5, gt=0, le=1, description="Each joint moves at most this fraction of its velocity limit."
     )
+    device: DeviceSpec = Field(
+        default="auto",
+        description="Where training, evaluation and heatmaps run their networks: auto (CUDA when present, else the "
+        "CPU), cpu, cuda or cuda:N. A job config's `device` overrides it; a device not on this machine is refused "
+        "when a job or command starts.",
+    )
 
     allowed_hosts: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
@@ -106,6 +119,11 @@ class Settings(BaseSettings):
         if isinstance(value, list | tuple):
             return [_host_entry(str(v)) for v in value if str(v).strip()]
         return value
+
+    @field_validator("worker_offers", mode="before")
+    @classmethod
+    def _split_offers(cls, value: Any) -> Any:
+        return None if value is None else list(offers.parse(value))
 
     @model_validator(mode="after")
     def _check_safe(self) -> Settings:

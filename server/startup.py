@@ -6,6 +6,7 @@ import logging
 
 from sqlalchemy import select
 
+from server import installation
 from server.db.engine import Database
 from server.db.migrate import upgrade
 from server.db.models import Episode, EpisodeStatus
@@ -25,14 +26,18 @@ def prepare(settings: Settings, db: Database) -> None:
     recover_episodes(settings, db)
 
 
-def ensure_database(settings: Settings, db: Database) -> None:
-    """Data folders, migrations up to the newest, the paper's four tasks."""
-    settings.ensure_dirs()
+def ensure_database(settings: Settings, db: Database) -> str:
+    """Migrations up to the newest, the data folder checked to be the database's (`server.installation`: its
+    marker written on first use), its subfolders, the paper's four tasks; returns the installation id."""
+    settings.data_dir.mkdir(parents=True, exist_ok=True)  # the SQLite file may live there
     upgrade(db.engine)
+    installation_id = installation.check(db, settings.data_dir)
+    settings.ensure_dirs()
     with db.write() as session:
         created = seed_paper_tasks(session)
     if created:
         log.info("created the paper's tasks: %s", ", ".join(created))
+    return installation_id
 
 
 def recover_episodes(settings: Settings, db: Database) -> list[str]:

@@ -71,6 +71,9 @@ def settings_env(settings: Settings) -> dict[str, str]:
     env["VMC_WORKER_LEASE_SECONDS"] = str(settings.worker_lease_seconds)
     env["VMC_WORKER_HEARTBEAT_SECONDS"] = str(settings.worker_heartbeat_seconds)
     env["VMC_WORKER_POLL_SECONDS"] = str(settings.worker_poll_seconds)
+    env["VMC_DEVICE"] = settings.device
+    if settings.worker_offers is not None:
+        env["VMC_WORKER_OFFERS"] = ",".join(settings.worker_offers)
     return env
 
 

@@ -3,7 +3,8 @@
 With a frozen descriptor network (fixed descriptor set or descriptor-set optimization) a policy step never needs
 the ResNet: the descriptor images are computed here once and stored as .npy files beside the data, either the
 network's stride-8 map (`coarse`), that map upsampled twice (`coarse_x2`, stride 4), or upsampled to the image
-(`image`, float16 to halve the memory).
+(`image`, float16 to halve the memory). They are computed in batches on the network's device (`ml.device`), in
+float32 whatever the device, so a cache built on a GPU holds what the CPU would compute, to float rounding.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 
 from ml.descriptors.network import DenseDescriptorNet
+from ml.device import module_device, to_device
 from sim.atomic_io import atomic_write_bytes
 
 BATCH = 16
@@ -46,12 +48,15 @@ def describe(net: DescriptorMaps, images: torch.Tensor, resolution: str) -> torc
 
 @torch.no_grad()
 def episode_descriptors(net: DenseDescriptorNet, rgb: np.ndarray, resolution: str = "coarse") -> np.ndarray:
-    """(T, H, W, 3) uint8 -> (T, D, h, w) descriptor images (float32, float16 at image size)."""
+    """(T, H, W, 3) uint8 -> (T, D, h, w) descriptor images (float32, float16 at image size), in batches of
+    `BATCH` frames on the network's device."""
     net.eval()
+    device = module_device(net)
     out = []
     dtype = np.float16 if resolution == "image" else np.float32
     for start in range(0, len(rgb), BATCH):
-        images = torch.from_numpy(rgb[start : start + BATCH]).permute(0, 3, 1, 2).float() / 255.0
+        uint8 = to_device(torch.from_numpy(rgb[start : start + BATCH]), device)  # copied as bytes, converted there
+        images = uint8.permute(0, 3, 1, 2).float() / 255.0
         out.append(describe(net, images, resolution).cpu().numpy().astype(dtype))
     return np.concatenate(out)
 

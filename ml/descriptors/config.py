@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING, Annotated, Literal, cast
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ml.device import DESCRIPTION as DEVICE_DESCRIPTION
+from ml.device import DeviceSpec
 from sim.scenario import ImageSize
 
 if TYPE_CHECKING:  # the network module imports torch; job registration must not
@@ -109,6 +111,7 @@ class DescriptorTrainingConfig(BaseModel):
     eval_pixels_per_pair: int = Field(default=100, ge=1, le=10_000)
     eval_pairs: int = Field(default=20, ge=1, le=10_000)
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
+    device: DeviceSpec | None = Field(default=None, description=DEVICE_DESCRIPTION)
 
     @model_validator(mode="after")
     def _check(self) -> DescriptorTrainingConfig:

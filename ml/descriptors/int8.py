@@ -74,7 +74,8 @@ def write_int8_net(net: DenseDescriptorNet, frames: np.ndarray, path: Path) -> P
     import onnxruntime.quantization as q
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    fused = copy.deepcopy(inference_net(net)).to(memory_format=torch.contiguous_format)
+    # A CPU copy whatever device `net` trained on: ONNX Runtime runs the int8 network on the CPU.
+    fused = copy.deepcopy(inference_net(net)).to("cpu", memory_format=torch.contiguous_format)
     fused.channels_last = False  # ONNX graphs are NCHW
     images = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
     batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)

@@ -1,6 +1,7 @@
 """A trained descriptor network as a file: weights, resolved config, normalization and descriptor statistics.
 
-Loading refuses files without the config or the normalization constants (no silent fallbacks).
+Loading refuses files without the config or the normalization constants (no silent fallbacks). The weights are
+saved as CPU tensors and loaded onto the device asked for, so a model trained on a GPU loads on any machine.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import torch
 
 from ml.descriptors.config import DescriptorTrainingConfig
 from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig
+from ml.device import cpu_state, module_device, prepare_module
 from sim.atomic_io import atomic_open
 
 FORMAT = "vmc-descriptor-model"
@@ -40,8 +42,8 @@ class DescriptorModel:
 
     @torch.no_grad()
     def describe(self, rgb: torch.Tensor) -> torch.Tensor:
-        """Descriptor image (D, H, W) of one (3, H, W) image in [0, 1]."""
-        return self.net(rgb[None])[0]
+        """Descriptor image (D, H, W), on the CPU, of one (3, H, W) image in [0, 1] (run where the network is)."""
+        return self.net(rgb[None].to(module_device(self.net)))[0].cpu()
 
 
 def save_descriptor_model(model: DescriptorModel, path: Path) -> Path:
@@ -54,19 +56,19 @@ def save_descriptor_model(model: DescriptorModel, path: Path) -> Path:
         "normalization": {"mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD)},
         "descriptor_stats": model.stats,
         "initialized_from": model.net.initialized_from,
-        "state_dict": model.net.state_dict(),
+        "state_dict": cpu_state(model.net.state_dict()),
     }
     with atomic_open(path, "wb") as f:
         torch.save(payload, f)
     return path
 
 
-def load_descriptor_model(path: Path, device: str = "cpu") -> DescriptorModel:
-    """Load a model written by `save_descriptor_model`; clear errors for anything else."""
+def load_descriptor_model(path: Path, device: str | torch.device = "cpu") -> DescriptorModel:
+    """Load a model written by `save_descriptor_model` onto `device`; clear errors for anything else."""
     if not path.is_file():
         raise DescriptorModelError(f"no descriptor model at {path}")
     try:
-        payload: dict[str, Any] = torch.load(path, map_location=device, weights_only=True)
+        payload: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise DescriptorModelError(f"{path} is not a readable descriptor model: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
@@ -80,4 +82,5 @@ def load_descriptor_model(path: Path, device: str = "cpu") -> DescriptorModel:
     net.initialized_from = str(payload.get("initialized_from", "unknown"))
     net.eval()
     config = DescriptorTrainingConfig.model_validate(payload["config"])
-    return DescriptorModel(net=net.to(device), config=config, stats=payload.get("descriptor_stats", {}))
+    net = prepare_module(net, torch.device(device))
+    return DescriptorModel(net=net, config=config, stats=payload.get("descriptor_stats", {}))

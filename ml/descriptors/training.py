@@ -1,6 +1,8 @@
 """Train dense descriptors on demonstrations (pixelwise contrastive loss), checkpoint, resume, evaluate.
 
-The function is independent of the job queue: callers pass callbacks for metrics, checkpoints and stopping.
+The function is independent of the job queue: callers pass callbacks for metrics, checkpoints and stopping. The
+network trains on one device (`ml.device`): pairs are sampled on the CPU and copied there, the forward pass runs
+under that device's autocast, the loss in float32.
 """
 
 from __future__ import annotations
@@ -13,12 +15,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from ml.correspondence.loss import ContrastiveLossConfig, LossTerms, PixelPairs, pixelwise_contrastive_loss
+from ml.correspondence.loss import ContrastiveLossConfig, LossTerms, NonMatches, PixelPairs, pixelwise_contrastive_loss
 from ml.correspondence.pairs import CorrespondencePairs, TrainingPair
 from ml.descriptors.config import DescriptorTrainingConfig
 from ml.descriptors.model import DescriptorModel, save_descriptor_model
 from ml.descriptors.network import DenseDescriptorNet
 from ml.descriptors.quality import cdf_plot_png, cross_episode_case, cross_view_case
+from ml.device import autocast, module_device, prepare_module, resolve, to_device
 from ml.frames import FrameImages, load_frame, open_episode
 from ml.training_loop import Optimization, TrainingHooks, run_steps
 
@@ -44,11 +47,34 @@ def make_pairs(config: DescriptorTrainingConfig, paths: list[Path]) -> Correspon
     )
 
 
+def pair_on(pair: TrainingPair, device: torch.device) -> TrainingPair:
+    """A training pair's tensors on `device` (the pair itself on the CPU)."""
+    if device.type == "cpu":
+        return pair
+
+    def move(non_matches: NonMatches) -> NonMatches:
+        return NonMatches(*(to_device(t, device) for t in non_matches))
+
+    return TrainingPair(
+        to_device(pair.image_a, device),
+        to_device(pair.image_b, device),
+        to_device(pair.uv_a, device),
+        to_device(pair.uv_b, device),
+        move(pair.non_match_masked),
+        move(pair.non_match_background),
+    )
+
+
 def training_step(
     net: DenseDescriptorNet, optimizer: torch.optim.Optimizer, pair: TrainingPair, loss_config: ContrastiveLossConfig
 ) -> LossTerms:
-    """One optimization step on one image pair: forward both images, contrastive loss, backward, update."""
-    des = net(torch.stack([pair.image_a, pair.image_b]))
+    """One optimization step on one image pair, on the network's device: forward both images (under the device's
+    autocast), contrastive loss in float32, backward, update."""
+    device = module_device(net)
+    pair = pair_on(pair, device)
+    with autocast(device):
+        des = net(torch.stack([pair.image_a, pair.image_b]))
+    des = des.float()
     terms = pixelwise_contrastive_loss(
         des[0], des[1], PixelPairs(pair.uv_a, pair.uv_b), pair.non_match_masked, pair.non_match_background, loss_config
     )
@@ -65,12 +91,14 @@ def train_descriptors(
     out_dir: Path,
     resume: dict[str, Any] | None = None,
     hooks: TrainingHooks | None = None,
+    device: str | torch.device | None = None,
 ) -> dict[str, Any]:
-    """Train, save the model to `out_dir/descriptor_model.pt`, evaluate; returns the summary."""
+    """Train on `device` (default: the config's, auto when it names none), save the model to
+    `out_dir/descriptor_model.pt`, evaluate; returns the summary."""
     hooks = hooks or TrainingHooks()
     cfg = config.resolve()
     assert cfg.steps is not None and cfg.matches_per_pair is not None and cfg.lr_decay_every is not None
-    net = _make_net(cfg)
+    net = prepare_module(_make_net(cfg), resolve(device if device is not None else cfg.device))
     net.train()
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
@@ -122,9 +150,10 @@ def train_descriptors(
 def _descriptor_stats(net: DenseDescriptorNet, pairs: CorrespondencePairs, frames: int = 8) -> dict[str, list[float]]:
     """Per-channel mean and std of descriptors on the object masks of a few training frames."""
     values = []
+    device = module_device(net)
     for episode in pairs.views[:frames]:
         view = episode[len(episode) // 2][pairs.cameras[0]]
-        des = net(view.frame.rgb_tensor()[None])[0]
+        des = net(view.frame.rgb_tensor()[None].to(device))[0].cpu()
         mask = torch.from_numpy(view.mask)
         if mask.any():
             values.append(des[:, mask].T)
@@ -135,13 +164,15 @@ def _descriptor_stats(net: DenseDescriptorNet, pairs: CorrespondencePairs, frame
 
 
 def _describer(net: DenseDescriptorNet) -> Callable[[FrameImages], torch.Tensor]:
+    """Descriptor images of frames (on the CPU), computed once each on the network's device."""
     cache: dict[tuple[str, int, str], torch.Tensor] = {}
+    device = module_device(net)
 
     @torch.no_grad()
     def describe(frame: FrameImages) -> torch.Tensor:
         key = (frame.episode, frame.index, frame.camera)
         if key not in cache:
-            cache[key] = net(frame.rgb_tensor()[None])[0]
+            cache[key] = net(frame.rgb_tensor()[None].to(device))[0].cpu()
         return cache[key]
 
     return describe
@@ -176,7 +207,7 @@ def evaluate_quality(
                     frame(int(e2), int(rng.integers(len(readers[e2]))), c),
                 )
             )
-    untrained = _make_net(config).eval()
+    untrained = prepare_module(_make_net(config), module_device(model.net)).eval()
     results: dict[str, Any] = {}
     curves = {}
     for label, net in (("trained", model.net), ("untrained", untrained)):

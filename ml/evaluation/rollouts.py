@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,6 +22,9 @@ from sim.episodes import run_episode
 from sim.scenario import Scenario, scenario_for_task
 from sim.simulation import StationSim
 from sim.task_runtime import ObjectConfig
+
+if TYPE_CHECKING:
+    import torch
 
 KEYPOINTS_KEY = "policy/keypoints"
 KEYPOINT_CAMERAS_ATTR = "keypoint_cameras"  # the cameras the 2D keypoints belong to, in order, equal shares
@@ -95,11 +98,13 @@ def run_rollouts(
     disturbances: bool | None = None,
     on_rollout: Callable[[RolloutRecord], None] | None = None,
     precision: Precision = "float32",
+    device: str | torch.device = "cpu",
 ) -> list[RolloutRecord]:
     """Roll the policy out from each (index, configuration, seed); record rollout i as an episode at
     `record_path(i)` (the caller owns where episodes live).
-    `precision` is how a frozen descriptor network runs (`ml.policies.runtime.load_policy`)."""
-    policy = load_policy(policy_path, precision=precision)
+    `precision` is how a frozen descriptor network runs, `device` where the policy's networks do
+    (`ml.policies.runtime.load_policy`)."""
+    policy = load_policy(policy_path, device, precision)
     scenario = rollout_scenario(policy, task, disturbances)
     keypoint_cameras = [c.name for c in scenario.cameras]  # the policy's camera, then its second camera
     sim = rollout_sim(scenario)

@@ -10,6 +10,8 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ml.descriptors.config import MAX_EPISODES, MAX_SEED, MAX_STEPS, RowId
+from ml.device import DESCRIPTION as DEVICE_DESCRIPTION
+from ml.device import DeviceSpec
 from sim.object_points import POINTS_PER_OBJECT
 from sim.scenario import ImageSize
 
@@ -153,6 +155,7 @@ class PolicyTrainingConfig(BaseModel):
     eval_every: int = Field(default=250, ge=1, le=MAX_STEPS, description="Held-out loss every this many steps.")
     checkpoint_every: int = Field(default=500, ge=1, le=MAX_STEPS)
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
+    device: DeviceSpec | None = Field(default=None, description=DEVICE_DESCRIPTION)
 
     @model_validator(mode="after")
     def _check(self) -> PolicyTrainingConfig:

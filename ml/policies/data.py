@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ml.device import to_device
 from ml.frames import scale_intrinsics
 from ml.policies.config import NoiseConfig
 from ml.policies.targets import actions_from_setpoints, perturb_hand, robot_observations
@@ -232,14 +233,21 @@ class PolicyDataset:
         action = actions_from_setpoints(X_WE, self.X_WE_cmd[target], self.width_cmd_m[target])
         return o_robot, action
 
-    def precompute_z(self, representation: Callable[[dict[str, Tensor]], Tensor], batch: int = 64) -> None:
+    def precompute_z(
+        self,
+        representation: Callable[[dict[str, Tensor]], Tensor],
+        batch: int = 64,
+        device: torch.device | None = None,
+    ) -> None:
         """Compute z once for every frame (a representation with nothing to train: the frozen AE encoder, a
-        fixed descriptor set, ground truth); the fields it was computed from are dropped."""
+        fixed descriptor set, ground truth), on `device` (default: the CPU); the fields it was computed from are
+        dropped."""
+        device = device or torch.device("cpu")
+        z = []
         with torch.no_grad():
-            z = [
-                representation(self.features(np.arange(i, min(i + batch, len(self)))))
-                for i in range(0, len(self), batch)
-            ]
+            for i in range(0, len(self), batch):
+                features = self.features(np.arange(i, min(i + batch, len(self))))
+                z.append(representation({name: to_device(t, device) for name, t in features.items()}).cpu())
         self._fields = {Z: torch.cat(z).numpy().astype(np.float32)}
 
     def features(self, idx: np.ndarray) -> dict[str, Tensor]:

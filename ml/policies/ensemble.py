@@ -13,11 +13,14 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ml.policies.data import camera_to_json
 from ml.policies.runtime import PolicyFileError, PolicyModel, file_sha256, load_policy_model
 from sim.atomic_io import atomic_write_bytes
+
+if TYPE_CHECKING:
+    import torch
 
 ENSEMBLE_FORMAT = "vmc-policy-ensemble"
 ENSEMBLE_FORMAT_VERSION = 1
@@ -56,12 +59,13 @@ def check_members(models: Sequence[PolicyModel], paths: Sequence[Path]) -> None:
                 )
 
 
-def save_ensemble(member_paths: Sequence[Path], path: Path) -> list[PolicyModel]:
-    """Check the member policy files and write the ensemble file atomically; returns the loaded members."""
+def save_ensemble(member_paths: Sequence[Path], path: Path, device: str | torch.device = "cpu") -> list[PolicyModel]:
+    """Check the member policy files and write the ensemble file atomically; returns the members, loaded onto
+    `device`."""
     paths = [Path(p).resolve() for p in member_paths]
     if len(set(paths)) != len(paths):
         raise PolicyFileError("an ensemble names each policy once")
-    models = [load_policy_model(p) for p in paths]
+    models = [load_policy_model(p, device) for p in paths]
     check_members(models, paths)
     payload = {
         "format": ENSEMBLE_FORMAT,
@@ -81,8 +85,8 @@ def is_ensemble_file(path: Path) -> bool:
         return False
 
 
-def load_ensemble_models(path: Path, device: str = "cpu") -> list[PolicyModel]:
-    """The members of an ensemble file, checked against their recorded SHA-256 and against each other."""
+def load_ensemble_models(path: Path, device: str | torch.device = "cpu") -> list[PolicyModel]:
+    """The members of an ensemble file on `device`, checked against their recorded SHA-256 and against each other."""
     try:
         payload = json.loads(path.read_text())
         members = payload["members"]

@@ -2,7 +2,8 @@
 
 Every module maps a batch of fields (see `ml.policies.data`: gt_3d, gt_2d, rgb, depth_m, des) to z (B, Z) and says
 which fields it `needs`. Training and the runtime policy build the same batches, so z is computed one way.
-2D points are in [-1, 1] over the image; 3D points in metres, world frame.
+2D points are in [-1, 1] over the image; 3D points in metres, world frame. Trained on a GPU, a module's image network
+runs under the caller's autocast (`ml.device.autocast`) and its keypoints in float32 (`ml.device.full_precision`).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from torch import Tensor, nn
 
 from ml.descriptors.cache import describe
 from ml.descriptors.network import DenseDescriptorNet
+from ml.device import full_precision
 from ml.policies.data import DEPTH, DES, GT_2D, GT_3D, RGB, ROBOT, SECOND, second_view
 from ml.policies.keypoints import (
     channel_spatial_expectation_2d,
@@ -107,11 +109,13 @@ class DescriptorKeypoints(nn.Module):
         excluded = batch[ROBOT] if self.exclude_robot else None
         if excluded is not None and tuple(excluded.shape[-2:]) != hw:
             raise ValueError(f"robot cells {tuple(excluded.shape)} do not match the descriptor images {hw}")
-        if not self.three_d:
-            return _to_unit(spatial_expectation_2d(des, self.descriptors, self.eta, excluded), hw)
-        depth = resize_depth_nearest(batch[DEPTH], hw)
-        K = rescale_intrinsics(self.K, self.image_hw, hw)
-        return spatial_expectation_3d(des, self.descriptors, self.eta, depth, K, self.X_WC, excluded)
+        with full_precision(des):
+            des = des.float()
+            if not self.three_d:
+                return _to_unit(spatial_expectation_2d(des, self.descriptors, self.eta, excluded), hw)
+            depth = resize_depth_nearest(batch[DEPTH], hw)
+            K = rescale_intrinsics(self.K, self.image_hw, hw)
+            return spatial_expectation_3d(des, self.descriptors, self.eta, depth, K, self.X_WC, excluded)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         return self.keypoints(batch).flatten(1)
@@ -168,7 +172,8 @@ class ChannelKeypoints(nn.Module):
     def keypoints(self, batch: dict[str, Tensor]) -> Tensor:
         features = self.net.forward_coarse(batch[RGB])
         hw = (int(features.shape[-2]), int(features.shape[-1]))
-        return _to_unit(channel_spatial_expectation_2d(features, self.log_temperature.exp()), hw)
+        with full_precision(features):
+            return _to_unit(channel_spatial_expectation_2d(features.float(), self.log_temperature.exp()), hw)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         return self.keypoints(batch).flatten(1)

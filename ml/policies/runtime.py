@@ -2,7 +2,8 @@
 
 The file holds the resolved training config, the representation's and the network's weights, the normalization
 statistics of o_robot, z and the action (loading fails loudly without them), the policy camera, and, for a
-frozen descriptor network, the path and SHA-256 of its model file.
+frozen descriptor network, the path and SHA-256 of its model file. Weights are saved as CPU tensors and loaded onto
+the device asked for (`ml.device`): a policy trained on a GPU runs on a machine without one.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from ml.correspondence.robot_cells import robot_cells
 from ml.descriptors.cache import DescriptorMaps, describe
 from ml.descriptors.model import load_descriptor_model
 from ml.descriptors.network import DenseDescriptorNet, inference_net
+from ml.device import cpu_state, module_device, prepare_module, to_device
 from ml.policies.config import PolicyTrainingConfig
 from ml.policies.data import (
     DEPTH,
@@ -147,8 +149,8 @@ def save_policy(model: PolicyModel, path: Path) -> Path:
         "camera": camera_to_json(model.camera),
         "object_name": model.object_name,
         "control_rate_hz": model.control_rate_hz,
-        "representation": model.representation.state_dict(),
-        "net": model.net.state_dict(),
+        "representation": cpu_state(model.representation.state_dict()),
+        "net": cpu_state(model.net.state_dict()),
         "representation_init": getattr(model.representation, "init_args", {}),
         "descriptor_model": None
         if model.descriptor_model_path is None
@@ -163,14 +165,14 @@ def save_policy(model: PolicyModel, path: Path) -> Path:
     return path
 
 
-def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
-    """Load a file written by `save_policy`; clear errors for anything else."""
+def load_policy_model(path: Path, device: str | torch.device = "cpu") -> PolicyModel:
+    """Load a file written by `save_policy` onto `device`; clear errors for anything else."""
     from ml.policies.builders import build_policy_parts  # the builders import every representation
 
     if not path.is_file():
         raise PolicyFileError(f"no policy at {path}")
     try:
-        payload: dict[str, Any] = torch.load(path, map_location=device, weights_only=True)
+        payload: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise PolicyFileError(f"{path} is not a readable policy: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
@@ -202,8 +204,8 @@ def load_policy_model(path: Path, device: str = "cpu") -> PolicyModel:
     net.eval()
     return PolicyModel(
         config=config,
-        representation=representation.to(device),
-        net=net.to(device),
+        representation=prepare_module(representation, torch.device(device)),
+        net=prepare_module(net, torch.device(device)),
         normalization=normalization,
         camera=camera,
         object_name=str(payload["object_name"]),
@@ -241,7 +243,8 @@ class Policy:
     steps in between move towards it by linear interpolation. `last_keypoints` holds the keypoints of the last
     decision (for display and replay). Given several models (an ensemble, `ml.policies.ensemble`), the camera images
     and descriptor images are computed once per decision and the members' actions are averaged; `last_keypoints`
-    are the first member's.
+    are the first member's. The networks run on the device the models were loaded onto (`load_policy`), except the
+    int8 descriptor network, which ONNX Runtime runs on the CPU.
     """
 
     done = False  # a policy never declares itself done; the rollout runs to the task's time limit
@@ -254,6 +257,7 @@ class Policy:
             raise ValueError("a policy needs at least one model")
         model = self.members[0]  # an ensemble's members share its camera(s), rate and descriptor network
         self.model = model
+        self.device = module_device(model.net)
         self.precision = precision
         self.uses_images = any(bool(getattr(m.representation, "uses_images", True)) for m in self.members)
         needs = {need for m in self.members for need in getattr(m.representation, "needs", ())}
@@ -295,7 +299,9 @@ class Policy:
             # Both cameras in one batch. bfloat16 / int8 only for the network; the keypoints' distances
             # (|f|^2 - 2 f.d + |d|^2) need float32.
             rgb = torch.cat([batch[prefix + RGB] for prefix, _ in views])
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+            if self.precision != "int8":  # the int8 copy runs on the CPU
+                rgb = to_device(rgb, self.device)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
                 des = describe(self._descriptor_net, rgb, self.model.config.descriptor_resolution).float()
             for i, (prefix, _) in enumerate(views):
                 batch[prefix + DES] = des[i : i + 1]
@@ -306,13 +312,13 @@ class Policy:
                 depth = obs.cameras[view.name].depth_mm[None]
                 cells = robot_cells(depth, view.K, view.X_WC, X_WE, width, hw)
                 batch[prefix + ROBOT] = torch.from_numpy(cells)
-        return batch
+        return {name: to_device(value, self.device) for name, value in batch.items()}
 
     @torch.inference_mode()
     def decide(self, obs: Observation) -> np.ndarray:
         """The relative action of one decision (an ensemble's: the mean of its members'); advances LSTM states."""
         batch = self._batch(obs)
-        o_robot = torch.tensor(obs.o_robot[None], dtype=torch.float32)
+        o_robot = to_device(torch.tensor(obs.o_robot[None], dtype=torch.float32), self.device)
         actions = []
         for i, member in enumerate(self.members):
             keypoints = member.representation.keypoints(batch)  # z is the keypoints, flattened
@@ -357,7 +363,7 @@ def _interpolate(a: RigidTransform, b: RigidTransform, s: float) -> RigidTransfo
     return RigidTransform(R, (1 - s) * a.translation() + s * b.translation())
 
 
-def load_policy(path: Path, device: str = "cpu", precision: Precision = "float32") -> Policy:
+def load_policy(path: Path, device: str | torch.device = "cpu", precision: Precision = "float32") -> Policy:
     """The runtime policy of a policy file or of an ensemble file (ml.policies.ensemble).
 
     `precision="bfloat16"` runs a frozen descriptor network in bfloat16 (about twice as fast on CPUs with AMX or

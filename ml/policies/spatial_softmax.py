@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ml.device import autocast, full_precision, prepare_module, to_device
 from ml.policies.keypoints import channel_spatial_expectation_2d
 
 # ITU-R BT.601 luma weights for the grayscale reconstruction target.
@@ -71,9 +72,10 @@ class SpatialSoftmaxEncoder(nn.Module):
         return self.features(rgb - 0.5)
 
     def points_from_features(self, features: Tensor) -> Tensor:
-        """Spatial softmax of feature maps (B, K, h, w) -> feature points (B, 2K) in [-1, 1]."""
-        uv = channel_spatial_expectation_2d(features, self.temperature)  # (B, K, 2), feature-map pixels
-        uv = normalize_feature_points(uv, (features.shape[-2], features.shape[-1]))
+        """Spatial softmax of feature maps (B, K, h, w) -> feature points (B, 2K) in [-1, 1], in float32."""
+        with full_precision(features):
+            uv = channel_spatial_expectation_2d(features.float(), self.temperature)  # (B, K, 2), feature-map pixels
+            uv = normalize_feature_points(uv, (features.shape[-2], features.shape[-1]))
         return uv.reshape(uv.shape[0], -1)
 
     def forward(self, rgb: Tensor) -> Tensor:
@@ -161,8 +163,9 @@ def pretrain_autoencoder(
 
     masks (N, H, W) bool switch on the masked reconstruction loss; channels are the encoder's hidden conv widths.
     Batches are drawn with replacement from a generator seeded with `seed`, which also seeds the initial weights (the
-    global RNG is left untouched), so a fixed seed gives the same weights on CPU. on_step(step, loss) is called after
-    every step, step counting from 0.
+    global RNG is left untouched), so a fixed seed gives the same weights on CPU. The model trains on `device` (its
+    forward pass under that device's autocast, the loss in float32); the images stay on the CPU and each batch is
+    copied there. on_step(step, loss) is called after every step, step counting from 0.
     """
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ValueError(f"expected images (N, H, W, 3) uint8, got {images.shape} {images.dtype}")
@@ -175,20 +178,24 @@ def pretrain_autoencoder(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = SpatialAutoencoder(feature_points, recon_size, channels)
-    model.to(device).train()
+    device = torch.device(device)
+    model = prepare_module(model, device).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     generator = torch.Generator().manual_seed(seed)
     images_t = torch.from_numpy(np.ascontiguousarray(images))  # (N, H, W, 3) uint8, stays on the CPU
     masks_t = None if masks is None else torch.from_numpy(np.ascontiguousarray(masks, dtype=bool))
     for step in range(steps):
         idx = torch.randint(len(images_t), (batch_size,), generator=generator)
-        rgb = images_t[idx].to(device).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
+        rgb = to_device(images_t[idx], device).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
         target = SpatialAutoencoder.reconstruction_target(rgb, model.recon_size)
         mask = (
-            None if masks_t is None else SpatialAutoencoder.downsample_mask(masks_t[idx].to(device), model.recon_size)
+            None
+            if masks_t is None
+            else SpatialAutoencoder.downsample_mask(to_device(masks_t[idx], device), model.recon_size)
         )
-        _, reconstruction = model(rgb)
-        loss = autoencoder_loss(reconstruction, target, mask)
+        with autocast(device):
+            _, reconstruction = model(rgb)
+        loss = autoencoder_loss(reconstruction.float(), target, mask)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -1,6 +1,8 @@
 """Train a behaviour-cloning policy on demonstrations: load, (pre)compute the representation, fit, checkpoint, save.
 
-Independent of the job queue: callers pass hooks for metrics, checkpoints and stopping (`TrainingHooks`).
+Independent of the job queue: callers pass hooks for metrics, checkpoints and stopping (`TrainingHooks`). Every
+network of the run (the descriptor network computing the cached descriptor images, the autoencoder, the
+representation, the policy) is on one device (`ml.device`); the data stays on the CPU and batches are copied there.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from torch import nn
 
 from ml.descriptors.model import load_descriptor_model
 from ml.descriptors.network import DenseDescriptorNet
+from ml.device import prepare_module, resolve
 from ml.policies.builders import make_net, make_representation
 from ml.policies.config import PolicyTrainingConfig
 from ml.policies.data import PolicyDataset
@@ -84,6 +87,7 @@ def train_policy(
     descriptor_model_path: Path | None = None,
     descriptor_set: np.ndarray | None = None,
     cache_dir: Path | None = None,
+    device: str | torch.device | None = None,
 ) -> dict[str, Any]:
     """Train the policy `config` describes; writes `out_dir/policy.pt` (and, with a frozen descriptor network,
     its int8 copy `out_dir/descriptor_int8.onnx`) and returns a summary.
@@ -92,18 +96,20 @@ def train_policy(
         descriptor_model_path: the descriptor model (dd_2d, dd_3d).
         descriptor_set: (P, D) descriptors picked by the user (default: sampled from a reference frame).
         cache_dir: where coarse descriptor images are kept between runs.
+        device: where the networks train (default: the config's `device`, auto when it names none).
     """
     hooks = hooks or TrainingHooks()
     cfg = config.resolve()
     assert cfg.steps and cfg.lr and cfg.lr_decay and cfg.lr_decay_every and cfg.batch_size
     if not train_paths:
         raise ValueError("no training episodes")
+    run_on = resolve(device if device is not None else cfg.device)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    descriptors = _descriptor_model(cfg, descriptor_model_path)
+    descriptors = _descriptor_model(cfg, descriptor_model_path, run_on)
     data = _load(cfg, train_paths, eval_paths, descriptors, cache_dir, out_dir, hooks)
     pretrain_steps = cfg.ae_pretrain_steps if cfg.representation == "ae" else 0  # counted in the progress
-    built = _build(cfg, data, descriptors, descriptor_set, resume, hooks, rng, pretrain_steps)
+    built = _build(cfg, data, descriptors, descriptor_set, resume, hooks, rng, pretrain_steps, run_on)
 
     def extra() -> dict[str, Any]:
         return {
@@ -181,39 +187,43 @@ def _build(
     hooks: TrainingHooks,
     rng: np.random.Generator,
     pretrain_steps: int,
+    device: torch.device,
 ) -> _Built:
-    """The descriptor sets, the (pre-trained) encoder, the representation, its normalization and the network;
-    z is computed once per frame when nothing of the representation trains."""
+    """The descriptor sets, the (pre-trained) encoder, the representation, its normalization and the network, on
+    `device`; z is computed once per frame when nothing of the representation trains."""
     assert cfg.steps
     train, held_out = data.train, data.held_out
     d_set, second_set, tracking = choose_descriptor_sets(
         cfg, train, held_out, descriptors.net, descriptor_set, resume, hooks
     )
-    encoder = _pretrain_autoencoder(cfg, train, resume, hooks, pretrain_steps + cfg.steps) if pretrain_steps else None
+    encoder = None
+    if pretrain_steps:
+        encoder = _pretrain_autoencoder(cfg, train, resume, hooks, pretrain_steps + cfg.steps, device)
     representation = make_representation(
         cfg, train.camera, descriptors.net, d_set, encoder, train.second_camera, second_set
     )
+    representation = prepare_module(representation, device)
     if resume is not None:
         representation.load_state_dict(resume["representation"])
         normalization = Normalization.from_json(resume["normalization"], Path("checkpoint"))
     else:
-        normalization = fit_normalization(train, representation, rng)
-    net = make_net(cfg, int(normalization.stats["z"][0].shape[0]))
+        normalization = fit_normalization(train, representation, rng, device)
+    net = prepare_module(make_net(cfg, int(normalization.stats["z"][0].shape[0])), device)
     if not any(p.requires_grad for p in representation.parameters()):
         representation.eval()
         for dataset in (train, held_out):
             if dataset is not None:
-                dataset.precompute_z(representation)
+                dataset.precompute_z(representation, device=device)
         hooks.log("the representation has nothing to train: z computed once per frame")
     return _Built(representation, net, normalization, d_set, second_set, tracking, encoder)
 
 
-def _descriptor_model(cfg: PolicyTrainingConfig, path: Path | None) -> _Descriptors:
+def _descriptor_model(cfg: PolicyTrainingConfig, path: Path | None, device: torch.device) -> _Descriptors:
     if not cfg.uses_descriptors:
         return _Descriptors()
     if path is None:
         raise ValueError(f"{cfg.representation} needs a descriptor model")
-    model = load_descriptor_model(path)
+    model = load_descriptor_model(path, device)
     frozen = model.net.requires_grad_(False) if cfg.frozen_descriptors else None
     return _Descriptors(model.net, frozen, file_sha256(path), model.image_size, path)
 
@@ -240,7 +250,7 @@ def _fit(
     fitted = _Fitted(start=optimization.restore(resume))
     if resume is not None:
         hooks.log(f"resumed policy training at step {fitted.start}")
-    fitter = Fitter(cfg, parts, normalization)
+    fitter = Fitter(cfg, parts, normalization)  # on the policy network's device
     representation.train()
     net.train()
     steps, batch = cfg.steps, cfg.batch_size
@@ -289,9 +299,10 @@ def _pretrain_autoencoder(
     resume: dict[str, Any] | None,
     hooks: TrainingHooks,
     total_steps: int,
+    device: torch.device,
 ) -> Any:
-    """The AE baseline's encoder: pre-trained on the training images (masked reconstruction when asked);
-    `total_steps` (pre-training and policy) is what its progress counts against."""
+    """The AE baseline's encoder: pre-trained on `device` on the training images (masked reconstruction when
+    asked); `total_steps` (pre-training and policy) is what its progress counts against."""
     from ml.policies.spatial_softmax import SpatialSoftmaxEncoder, pretrain_autoencoder
 
     if resume is not None and resume.get("encoder") is not None:
@@ -307,6 +318,12 @@ def _pretrain_autoencoder(
             hooks.on_metrics(step, {"ae_loss": loss, "progress": (step + 1) / total_steps})
 
     auto = pretrain_autoencoder(
-        images, masks, cfg.ae_pretrain_steps, seed=cfg.seed, feature_points=cfg.keypoints, on_step=on_step
+        images,
+        masks,
+        cfg.ae_pretrain_steps,
+        seed=cfg.seed,
+        feature_points=cfg.keypoints,
+        on_step=on_step,
+        device=device,
     )
     return auto.encoder

@@ -12,7 +12,7 @@ from fastapi.staticfiles import StaticFiles
 from server.api.auth import FailureLimiter, access_middleware
 from server.api.deps import require_token
 from server.api.errors import BodySizeLimit, install_error_handlers
-from server.api.routes import artifacts, bench, episodes, evaluations, health, heatmaps, jobs, tasks
+from server.api.routes import artifacts, bench, episodes, evaluations, health, heatmaps, jobs, tasks, workers
 from server.db.engine import Database
 from server.jobs.catalogue import BUILTIN
 from server.queue.kinds import JobCatalogue
@@ -48,7 +48,7 @@ def create_app(settings: Settings, *, prepare_on_start: bool = True, catalogue: 
     app.middleware("http")(access_middleware(app))  # outermost: host, origin, token before anything else
 
     api = APIRouter(prefix="/api/v1", dependencies=[Depends(require_token)])
-    for module in (health, tasks, episodes, jobs, evaluations, artifacts, heatmaps, bench):
+    for module in (health, tasks, episodes, jobs, evaluations, artifacts, heatmaps, bench, workers):
         api.include_router(module.router)
     app.include_router(api)
     if WEB_DIR.is_dir():

@@ -21,9 +21,14 @@ def run_bench(name: str, settings: Settings, args: argparse.Namespace) -> dict[s
     if name == "descriptors":
         from server.bench.descriptors import bench_descriptors
 
-        return bench_descriptors(steps=args.steps)
+        return bench_descriptors(steps=args.steps, device=args.device or settings.device)
     if name == "policy":
         from server.bench.policy import bench_policy
 
-        return bench_policy(steps=args.policy_steps, resnet_steps=args.resnet_steps, control_steps=args.control_steps)
+        return bench_policy(
+            steps=args.policy_steps,
+            resnet_steps=args.resnet_steps,
+            control_steps=args.control_steps,
+            device=args.device or settings.device,
+        )
     raise ValueError(f"unknown benchmark {name!r}")

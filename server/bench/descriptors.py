@@ -5,6 +5,8 @@
   one prepared pair) of the same network in the same process. Overhead = full / bare - 1 (target <= 15 %).
 - Heatmaps: one click through the REST API (TestClient, JSON + PNG overlay) on a target image whose descriptor
   image is not cached yet, and on the same images again (cached), for models at 320 x 240 and 640 x 480.
+
+Both on `device` (`ml.device`), named in the figures.
 """
 
 from __future__ import annotations
@@ -35,17 +37,18 @@ def _episodes(settings: Settings, count: int, resolution: tuple[int, int]) -> li
     return select_episodes(db, settings.data_dir, "reach_tr", "train")
 
 
-def _training(paths: list[Path], steps: int) -> dict[str, Any]:
+def _training(paths: list[Path], steps: int, device: torch.device) -> dict[str, Any]:
     import numpy as np
 
     from ml.correspondence.loss import ContrastiveLossConfig
     from ml.descriptors.config import DescriptorTrainingConfig
     from ml.descriptors.network import DenseDescriptorNet
     from ml.descriptors.training import make_pairs, training_step
+    from ml.device import prepare_module
 
     cfg = DescriptorTrainingConfig(preset="cpu").resolve()
     assert cfg.matches_per_pair is not None
-    net = DenseDescriptorNet(cfg.network())
+    net = prepare_module(DenseDescriptorNet(cfg.network()), device)
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     pairs = make_pairs(cfg, paths)
     rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
@@ -135,17 +138,25 @@ def _heatmaps(
     }
 
 
-def bench_descriptors(steps: int = 10, repeats: int = 5) -> dict[str, Any]:
-    """Training throughput with and without the data pipeline, and heatmap latency; a fresh temporary data folder."""
+def bench_descriptors(steps: int = 10, repeats: int = 5, device: str = "auto") -> dict[str, Any]:
+    """Training throughput with and without the data pipeline, and heatmap latency, on `device`; a fresh temporary
+    data folder."""
+    from ml.device import device_name, resolve
+
+    run_on = resolve(device)
     with tempfile.TemporaryDirectory(prefix="vmc-bench-descriptors-") as tmp:
-        settings = Settings(data_dir=Path(tmp) / "data", database_url=f"sqlite:///{Path(tmp) / 'bench.db'}")
+        settings = Settings(
+            data_dir=Path(tmp) / "data", database_url=f"sqlite:///{Path(tmp) / 'bench.db'}", device=str(run_on)
+        )
         episodes = _episodes(settings, 4, (640, 480))
-        training = _training([p for _, p in episodes], steps)
+        training = _training([p for _, p in episodes], steps, run_on)
         heatmaps = [_heatmaps(settings, episodes, size, repeats) for size in ((320, 240), (640, 480))]
     return {
         "bench": "descriptors",
-        "command": f"vmc bench descriptors --steps {steps}",
+        "command": f"vmc bench descriptors --steps {steps} --device {device}",
         "torch_threads": torch.get_num_threads(),
+        "device": str(run_on),
+        "device_name": device_name(run_on),
         "training": training,
         "heatmaps": heatmaps,
     }

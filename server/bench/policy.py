@@ -15,7 +15,8 @@
   its int8 copy (`precision="int8"`, `ml.descriptors.int8`), the keypoints in float32 throughout. Each case's
   steps are spread over four passes over the cases in alternating order, after one untimed step each time.
 
-The descriptor network is untrained (speed does not depend on its weights); demonstrations are recorded fresh.
+The networks train and run on `device` (`ml.device`; the int8 copy on the CPU), named in the figures. The
+descriptor network is untrained (speed does not depend on its weights); demonstrations are recorded fresh.
 `machine_reference_ms` times a fixed workload at the start and at the end (`server.bench.machine`).
 """
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -47,13 +49,19 @@ def _descriptor_model(path: Path, **overrides: Any) -> Path:
 
 
 def _train(
-    rep: str, steps: int, paths: list[Path], out: Path, descriptors: Path | None, **overrides: Any
+    rep: str, steps: int, out: Path, descriptors: Path | None, *, paths: list[Path], device: str, **overrides: Any
 ) -> dict[str, Any]:
+    """Train `rep` for `steps` steps on `paths` on `device`; `overrides` are config fields."""
     from ml.policies.config import PolicyTrainingConfig
     from ml.policies.training import train_policy
 
     config = PolicyTrainingConfig(
-        representation=rep, steps=steps, eval_every=10 * steps, checkpoint_every=10 * steps, **overrides
+        representation=rep,
+        steps=steps,
+        eval_every=10 * steps,
+        checkpoint_every=10 * steps,
+        device=device,
+        **overrides,
     )
     started = time.perf_counter()
     result = train_policy(config, paths, [], out, descriptor_model_path=descriptors, cache_dir=out / "cache")
@@ -66,13 +74,15 @@ def _train(
     }
 
 
-def _control_steps(policy_path: Path, steps: int, precision: Precision) -> tuple[float, float, str]:
+def _control_steps(
+    policy_path: Path, steps: int, precision: Precision, device: torch.device
+) -> tuple[float, float, str]:
     """Wall seconds of `steps` closed-loop steps, the seconds of them spent in the policy, the resolution."""
     from ml.evaluation.rollouts import rollout_scenario, rollout_sim
     from ml.policies.runtime import load_policy
     from sim.task_runtime import ObjectConfig
 
-    policy = load_policy(policy_path, precision=precision)
+    policy = load_policy(policy_path, device, precision)
     sim = rollout_sim(rollout_scenario(policy, "reach_tr"))
     sim.reset(ObjectConfig(0.0, 0.0, 10.0))
     policy.select_action(sim.observe(render=True))  # warm-up, not timed: the first render and network run allocate
@@ -91,7 +101,9 @@ def _control_steps(policy_path: Path, steps: int, precision: Precision) -> tuple
     return wall, decide, f"{policy.model.camera.width}x{policy.model.camera.height}"
 
 
-def _control_rates(cases: dict[str, tuple[Path, Precision]], steps: int, passes: int = 4) -> dict[str, dict[str, Any]]:
+def _control_rates(
+    cases: dict[str, tuple[Path, Precision]], steps: int, device: torch.device, passes: int = 4
+) -> dict[str, dict[str, Any]]:
     """The closed-loop rate of each case, its steps spread over `passes` passes over the cases in alternating
     order, so that no case always runs first or last and a change in this machine's speed (it drifts by up to
     1.8x within minutes) reaches every case alike."""
@@ -101,7 +113,7 @@ def _control_rates(cases: dict[str, tuple[Path, Precision]], steps: int, passes:
     for i in range(passes):
         for name in list(cases) if i % 2 == 0 else list(reversed(cases)):
             path, precision = cases[name]
-            wall, decide, resolution[name] = _control_steps(path, share, precision)
+            wall, decide, resolution[name] = _control_steps(path, share, precision, device)
             totals[name][0] += wall
             totals[name][1] += decide
             totals[name][2] += share
@@ -123,39 +135,40 @@ def _ratio(rates: dict[str, dict[str, Any]], a: str, b: str) -> float:
     return round(rates[a]["control_rate_hz"] / rates[b]["control_rate_hz"], 2)
 
 
-def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 50) -> dict[str, Any]:
-    """Training steps/s of dd_2d (cached descriptor images) vs e2e_resnet34, and the dd_2d control rate."""
+def bench_policy(
+    steps: int = 200, resnet_steps: int = 10, control_steps: int = 50, device: str = "auto"
+) -> dict[str, Any]:
+    """Training steps/s of dd_2d (cached descriptor images) vs e2e_resnet34, and the dd_2d control rate, on
+    `device`."""
+    from ml.device import device_name, resolve
     from ml.policies.ensemble import save_ensemble
     from server.bench.machine import reference_ms
 
+    run_on = resolve(device)
     reference_start = reference_ms()
     with tempfile.TemporaryDirectory(prefix="vmc-bench-policy-") as tmp:
         root = Path(tmp)
         settings = Settings(data_dir=root / "data", database_url=f"sqlite:///{root / 'bench.db'}")
-        paths = [p for _, p in _episodes(settings, 4, POLICY_RESOLUTION)]
+        train = partial(_train, paths=[p for _, p in _episodes(settings, 4, POLICY_RESOLUTION)], device=str(run_on))
         descriptors = _descriptor_model(root / "descriptor_model.pt")
-        dd = _train("dd_2d", steps, paths, root / "dd", descriptors)
-        e2e = _train("e2e_resnet34", resnet_steps, paths, root / "e2e", None)
+        dd = train("dd_2d", steps, root / "dd", descriptors)
+        e2e = train("e2e_resnet34", resnet_steps, root / "e2e", None)
         dd_path = Path(dd.pop("model_path"))
         e2e.pop("model_path")
-        kept = Path(_train("dd_2d", 20, paths, root / "dd_kept", descriptors, exclude_robot=False)["model_path"])
-        two = Path(_train("dd_2d", 20, paths, root / "dd_two", descriptors, second_camera="right")["model_path"])
+        kept = Path(train("dd_2d", 20, root / "dd_kept", descriptors, exclude_robot=False)["model_path"])
+        two = Path(train("dd_2d", 20, root / "dd_two", descriptors, second_camera="right")["model_path"])
         # Three two-camera policies (seeds 0-2) averaged: the images are described once for all three.
         seeds = [two] + [
-            Path(
-                _train("dd_2d", 20, paths, root / f"dd_two_{s}", descriptors, second_camera="right", seed=s)[
-                    "model_path"
-                ]
-            )
+            Path(train("dd_2d", 20, root / f"dd_two_{s}", descriptors, second_camera="right", seed=s)["model_path"])
             for s in (1, 2)
         ]
         ensemble = root / "ensemble.json"
         save_ensemble(seeds, ensemble)
         # The cpu preset before: the skip head at stride 8, eta 0.2, the robot's cells kept (same run, for ratios).
         stride8_net = _descriptor_model(root / "descriptor_model_stride8.pt", output_stride=8, stride8="skip")
-        stride8 = _train("dd_2d", 20, paths, root / "dd_stride8", stride8_net, eta=0.2, exclude_robot=False)
+        stride8 = train("dd_2d", 20, root / "dd_stride8", stride8_net, eta=0.2, exclude_robot=False)
         dilated_net = _descriptor_model(root / "descriptor_model_dilated.pt", output_stride=8, stride8="dilated")
-        dilated = _train("dd_2d", 20, paths, root / "dd_dilated", dilated_net, eta=0.2, exclude_robot=False)
+        dilated = train("dd_2d", 20, root / "dd_dilated", dilated_net, eta=0.2, exclude_robot=False)
         rates = _control_rates(
             {
                 "control": (dd_path, "float32"),
@@ -170,13 +183,17 @@ def bench_policy(steps: int = 200, resnet_steps: int = 10, control_steps: int = 
                 "control_320x240_dilated_resnet18": (Path(dilated["model_path"]), "float32"),
             },
             control_steps,
+            run_on,
         )
     return {
         "bench": "policy",
         "command": (
-            f"vmc bench policy --policy-steps {steps} --resnet-steps {resnet_steps} --control-steps {control_steps}"
+            f"vmc bench policy --policy-steps {steps} --resnet-steps {resnet_steps} --control-steps {control_steps} "
+            f"--device {device}"
         ),
         "torch_threads": torch.get_num_threads(),
+        "device": str(run_on),
+        "device_name": device_name(run_on),
         "machine_reference_ms": {"start": reference_start, "end": reference_ms()},
         "training": {
             "dd_2d_cached": dd,

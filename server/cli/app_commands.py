@@ -44,21 +44,31 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from server.queue.worker import Worker
 
     settings = settings_from(args)
-    worker = Worker(settings, open_db(settings), BUILTIN, kinds=args.kind or None)
+    worker = Worker(settings, open_db(settings), BUILTIN, kinds=args.kind or None)  # the data folder checked first
     worker.install_signal_handlers()
-    logging.getLogger("vmc").info("worker %s ready", worker.worker_id)
-    if args.once:
-        worker.run_one()
-    else:
-        worker.run_forever()
+    worker.register()
+    offered = ", ".join(worker.offers) or "nothing"
+    logging.getLogger("vmc").info("worker %s ready, offering %s", worker.worker_id, offered)
+    try:
+        if args.once:
+            worker.run_one()
+        else:
+            worker.run_forever()
+    finally:
+        worker.close()
     return 0
 
 
 def cmd_db_upgrade(args: argparse.Namespace) -> int:
+    from server.db.engine import Database
     from server.db.migrate import current_revision
+    from server.startup import ensure_database
 
-    db = open_db(settings_from(args))
+    settings = settings_from(args)
+    db = Database.from_url(settings.resolved_database_url)
+    installation_id = ensure_database(settings, db)
     print(f"database {db.engine.url.render_as_string(hide_password=True)} at revision {current_revision(db.engine)}")
+    print(f"installation {installation_id}, data folder {settings.data_dir.resolve()}")
     return 0
 
 
@@ -87,6 +97,13 @@ def register(sub: Any) -> None:
     p = add_verb(sub, "worker", cmd_worker, "run queued jobs until stopped (SIGTERM releases the running job)")
     p.add_argument("--once", action="store_true", help="run at most one job, then exit")
     p.add_argument("--kind", action="append", help="only claim jobs of this kind (repeatable)")
+    p.add_argument(
+        "--offers",
+        dest="worker_offers",
+        metavar="OFFERS",
+        help="what this machine offers, comma-separated: gpu, render; only jobs that need no more are claimed "
+        "(VMC_WORKER_OFFERS; default: render, plus gpu when torch sees a CUDA device)",
+    )
 
     upgrade_help = "apply migrations up to the newest"
     add_verb(add_group(sub, "db", "database maintenance"), "upgrade", cmd_db_upgrade, upgrade_help)

@@ -6,12 +6,16 @@ import argparse
 import json
 from typing import Any
 
-from server.cli.common import add_verb, open_db, settings_from
+from server.cli.common import add_verb, check_device, open_db, settings_from
+
+NETWORK_BENCHES = ("descriptors", "policy")  # the ones that train and run networks, on --device
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from server.bench import run_bench
 
+    if args.name in NETWORK_BENCHES:
+        check_device(args.device, settings_from(args))
     if args.name == "teleop":
         from server.bench.teleop import bench_teleop
 
@@ -38,6 +42,10 @@ def register(sub: Any) -> None:
     p.add_argument("--policy-steps", type=int, default=200, help="dd_2d training steps (policy)")
     p.add_argument("--resnet-steps", type=int, default=10, help="e2e_resnet34 training steps (policy)")
     p.add_argument("--control-steps", type=int, default=50, help="closed-loop steps timed (policy)")
+    p.add_argument(
+        "--device",
+        help="where the networks run (descriptors, policy): auto, cpu, cuda or cuda:N (default: VMC_DEVICE)",
+    )
     p.add_argument("--teleop-steps", type=int, default=60, help="loop steps timed per resolution (teleop)")
     p.add_argument(
         "--store",

@@ -17,10 +17,32 @@ Verb = Callable[[argparse.Namespace], int]
 def settings_from(args: argparse.Namespace) -> Settings:
     overrides = {
         key: getattr(args, key)
-        for key in ("data_dir", "database_url", "host", "port", "api_token", "workers", "viser_port", "lcm_url")
+        for key in (
+            "data_dir",
+            "database_url",
+            "host",
+            "port",
+            "api_token",
+            "workers",
+            "viser_port",
+            "lcm_url",
+            "worker_offers",
+        )
         if getattr(args, key, None) is not None
     }
     return Settings(**overrides)
+
+
+def check_device(requested: str | None, settings: Settings) -> str:
+    """The device a verb's networks will run on (`--device`, else VMC_DEVICE), refused before anything is queued
+    when it is misspelt or not on this machine; returns its name (cpu, cuda:0)."""
+    from ml.device import DeviceUnavailableError, resolve
+    from server.errors import InvalidInputError
+
+    try:
+        return str(resolve(requested or settings.device))
+    except (DeviceUnavailableError, ValueError) as exc:
+        raise InvalidInputError("--device" if requested else "VMC_DEVICE", str(exc)) from None
 
 
 def add_verb(parent: Any, name: str, func: Verb, help_: str) -> argparse.ArgumentParser:

@@ -10,6 +10,7 @@ from server.cli.common import (
     add_config_flags,
     add_group,
     add_verb,
+    check_device,
     config_from,
     open_db,
     run_and_print,
@@ -24,7 +25,9 @@ def cmd_train_descriptors(args: argparse.Namespace) -> int:
     from server.cli_flags import DESCRIPTOR_FLAGS
 
     settings = settings_from(args)
-    return run_verb_jobs(settings, open_db(settings), "train_descriptors", [config_from(args, DESCRIPTOR_FLAGS)])
+    config = config_from(args, DESCRIPTOR_FLAGS)
+    check_device(config.get("device"), settings)
+    return run_verb_jobs(settings, open_db(settings), "train_descriptors", [config])
 
 
 def policy_config(args: argparse.Namespace) -> dict[str, Any]:
@@ -41,33 +44,40 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     if args.ensemble < 1:
         raise SystemExit("--ensemble must be at least 1")
     settings = settings_from(args)
-    db = open_db(settings)
     config = policy_config(args)
+    check_device(config.get("device"), settings)
+    db = open_db(settings)
     if args.ensemble == 1:
         return run_verb_jobs(settings, db, "train_policy", [config])
     seed = int(config.get("seed", 0))
     ids = [submit(db, "train_policy", {**config, "seed": seed + i}) for i in range(args.ensemble)]
-    ids.append(submit(db, "ensemble_policy", {"policy_job_ids": ids}, ids))
+    device = {"device": config["device"]} if config.get("device") else {}
+    ids.append(submit(db, "ensemble_policy", {"policy_job_ids": ids, **device}, ids))
     return run_and_print(settings, db, ids, max(0, min(args.ensemble, settings.workers) - 1))
 
 
 def cmd_train_ensemble(args: argparse.Namespace) -> int:
     """The ensemble of trained (or still training) policies: waits for them, then combines them."""
+    from server.cli_flags import DEVICE_FLAGS, model_args
+
     try:
         ids = [int(v) for v in args.policy_jobs.split(",") if v.strip()]
     except ValueError:
         raise SystemExit(f"--policy-jobs takes comma-separated job ids, got {args.policy_jobs!r}") from None
     settings = settings_from(args)
+    config = {"policy_job_ids": ids, **model_args(args, DEVICE_FLAGS)}
+    check_device(config.get("device"), settings)
     db = open_db(settings)
-    return run_and_print(settings, db, [submit(db, "ensemble_policy", {"policy_job_ids": ids}, ids)])
+    return run_and_print(settings, db, [submit(db, "ensemble_policy", config, ids)])
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from server.cli_flags import EVAL_FLAGS
 
     settings = settings_from(args)
-    db = open_db(settings)
     config = config_from(args, EVAL_FLAGS)
+    check_device(config.get("device"), settings)
+    db = open_db(settings)
     config["shards"] = shards = int(config.get("shards") or max(1, settings.workers))
     # Waits for a policy job still training; a failed or cancelled one is refused before anything is queued.
     parents = [int(config["policy_job_id"])] if config.get("policy_job_id") is not None else []
@@ -83,7 +93,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def register(sub: Any) -> None:
     from ml.descriptors.config import DescriptorTrainingConfig
     from ml.policies.config import PolicyTrainingConfig
-    from server.cli_flags import DESCRIPTOR_FLAGS, EVAL_FLAGS, POLICY_FLAGS, add_model_flags
+    from server.cli_flags import DESCRIPTOR_FLAGS, DEVICE_FLAGS, EVAL_FLAGS, POLICY_FLAGS, add_model_flags
     from server.schemas.job_configs import EvaluateConfig
 
     group = add_group(sub, "train", "train models here, as jobs")
@@ -100,6 +110,7 @@ def register(sub: Any) -> None:
 
     p = add_verb(group, "ensemble", cmd_train_ensemble, "average the actions of trained policies (one policy)")
     p.add_argument("--policy-jobs", required=True, help="comma-separated train_policy job ids (2 or more)")
+    add_model_flags(p, PolicyTrainingConfig, DEVICE_FLAGS)  # the ensemble config's field is the same
 
     p = add_verb(sub, "eval", cmd_eval, "roll a trained policy out on the task's test configurations")
     add_model_flags(p, EvaluateConfig, EVAL_FLAGS)

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from ml.device import DESCRIPTION as DEVICE_DESCRIPTION
+from ml.device import DeviceSpec
 from server.errors import InvalidInputError
+from server.jobs.training_support import job_device
 from server.queue.context import JobContext
 from server.queue.kinds import JobKind, JobResult
 from server.schemas.common import DbId
@@ -26,6 +29,7 @@ class EnsembleConfig(BaseModel):
         min_length=2, max_length=32, description="train_policy jobs whose policies to average (2 to 32, each once)."
     )
     method: str | None = Field(default=None, max_length=100, description="Label in tables (default: derived).")
+    device: DeviceSpec | None = Field(default=None, description=DEVICE_DESCRIPTION)
 
     @field_validator("policy_job_ids")
     @classmethod
@@ -64,6 +68,7 @@ def run(config: EnsembleConfig, ctx: JobContext) -> EnsembleResult:
     from ml.policies.ensemble import save_ensemble
     from ml.policies.runtime import PolicyFileError
 
+    device = job_device(ctx, config.device)  # the members are loaded there to be checked
     members = []
     with ctx.db.read() as s:
         for job_id in config.policy_job_ids:
@@ -72,7 +77,7 @@ def run(config: EnsembleConfig, ctx: JobContext) -> EnsembleResult:
     ctx.job_dir.mkdir(parents=True, exist_ok=True)
     target = ctx.job_dir / "ensemble.json"
     try:
-        save_ensemble([path for _, _, path, _ in members], target)
+        save_ensemble([path for _, _, path, _ in members], target, device)
     except PolicyFileError as exc:
         raise InvalidInputError(FIELD, str(exc)) from None
     method = config.method or ensemble_method([str(meta.get("method", "policy")) for *_, meta in members])

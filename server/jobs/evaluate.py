@@ -10,20 +10,25 @@ jobs it queued for it, instead of starting a second one.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlalchemy import select
 
+from ml.device import DeviceSpec
 from server.db.models import Evaluation, Job, JobDependency
 from server.errors import InvalidInputError
 from server.jobs import preflight
+from server.jobs.training_support import job_device
 from server.queue.context import JobContext
-from server.queue.kinds import JobKind, JobResult
+from server.queue.kinds import JobKind, JobResult, renders
 from server.schemas.common import DbId
 from server.schemas.job_configs import MAX_SHARDS, EvaluateConfig
 from server.services import artifacts as artifact_service
 from server.services import policy_evaluations as evals
+
+if TYPE_CHECKING:
+    import torch
 
 
 class RolloutShardConfig(BaseModel):
@@ -34,6 +39,7 @@ class RolloutShardConfig(BaseModel):
     evaluation_id: DbId
     shard: int = Field(default=0, ge=0, lt=MAX_SHARDS)
     shards: int = Field(default=1, ge=1, le=MAX_SHARDS)
+    device: DeviceSpec | None = Field(default=None, description="The evaluation's device (what the shard needs).")
 
     @model_validator(mode="after")
     def _shard_in_range(self) -> RolloutShardConfig:
@@ -64,12 +70,12 @@ def _policy_artifact(config: EvaluateConfig, ctx: JobContext) -> tuple[int, Path
         return artifact.id, path, dict(artifact.meta)
 
 
-def _check_precision(path: Path, precision: Literal["bfloat16", "int8"]) -> None:
+def _check_precision(path: Path, precision: Literal["bfloat16", "int8"], device: torch.device) -> None:
     """Refuse a precision the policy cannot run (int8 without its int8 descriptor network) before any shard runs."""
     from ml.policies.runtime import PolicyFileError, load_policy
 
     try:
-        load_policy(path, precision=precision)
+        load_policy(path, device, precision)
     except PolicyFileError as exc:
         raise InvalidInputError("config.precision", str(exc)) from exc
 
@@ -90,9 +96,10 @@ class ShardResult(JobResult):
 
 def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> EvaluateResult:
     """Create the evaluation and queue its shard jobs and summary job."""
+    device = job_device(ctx, config.device)  # refused here, before any shard, when this machine lacks it
     artifact_id, path, meta = _policy_artifact(config, ctx)
     if config.precision != "float32":
-        _check_precision(path, config.precision)
+        _check_precision(path, config.precision, device)
     policy_config = dict(meta.get("config", {}))
     task = config.task or str(policy_config.get("task", ""))
     if config.record:
@@ -110,7 +117,7 @@ def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> EvaluateResult:
         ctx.log(f"taking up evaluation {evaluation_id}, created by an earlier attempt")
     queued = _queued_jobs(ctx)
     if queued is None:
-        queued = _queue_shards(ctx, evaluation_id, shards)
+        queued = _queue_shards(ctx, evaluation_id, shards, config.device)
     shard_ids, summary_id = queued
     ctx.log(f"evaluation {evaluation_id}: {config.rollouts} rollouts in {len(shard_ids)} shard job(s) {shard_ids}")
     return EvaluateResult(evaluation_id=evaluation_id, shard_job_ids=shard_ids, summary_job_id=summary_id)
@@ -148,11 +155,16 @@ def _queued_jobs(ctx: JobContext) -> tuple[list[int], int] | None:
     return (shard_ids, summary_id) if summary_id is not None else None
 
 
-def _queue_shards(ctx: JobContext, evaluation_id: int, shards: int) -> tuple[list[int], int]:
-    """Queue the shard jobs (after this one) and the summary job (after them), in one transaction."""
+def _queue_shards(ctx: JobContext, evaluation_id: int, shards: int, device: str | None) -> tuple[list[int], int]:
+    """Queue the shard jobs (after this one) and the summary job (after them), in one transaction; a shard carries
+    the evaluation's device, so that it needs a GPU worker when the evaluation asked for one."""
     with ctx.queue_jobs() as submit:
         shard_ids = [
-            submit("evaluate_rollouts", {"evaluation_id": evaluation_id, "shard": i, "shards": shards}, [ctx.job_id])
+            submit(
+                "evaluate_rollouts",
+                {"evaluation_id": evaluation_id, "shard": i, "shards": shards, "device": device},
+                [ctx.job_id],
+            )
             for i in range(shards)
         ]
         return shard_ids, submit("summarize_evaluation", {"evaluation_id": evaluation_id}, shard_ids)
@@ -163,6 +175,7 @@ def run_shard(config: RolloutShardConfig, ctx: JobContext) -> ShardResult:
     from ml.evaluation.rollouts import RolloutRecord, run_rollouts
 
     plan = evals.shard_plan(ctx.db, ctx.data_dir, config.evaluation_id, config.shard, config.shards)
+    device = job_device(ctx, config.device or plan.device)
     todo = plan.todo
     ctx.log(f"shard {config.shard}/{config.shards}: {len(todo)} rollouts to run, {plan.done} already done")
     finished = 0
@@ -175,7 +188,7 @@ def run_shard(config: RolloutShardConfig, ctx: JobContext) -> ShardResult:
         ctx.check()
 
     record_path = plan.record_path if plan.data_dir is not None else None
-    run_rollouts(plan.policy_path, plan.task, todo, record_path, plan.disturbances, on_rollout, plan.precision)
+    run_rollouts(plan.policy_path, plan.task, todo, record_path, plan.disturbances, on_rollout, plan.precision, device)
     return ShardResult(evaluation_id=config.evaluation_id, rollouts=finished, skipped=plan.done)
 
 
@@ -198,6 +211,7 @@ KINDS = (
         ShardResult,
         run_shard,
         "One shard of an evaluation's rollouts (queued by evaluate).",
+        needs=renders,
     ),
     JobKind(
         "summarize_evaluation",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from server.jobs import preflight
 from server.queue.context import JobContext
-from server.queue.kinds import JobKind
+from server.queue.kinds import JobKind, default_needs, renders
 from server.schemas.job_configs import GenerateDemosConfig
 from server.services.demos import DemoProgress, DemosResult, generate_demos
 
@@ -25,5 +25,10 @@ def run(config: GenerateDemosConfig, ctx: JobContext) -> DemosResult:
 
 
 KIND = JobKind(
-    "generate_demos", GenerateDemosConfig, DemosResult, run, "Record expert demonstrations (episode i from seed + i)."
+    "generate_demos",
+    GenerateDemosConfig,
+    DemosResult,
+    run,
+    "Record expert demonstrations (episode i from seed + i).",
+    needs=lambda config: renders(config) if config.get("render", True) else default_needs(config),
 )

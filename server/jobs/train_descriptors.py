@@ -9,7 +9,7 @@ from pydantic import Field
 
 from ml.descriptors.config import DescriptorTrainingConfig
 from server.jobs import preflight
-from server.jobs.training_support import job_hooks, split_demonstrations
+from server.jobs.training_support import job_device, job_hooks, split_demonstrations
 from server.queue.context import JobContext
 from server.queue.kinds import JobKind, JobResult
 
@@ -38,12 +38,13 @@ def run(config: DescriptorTrainingConfig, ctx: JobContext) -> DescriptorResult:
     from ml.descriptors.training import train_descriptors
 
     cfg = config.resolve()
+    device = job_device(ctx, cfg.device)
     train, held_out = split_demonstrations(ctx, cfg)
     preflight.before_train_descriptors(ctx, cfg, train)
     ctx.log(f"training on episodes {[i for i, _ in train]}, evaluating on {[i for i, _ in held_out]}")
     hooks = job_hooks(ctx, cfg.steps or 0, 0.95)
     result = train_descriptors(
-        cfg, [p for _, p in train], [p for _, p in held_out], ctx.job_dir, ctx.load_checkpoint(), hooks
+        cfg, [p for _, p in train], [p for _, p in held_out], ctx.job_dir, ctx.load_checkpoint(), hooks, device
     )
     lineage = {"train_episode_ids": [i for i, _ in train], "held_out_episode_ids": [i for i, _ in held_out]}
     result["model_artifact_id"] = ctx.add_artifact(

@@ -11,7 +11,7 @@ from pydantic import Field
 from ml.policies.config import PolicyTrainingConfig
 from server.errors import InvalidInputError
 from server.jobs import preflight
-from server.jobs.training_support import job_hooks, split_demonstrations
+from server.jobs.training_support import job_device, job_hooks, split_demonstrations
 from server.queue.context import JobContext
 from server.queue.kinds import JobKind, JobResult
 from server.services import artifacts as artifact_service
@@ -95,6 +95,7 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> PolicyResult:
     from ml.policies.training import train_policy
 
     cfg = config.resolve()
+    device = job_device(ctx, cfg.device)
     train, held_out = split_demonstrations(ctx, cfg)
     descriptor_artifact_id, descriptor_path = _descriptor_model(cfg, ctx)
     preflight.before_train_policy(ctx, cfg, train + held_out, descriptor_artifact_id)
@@ -111,6 +112,7 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> PolicyResult:
         descriptor_model_path=descriptor_path,
         descriptor_set=None if picked is None else np.asarray(picked, np.float32),
         cache_dir=ctx.data_dir / DESCRIPTOR_IMAGE_CACHE,
+        device=device,
     )
     lineage = {
         "train_episode_ids": [i for i, _ in train],

@@ -1,4 +1,5 @@
-"""What the training job kinds share: choosing the demonstrations and reporting through the job context."""
+"""What the job kinds that train or run networks share: the device they run on, choosing the demonstrations, and
+reporting through the job context."""
 
 from __future__ import annotations
 
@@ -10,9 +11,26 @@ from server.queue.context import JobContext
 from server.services.episode_sets import demo_episode_ids, select_episodes
 
 if TYPE_CHECKING:  # ml.training_loop imports torch; listing the job kinds must not
+    import torch
+
     from ml.training_loop import TrainingHooks
 
 Episodes = list[tuple[int, Path]]
+
+
+def job_device(ctx: JobContext, requested: str | None) -> torch.device:
+    """The device a job runs its networks on: the config's `device`, else the worker's setting (VMC_DEVICE);
+    one this machine lacks fails the job before any work, naming it (`config.device`). Recorded on the job's row."""
+    from ml.device import DeviceUnavailableError, resolve
+
+    spec = requested or ctx.device_setting
+    try:
+        device = resolve(spec)
+    except DeviceUnavailableError as exc:
+        where = "config.device" if requested else "VMC_DEVICE"
+        raise InvalidInputError(where, str(exc)) from None
+    ctx.record_device(device)
+    return device
 
 
 def split_demonstrations(ctx: JobContext, config: Any) -> tuple[Episodes, Episodes]:

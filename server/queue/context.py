@@ -12,12 +12,12 @@ from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import delete
+from sqlalchemy import delete, update
 from sqlalchemy.dialects import postgresql, sqlite
 
 from server.db.base import utcnow
 from server.db.engine import Database
-from server.db.models import Artifact, Metric
+from server.db.models import Artifact, Job, Metric
 from server.queue import leases
 from server.schemas.jobs import JobCreate
 from server.services import artifacts
@@ -25,6 +25,8 @@ from server.services import jobs as job_service
 from sim.atomic_io import atomic_open
 
 if TYPE_CHECKING:
+    import torch
+
     from server.queue.kinds import JobCatalogue
 
 CHECKPOINTS_KEPT = 2
@@ -66,13 +68,17 @@ class JobContext:
         on_beat: Callable[[JobContext], None] | None = None,
         workers: int = 1,
         catalogue: JobCatalogue | None = None,
+        device: str | None = None,
     ) -> None:
         """`workers`: how many local workers the server runs (`Settings.workers`), the default spread of a job
         that splits its work into child jobs; handlers read it here rather than building their own settings.
-        `catalogue`: the kinds the jobs a handler queues (`queue_jobs`) may have."""
+        `catalogue`: the kinds the jobs a handler queues (`queue_jobs`) may have. `device`: the worker's
+        `Settings.device`, where a job whose config names none runs its networks (None: VMC_DEVICE, read when a
+        handler asks)."""
         self.db = db
         self.workers = workers
         self.catalogue = catalogue
+        self._device = device
         self._on_progress = on_progress
         self._on_beat = on_beat
         self.data_dir = data_dir.resolve()
@@ -119,6 +125,25 @@ class JobContext:
         stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
         with open(self.job_dir / "log.txt", "a", encoding="utf-8") as f:
             f.write(f"{stamp} [{self.worker_id}] {line}\n")
+
+    @property
+    def device_setting(self) -> str:
+        """The worker's device setting (auto, cpu, cuda, cuda:N): where jobs whose config names none run."""
+        if self._device is None:
+            from server.settings import Settings
+
+            self._device = Settings().device
+        return self._device
+
+    def record_device(self, device: torch.device) -> None:
+        """Store on the job's row where it runs its networks (`jobs.device`: cpu, cuda:0) and what that is
+        (`jobs.device_name`: the GPU's or the processor's name); the job's page shows them."""
+        from ml.device import device_name
+
+        name = device_name(device)[:200]
+        with self.db.write() as session:
+            session.execute(update(Job).where(Job.id == self.job_id).values(device=str(device), device_name=name))
+        self.log(f"networks on {device} ({name})")
 
     @property
     def stop_requested(self) -> StopReason | None:

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from server.errors import InvalidInputError
+from server.queue import offers
 
 if TYPE_CHECKING:
     from server.queue.context import JobContext
@@ -37,6 +38,12 @@ class JobKind(Generic[C, R]):
     result_model: type[R]
     handler: Callable[[C, JobContext], R]
     description: str
+    # What a job of this kind needs of its worker, from its stored config; None: `default_needs`.
+    needs: Callable[[dict[str, Any]], Iterable[str]] | None = None
+
+    def needs_of(self, config: dict[str, Any]) -> tuple[str, ...]:
+        """What a job of this kind with the stored (validated) `config` needs of its worker (`server.queue.offers`)."""
+        return offers.parse(self.needs(config) if self.needs is not None else default_needs(config))
 
     def validate_config(self, config: dict[str, Any] | None) -> C:
         """Validate a submitted config; errors name the field as `config.<path>`."""
@@ -64,6 +71,19 @@ class JobKind(Generic[C, R]):
             return self.result_model.model_validate(stored)
         except ValidationError:
             return None
+
+
+def default_needs(config: dict[str, Any]) -> list[str]:
+    """What a kind that declares no needs asks of its worker: `gpu` when its config's `device` asks for CUDA
+    (`cuda`, `cuda:N`; `auto` runs wherever it lands)."""
+    device = config.get("device")
+    return ["gpu"] if isinstance(device, str) and device.startswith("cuda") else []
+
+
+def renders(config: dict[str, Any]) -> list[str]:
+    """The needs of a kind that renders the simulator's cameras (demonstrations with images, rollouts): `render`,
+    and `gpu` as `default_needs` says."""
+    return ["render", *default_needs(config)]
 
 
 class JobCatalogue:

@@ -6,6 +6,7 @@ rows); SQLite serializes writers with `BEGIN IMMEDIATE` (see server/db/engine.py
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
@@ -16,6 +17,7 @@ from sqlalchemy.orm import Session, aliased
 from server.db.base import utcnow
 from server.db.engine import Database
 from server.db.models import Job, JobDependency, JobStatus
+from server.queue import offers as offered
 
 
 @dataclass(frozen=True)
@@ -89,9 +91,17 @@ def requeue_expired(db: Database, session: Session, now: datetime) -> list[int]:
 
 
 def claim_next(
-    db: Database, worker_id: str, lease_seconds: float, kinds: list[str] | None = None, job_id: int | None = None
+    db: Database,
+    worker_id: str,
+    lease_seconds: float,
+    kinds: list[str] | None = None,
+    job_id: int | None = None,
+    offers: Iterable[str] | None = None,
 ) -> ClaimedJob | None:
-    """Atomically take the highest-priority runnable job (all parents succeeded), or None; or just `job_id`."""
+    """Atomically take the highest-priority runnable job (all parents succeeded), or None; or just `job_id`.
+
+    `offers`: take only a job that needs no more than these (`server.queue.offers`); None: any job.
+    """
     now = utcnow()
     parent = aliased(Job)
     waiting = exists().where(
@@ -106,6 +116,8 @@ def claim_next(
         query = query.where(Job.kind.in_(kinds))
     if job_id is not None:
         query = query.where(Job.id == job_id)
+    if offers is not None:
+        query = query.where(Job.needs.in_(offered.within(offers)))
     query = _locked(db, query.order_by(Job.priority.desc(), Job.id).limit(1))
     with db.write() as session:
         requeue_expired(db, session, now)

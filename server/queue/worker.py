@@ -1,5 +1,9 @@
 """A worker process: claim a job, run its handler under a heartbeat lease, record the outcome, repeat.
 
+It claims only jobs that need no more than it offers (`server.queue.offers`: gpu, render) and keeps its row in the
+`workers` table (`server.services.workers`) up to date: written at start, renewed while idle and at every heartbeat
+of a running job, marked stopped when it exits.
+
 SIGTERM/SIGINT: the running handler is asked to checkpoint and stop at its next `ctx.check()`, the job goes back
 to the queue for another worker, and the process exits. A worker started by `vmc serve` does the same when that
 parent is gone (SIGKILLed, crashed): the heartbeat thread notices it, so a long job does not run on unsupervised.
@@ -20,9 +24,10 @@ from types import FrameType
 
 from server.db.engine import Database
 from server.db.models import JobStatus
-from server.queue import leases
+from server.queue import leases, offers
 from server.queue.context import RELEASING, JobContext, JobStopped, StopReason
 from server.queue.kinds import JobCatalogue
+from server.services import workers
 from server.settings import Settings
 
 log = logging.getLogger("vmc.worker")
@@ -46,15 +51,22 @@ class Worker:
         catalogue: JobCatalogue,
         kinds: list[str] | None = None,
         on_progress: Callable[[float, str | None], None] | None = None,
+        *,
+        claim_any: bool = False,
     ) -> None:
         """`catalogue`: the kinds this worker can run (the project's: `server.jobs.catalogue.BUILTIN`); `kinds`:
-        claim only jobs of these."""
+        claim only jobs of these. It claims only jobs that need no more than it offers (`settings.worker_offers`,
+        else what the machine has); with `claim_any`, any job it is handed (`vmc train ...` runs its own here)."""
         self.catalogue = catalogue
         self.settings = settings
         self.db = db
         self.kinds = kinds
         self.on_progress = on_progress
         self.worker_id = new_worker_id()
+        self.offers = offers.parse(settings.worker_offers) if settings.worker_offers is not None else offers.detect()
+        self.claim_any = claim_any
+        self._registered = False
+        self._last_beat = 0.0
         self._stopping = threading.Event()
         self._current: JobContext | None = None
         parent = os.environ.get(PARENT_ENV)
@@ -80,19 +92,55 @@ class Worker:
         """Whether the `vmc serve` that started this worker has exited (its orphans are adopted by another pid)."""
         return self.parent_pid is not None and os.getppid() != self.parent_pid
 
+    def register(self) -> None:
+        """Write this worker's row (offers, host, pid, device) for the dashboard; the first claim does it too."""
+        device = offers.describe_device(self.offers, self.settings.device)
+        with self.db.write() as session:
+            workers.register(
+                session, self.worker_id, socket.gethostname(), os.getpid(), list(self.offers), self.kinds, device
+            )
+        self._registered = True
+        self._last_beat = time.monotonic()
+
+    def close(self) -> None:
+        """Mark this worker's row stopped (it exits)."""
+        if self._registered:
+            with self.db.write() as session:
+                workers.mark_stopped(session, self.worker_id)
+            self._registered = False
+
+    def _beat(self) -> None:
+        self._last_beat = time.monotonic()
+        with self.db.write() as session:
+            workers.beat(session, self.worker_id)
+
     def run_forever(self) -> None:
         """Run jobs until stopped (or until the `vmc serve` that started this worker is gone)."""
-        while not self._stopping.is_set():
-            if self.parent_gone():
-                log.warning("worker %s: parent process %s is gone; exiting", self.worker_id, self.parent_pid)
-                return
-            if not self.run_one():
-                self._stopping.wait(self.settings.worker_poll_seconds)
+        try:
+            while not self._stopping.is_set():
+                if self.parent_gone():
+                    log.warning("worker %s: parent process %s is gone; exiting", self.worker_id, self.parent_pid)
+                    return
+                if not self.run_one():
+                    self._stopping.wait(self.settings.worker_poll_seconds)
+        finally:
+            self.close()
 
     def run_one(self, job_id: int | None = None) -> bool:
         """Claim and run one job (or only `job_id`); False when there was nothing runnable."""
-        claimed = leases.claim_next(self.db, self.worker_id, self.settings.worker_lease_seconds, self.kinds, job_id)
+        if not self._registered:
+            self.register()
+        claimed = leases.claim_next(
+            self.db,
+            self.worker_id,
+            self.settings.worker_lease_seconds,
+            self.kinds,
+            job_id,
+            offers=None if self.claim_any else self.offers,
+        )
         if claimed is None:
+            if time.monotonic() - self._last_beat >= self.settings.worker_heartbeat_seconds:
+                self._beat()  # idle, and still here
             return False
         ctx = JobContext(
             self.db,
@@ -103,9 +151,10 @@ class Worker:
             self.settings.worker_lease_seconds,
             self.settings.worker_heartbeat_seconds,
             on_progress=self.on_progress,
-            on_beat=self._watch_parent if self.parent_pid is not None else None,
+            on_beat=self._on_beat,
             workers=self.settings.workers,
             catalogue=self.catalogue,
+            device=self.settings.device,
         )
         self._current = ctx
         if self._stopping.is_set():
@@ -136,6 +185,12 @@ class Worker:
             ctx.log("lease was lost before the job finished; its outcome is dropped")
             return
         ctx.log(status.value if message == status.value else f"{status.value}: {message}")
+
+    def _on_beat(self, ctx: JobContext) -> None:
+        """At each heartbeat of the running job: its parent is watched; this worker is alive."""
+        if self.parent_pid is not None:
+            self._watch_parent(ctx)
+        self._beat()
 
     def _watch_parent(self, ctx: JobContext) -> None:
         """At each heartbeat: once the parent is gone, stop the job; past one lease, release it and exit anyway."""

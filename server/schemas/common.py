@@ -6,7 +6,7 @@ import json
 import math
 from typing import Annotated, Any, Generic, TypeVar, get_args
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator
 from pydantic.fields import FieldInfo
 
 T = TypeVar("T")
@@ -89,6 +89,14 @@ class Page(BaseModel, Generic[T]):
 
     data: list[T]
     count: int
+
+
+def _names(value: Any) -> Any:
+    """A comma-separated column ("gpu,render") as a list; lists and None as they are."""
+    return [v for v in value.split(",") if v] if isinstance(value, str) else value
+
+
+Names = Annotated[list[str], BeforeValidator(_names)]  # offers and needs (`server.queue.offers`)
 
 
 class Orm(BaseModel):

@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from ml.device import DESCRIPTION as DEVICE_DESCRIPTION
+from ml.device import DeviceSpec
 from server.schemas.common import MAX_ID, DbId
 from sim.scenario import ImageSize
 
@@ -67,3 +69,4 @@ class EvaluateConfig(BaseModel):
         "(written beside the policy when it was trained).",
     )
     method: str | None = Field(default=None, max_length=100, description="Label in tables (default: the policy's).")
+    device: DeviceSpec | None = Field(default=None, description=DEVICE_DESCRIPTION)

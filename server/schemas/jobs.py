@@ -8,7 +8,7 @@ from typing import Any
 from pydantic import Field
 
 from server.db.models import JobStatus
-from server.schemas.common import DbId, JsonObject, Orm, Strict, Submitted
+from server.schemas.common import DbId, JsonObject, Names, Orm, Strict, Submitted
 
 
 class JobCreate(Submitted):
@@ -61,6 +61,16 @@ class JobPublic(Orm):
     )
     preset_values: dict[str, Any] = Field(
         default_factory=dict, description="What the preset gives each field it decides (compare with the config)."
+    )
+    needs: Names = Field(
+        default_factory=list,
+        description="What it needs of its worker (gpu, render): only a worker offering it claims it.",
+    )
+    device: str | None = Field(
+        default=None, description="Where the job ran its networks (cpu, cuda:0); null for kinds that run none."
+    )
+    device_name: str | None = Field(
+        default=None, description='What that device is: the GPU ("NVIDIA H100 80GB HBM3") or the processor.'
     )
     started_at: datetime | None
     finished_at: datetime | None

@@ -10,13 +10,16 @@ from server.db.engine import Database
 # (task, method, seed, demos job, policy job, evaluate job)
 PlannedCell = tuple[str, str, int, int, int, int]
 
-# Fields that change how an evaluation is spread over workers, not what it measures: a finished cell is reused
-# whatever number of shards it ran in.
+# Fields that change where or how a job's work is spread, not what it measures: a finished cell is reused whatever
+# number of shards its evaluation ran in and whatever device its networks ran on (results differ by float rounding;
+# jobs queued before the field existed have none).
 _NOT_IDENTITY = {"evaluate": frozenset({"shards"})}
+_NOT_IDENTITY_OF_ANY = frozenset({"device"})
 
 
 def _identity(kind: str, config: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in config.items() if k not in _NOT_IDENTITY.get(kind, frozenset())}
+    left_out = _NOT_IDENTITY.get(kind, frozenset()) | _NOT_IDENTITY_OF_ANY
+    return {k: v for k, v in config.items() if k not in left_out}
 
 
 def _evaluation_alive(session: Any, job: Any) -> bool:

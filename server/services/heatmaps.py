@@ -2,7 +2,8 @@
 
 Descriptor images are computed once per (model, episode, frame, camera) and kept in a bounded in-memory LRU and
 on disk (`<data>/cache/descriptors/`), so a second click on the same images costs only the distance computation.
-Pixels are in the recorded images' coordinates; the network runs at the size it was trained on.
+Pixels are in the recorded images' coordinates; the network runs at the size it was trained on, on the service's
+device (`VMC_DEVICE`), and the descriptor images are kept on the CPU.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 
 from server.db.engine import Database
 from server.db.models import Artifact, Episode
-from server.errors import InvalidInputError
+from server.errors import ConflictError, InvalidInputError
 from server.schemas.heatmaps import HeatmapRequest, HeatmapResponse, ImageRef, TargetResult
 
 MEMORY_CACHE_IMAGES = 256
@@ -37,8 +38,10 @@ class _Frame:
 class HeatmapService:
     """Holds loaded models and cached descriptor images for one app process (thread-safe)."""
 
-    def __init__(self, db: Database, data_dir: Path) -> None:
+    def __init__(self, db: Database, data_dir: Path, device: str = "auto") -> None:
+        """`device`: where the models run (auto, cpu, cuda, cuda:N), resolved when the first one is loaded."""
         self.db = db
+        self.device = device
         self.data_dir = data_dir.resolve()
         self.cache_dir = self.data_dir / "cache" / "descriptors"
         self._models: OrderedDict[int, Any] = OrderedDict()
@@ -50,6 +53,7 @@ class HeatmapService:
     # -- lookups ---------------------------------------------------------------------------------------------
     def _model(self, artifact_id: int) -> Any:
         from ml.descriptors.model import DescriptorModelError, load_descriptor_model
+        from ml.device import DeviceUnavailableError, resolve
 
         with self._lock:
             if artifact_id in self._models:
@@ -63,9 +67,11 @@ class HeatmapService:
         if not path.is_relative_to(self.data_dir):
             raise InvalidInputError("model_artifact_id", "artifact path outside the data folder")
         try:
-            model = load_descriptor_model(path)
+            model = load_descriptor_model(path, resolve(self.device))
         except DescriptorModelError as exc:
             raise InvalidInputError("model_artifact_id", str(exc)) from exc
+        except DeviceUnavailableError as exc:
+            raise ConflictError(f"heatmaps run on VMC_DEVICE, which this server cannot use: {exc}") from None
         with self._lock:
             self._models[artifact_id] = model
             while len(self._models) > MODELS_KEPT:
@@ -228,9 +234,9 @@ def _point_W(frame: _Frame, u: int, v: int) -> list[float] | None:
 _services: dict[int, HeatmapService] = {}
 
 
-def service_for(db: Database, data_dir: Path) -> HeatmapService:
-    """The process's heatmap service for this database."""
+def service_for(db: Database, data_dir: Path, device: str = "auto") -> HeatmapService:
+    """The process's heatmap service for this database (its models on `device`, the setting `VMC_DEVICE`)."""
     key = id(db)
     if key not in _services:
-        _services[key] = HeatmapService(db, data_dir)
+        _services[key] = HeatmapService(db, data_dir, device)
     return _services[key]

@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 from server.db.base import utcnow
 from server.db.models import Artifact, Job, JobDependency, JobStatus, Metric
 from server.errors import ConflictError, InvalidInputError, NotFoundError
+from server.queue import offers
 from server.queue.kinds import JobCatalogue
 from server.queue.leases import fail_dependents
 from server.schemas.jobs import JobCreate, JobPublic, WorkPublic
@@ -189,7 +190,7 @@ def to_public(
 
 def submit(session: Session, body: JobCreate, catalogue: JobCatalogue) -> Job:
     """Validate and queue a job of one of `catalogue`'s kinds; its stored config is the resolved one (every default
-    filled in)."""
+    filled in), and it waits for a worker that offers what the kind needs with that config (`needs`)."""
     kind = catalogue.get(body.kind)
     config = kind.validate_config(body.config)
     parent_ids = sorted(set(body.depends_on))
@@ -199,12 +200,15 @@ def submit(session: Session, body: JobCreate, catalogue: JobCatalogue) -> Job:
             raise InvalidInputError(f"depends_on.{index}", f"no job with id {parent_id}")
         if parent.status in (JobStatus.failed, JobStatus.cancelled):
             raise ConflictError(f"parent job {parent_id} is {parent.status.value}; it will never succeed")
+    stored = config.model_dump(mode="json")
+    needs = kind.needs_of(stored)
     job = Job(
         kind=body.kind,
-        config=config.model_dump(mode="json"),
+        config=stored,
+        needs=offers.text(needs),
         priority=body.priority,
         max_attempts=body.max_attempts,
-        message="queued",
+        message=f"queued for a worker that offers {' and '.join(needs)}" if needs else "queued",
     )
     session.add(job)
     session.flush()

@@ -63,6 +63,7 @@ class ShardPlan:
     data_dir: Path | None  # where rollouts are recorded (None: not recorded)
     disturbances: bool | None
     precision: Precision = "float32"
+    device: str | None = None  # the evaluation's `device` (None: each shard's worker setting)
 
     def record_path(self, index: int) -> Path:
         """Where rollout `index` is recorded (only when the evaluation records)."""
@@ -102,6 +103,7 @@ def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, sha
         data_dir.resolve() if record else None,
         cfg.get("disturbances"),
         cfg.get("precision", "float32"),
+        cfg.get("device"),
     )
 
 

@@ -480,10 +480,10 @@ class ExplorerTool:
 
     title = "Correspondence"
 
-    def __init__(self, db: Database, data_dir: Path) -> None:
+    def __init__(self, db: Database, data_dir: Path, device: str = "auto") -> None:
         self.db = db
         self.data_dir = data_dir.resolve()
-        self.service = service_for(db, self.data_dir)
+        self.service = service_for(db, self.data_dir, device)
         self._lock = threading.Lock()
         self.views: dict[int, ExplorerView] = {}
 

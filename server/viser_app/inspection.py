@@ -16,4 +16,4 @@ def inspection_tools(settings: Settings, db: Database | None = None) -> list[Too
     from server.viser_app.replay_tool import ReplayTool
 
     database = db if db is not None else Database.from_url(settings.resolved_database_url)
-    return [ExplorerTool(database, settings.data_dir), ReplayTool(database, settings.data_dir)]
+    return [ExplorerTool(database, settings.data_dir, settings.device), ReplayTool(database, settings.data_dir)]

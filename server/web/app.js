@@ -8,6 +8,7 @@ import { launchPage } from "./pages/launch.js";
 import { evaluationsPage, evaluationPage } from "./pages/evaluations.js";
 import { replayPage } from "./pages/replay.js";
 import { benchmarksPage } from "./pages/benchmarks.js";
+import { workersPage } from "./pages/workers.js";
 
 const ROUTES = [
   [/^#?\/?$/, () => tasksPage()],
@@ -19,6 +20,7 @@ const ROUTES = [
   [/^#\/evaluations$/, () => evaluationsPage()],
   [/^#\/evaluations\/(\d+)$/, (m) => evaluationPage(Number(m[1]))],
   [/^#\/benchmarks$/, () => benchmarksPage()],
+  [/^#\/workers$/, () => workersPage()],
   [/^#\/episodes\/(\d+)\/replay(?:\/(\d+))?$/, (m) => replayPage(Number(m[1]), m[2] ? Number(m[2]) : null)],
 ];
 

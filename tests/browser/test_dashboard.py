@@ -1,5 +1,5 @@
-"""The web dashboard in a real browser, served by a real `vmc serve`: tasks, the job launcher, episodes, the
-success map and the rollout replay, and the token rules. Every test saves a screenshot of each page it visits."""
+"""The web dashboard in a real browser, served by a real `vmc serve`: tasks, workers, the job launcher, episodes,
+the success map and the rollout replay, and the token rules. Every test saves a screenshot of each page it visits."""
 
 from __future__ import annotations
 
@@ -20,6 +20,13 @@ def test_dashboard_lists_the_four_tasks(live_server: LiveServer, page: Page, scr
     for name in PAPER_TASKS:
         expect(names.filter(has_text=re.compile(f"^{name}$"))).to_have_count(1)
     screenshot(page, screenshot_dir, "dashboard-tasks")
+
+    page.click("nav a[data-page='workers']")  # the one worker `vmc serve` started, and what it offers
+    worker = page.locator("#workers-body tr[data-state='running']")
+    expect(worker).to_have_count(1)
+    expect(worker).to_contain_text("render")
+    expect(page.locator("#no-waiting-jobs")).to_be_visible()
+    screenshot(page, screenshot_dir, "dashboard-workers")
 
 
 def test_launcher_queues_a_job_and_shows_it_finish(live_server: LiveServer, page: Page, screenshot_dir: Path) -> None:

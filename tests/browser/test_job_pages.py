@@ -1,6 +1,6 @@
 """A job's page in a real browser against a real `vmc serve`: the whole loss curve of a long run (to its last step,
-redrawn as it runs), the values under the pointer, the config as it runs, and an evaluate job's state while its
-shards wait and run."""
+redrawn as it runs), the values under the pointer, the config as it runs, where a job ran its networks, and an
+evaluate job's state while its shards wait and run."""
 
 from __future__ import annotations
 
@@ -102,6 +102,8 @@ def test_an_evaluate_job_reads_as_its_shards_until_the_summary_is_done(
     base = evaluated_server.server.base
     jobs = httpx.get(f"{base}/api/v1/jobs", params={"kind": "train_policy"}, timeout=10).json()["data"]
     policy_job = int(jobs[0]["id"])
+    page.goto(base + f"/#/jobs/{policy_job}")  # the training job says where it ran its networks
+    expect(page.locator("#job-device")).to_have_text(re.compile(r"^device: (cpu|cuda:\d+) \(.+\)$"))
     hold: dict[str, object] = {"steps": 100_000, "step_seconds": 0.05, "checkpoint_every": 10**6}
     first_gate = _submit(base, "count", hold)
     _wait_status(base, first_gate, "running")

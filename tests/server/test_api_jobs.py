@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 
+from ml.device import cpu_name
 from server.db.engine import Database
 from server.jobs.catalogue import BUILTIN
 from server.queue.worker import Worker
@@ -27,6 +29,7 @@ def test_submit_stores_the_resolved_config(client: TestClient) -> None:
     job = _submit(client, config={"steps": 4}, priority=5)
     assert job["status"] == "queued" and job["priority"] == 5
     assert job["config"] == {"steps": 4, "step_seconds": 0.0, "checkpoint_every": 1, "fail_at_step": None}
+    assert job["device"] is None and job["device_name"] is None  # it runs no network
 
 
 def test_unknown_kind_and_invalid_config_are_422_naming_the_problem(client: TestClient) -> None:
@@ -42,6 +45,10 @@ def test_unknown_kind_and_invalid_config_are_422_naming_the_problem(client: Test
     response = client.post("/api/v1/jobs", json={"kind": "count", "depends_on": [12345]})
     assert response.status_code == 422
     assert response.json()["detail"][0]["loc"] == ["body", "depends_on", "0"]
+    response = client.post("/api/v1/jobs", json={"kind": "train_policy", "config": {"device": "tpu"}})
+    assert response.status_code == 422
+    assert response.json()["detail"][0]["loc"] == ["body", "config", "device"]
+    assert "device must be auto, cpu, cuda or cuda:N; got 'tpu'" in response.json()["detail"][0]["msg"]
 
 
 def test_cancel_queued_then_cancelling_again_is_a_conflict(client: TestClient) -> None:
@@ -129,8 +136,14 @@ def _policy_artifact(settings: Settings, db: Database) -> int:
         return artifact.id
 
 
-def _evaluate(client: TestClient, settings: Settings, db: Database, shards: int = 2) -> dict:
-    config = {"policy_artifact_id": _policy_artifact(settings, db), "rollouts": 4, "shards": shards, "record": False}
+def _evaluate(client: TestClient, settings: Settings, db: Database, shards: int = 2, **config: object) -> dict:
+    config = {
+        "policy_artifact_id": _policy_artifact(settings, db),
+        "rollouts": 4,
+        "shards": shards,
+        "record": False,
+        **config,
+    }
     return _submit(client, kind="evaluate", config=config)
 
 
@@ -141,10 +154,12 @@ def test_an_evaluate_job_is_succeeded_only_when_its_shards_and_summary_are(
     from server.queue import leases
 
     db: Database = client.app.state.db  # type: ignore[attr-defined]
-    job = _evaluate(client, settings, db)
+    job = _evaluate(client, settings, db, device="cpu")
     assert Worker(settings, db, BUILTIN).run_one(job["id"])
     shown = client.get(f"/api/v1/jobs/{job['id']}").json()
     shard_ids, summary_id = shown["result"]["shard_job_ids"], shown["result"]["summary_job_id"]
+    # Where it would run its networks, on the row: the config's device and what that is.
+    assert shown["device"] == "cpu" and shown["device_name"] == cpu_name() != ""
     # Its own part (the evaluation row, the queued shards) is done; the work it started has not begun.
     assert shown["status"] == "succeeded" and shown["state"] == "queued"
     assert shown["work"]["job_ids"] == [*shard_ids, summary_id] and shown["work"]["summary"] == "0/3 done, 3 queued"
@@ -165,6 +180,25 @@ def test_an_evaluate_job_is_succeeded_only_when_its_shards_and_summary_are(
         assert claimed is not None and leases.finish(db, claimed.id, "w", JobStatus.succeeded, result={})
     done = client.get(f"/api/v1/jobs/{job['id']}").json()
     assert done["state"] == "succeeded" and done["work"]["progress"] == 1.0
+
+
+def test_a_worker_whose_device_this_machine_lacks_fails_the_job_before_any_work_naming_it(
+    client: TestClient, settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from sqlalchemy import func, select
+
+    from server.db.models import Evaluation, Job
+
+    db: Database = client.app.state.db  # type: ignore[attr-defined]
+    job = _evaluate(client, settings, db)  # no device of its own: the worker's setting
+    monkeypatch.setenv("VMC_DEVICE", "cuda:99")  # spelt right, so the worker starts; not on any machine here
+    assert Worker(settings.model_copy(update={"device": "cuda:99"}), db, BUILTIN).run_one(job["id"])
+    shown = client.get(f"/api/v1/jobs/{job['id']}").json()
+    assert shown["status"] == "failed" and shown["device"] is None
+    assert "VMC_DEVICE: device 'cuda:99' is not available here" in shown["message"]
+    with db.read() as s:
+        assert s.scalar(select(func.count()).select_from(Evaluation)) == 0
+        assert s.scalar(select(func.count()).select_from(Job)) == 1  # no shard was queued
 
 
 def test_an_evaluate_job_whose_shard_failed_reads_failed(client: TestClient, settings: Settings) -> None:

@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import delete, func, inspect, select, text
+from sqlalchemy import MetaData, Table, delete, func, insert, inspect, select, text
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
 import server.db.models  # noqa: F401
 from server.db.base import Base
@@ -61,17 +62,22 @@ def test_a_deleted_rows_id_is_never_given_to_a_new_row(db: Database) -> None:
         assert new.id > last
 
 
+def old_job(session: Session) -> int:
+    """A `count` job with only the columns the database has at its revision (the model has more by now); its id."""
+    jobs = Table("jobs", MetaData(), autoload_with=session.connection())
+    values = {"kind": "count", "config": {}, "status": "queued", "priority": 0, "attempts": 0, "max_attempts": 3}
+    values |= {"cancel_requested": False, "progress": 0.0, "message": ""}
+    return int(session.execute(insert(jobs).values(**values).returning(jobs.c.id)).scalar_one())
+
+
 def test_the_sqlite_rebuild_keeps_every_row_and_link_and_stops_reusing_ids(tmp_path: Path) -> None:
     """A database made at the first revision, with jobs, a dependency and an artifact, upgraded in place."""
     db = Database.from_url(f"sqlite:///{tmp_path}/old.db")
     upgrade(db.engine, "0001")
     with db.write() as s:
-        parent, child, last = Job(kind="count"), Job(kind="count"), Job(kind="count")
-        s.add_all([parent, child, last])
-        s.flush()
-        s.add(JobDependency(job_id=child.id, parent_id=parent.id))
-        s.add(Artifact(job_id=parent.id, kind="log", path="jobs/1/log.txt"))
-        ids = (parent.id, child.id, last.id)
+        ids = (old_job(s), old_job(s), old_job(s))
+        s.add(JobDependency(job_id=ids[1], parent_id=ids[0]))
+        s.add(Artifact(job_id=ids[0], kind="log", path="jobs/1/log.txt"))
     with db.write() as s:  # at 0001, SQLite hands the highest id out again once its row is gone
         s.execute(delete(Job).where(Job.id == ids[2]))
 
@@ -83,16 +89,11 @@ def test_the_sqlite_rebuild_keeps_every_row_and_link_and_stops_reusing_ids(tmp_p
         assert s.execute(select(JobDependency.job_id, JobDependency.parent_id)).all() == [(ids[1], ids[0])]
         assert s.scalars(select(Artifact.job_id)).all() == [ids[0]]
     with db.write() as s:
-        new = Job(kind="count")
-        s.add(new)
-        s.flush()
-        assert new.id == ids[1] + 1  # the sequence starts after the rows kept; ids deleted before cannot be known
-        s.delete(new)
+        new = old_job(s)
+        assert new == ids[1] + 1  # the sequence starts after the rows kept; ids deleted before cannot be known
+        s.execute(delete(Job).where(Job.id == new))
     with db.write() as s:
-        newer = Job(kind="count")
-        s.add(newer)
-        s.flush()
-        assert newer.id == ids[1] + 2
+        assert old_job(s) == ids[1] + 2
     with db.engine.connect() as conn:  # foreign keys are enforced again, and cascade as before
         assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
     with pytest.raises(IntegrityError), db.write() as s:

@@ -17,7 +17,7 @@ router = APIRouter(tags=["correspondence"], responses=ERROR_RESPONSES, dependenc
 @router.post("/heatmaps")
 def heatmaps(db: DbDep, settings: SettingsDep, body: HeatmapRequest) -> HeatmapResponse:
     """Best matches (and PNG overlays) of the source pixel's descriptor in each target image."""
-    return service_for(db, settings.data_dir).heatmaps(body)
+    return service_for(db, settings.data_dir, settings.device).heatmaps(body)
 
 
 @router.get("/descriptor-images", response_class=Response, responses={200: {"content": {"image/png": {}}}})
@@ -31,4 +31,5 @@ def descriptor_image(
 ) -> Response:
     """False-colour PNG of a descriptor image (first three channels, or PCA to three)."""
     ref = ImageRef(episode_id=episode_id, frame=frame, camera=camera)
-    return Response(service_for(db, settings.data_dir).descriptor_png(model_artifact_id, ref), media_type="image/png")
+    png = service_for(db, settings.data_dir, settings.device).descriptor_png(model_artifact_id, ref)
+    return Response(png, media_type="image/png")

@@ -11,12 +11,14 @@ from server.db.models.enums import (
 )
 from server.db.models.episode import Episode
 from server.db.models.evaluation import Evaluation
+from server.db.models.installation import Installation
 from server.db.models.job import Job
 from server.db.models.job_dependency import JobDependency
 from server.db.models.metric import Metric
 from server.db.models.rollout import Rollout
 from server.db.models.session import BrowserSession
 from server.db.models.task import Task
+from server.db.models.worker import WorkerProcess
 
 __all__ = [
     "Artifact",
@@ -27,6 +29,7 @@ __all__ = [
     "EpisodeSplit",
     "EpisodeStatus",
     "Evaluation",
+    "Installation",
     "Job",
     "JobDependency",
     "JobStatus",
@@ -34,4 +37,5 @@ __all__ = [
     "Rollout",
     "Task",
     "TaskKind",
+    "WorkerProcess",
 ]

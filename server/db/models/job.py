@@ -23,6 +23,8 @@ class Job(TimestampMixin, Base):
     priority: Mapped[int] = mapped_column(Integer, default=0)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
+    # What its worker must offer (server/queue/offers.py): "gpu,render", "" for nothing; set when it is submitted.
+    needs: Mapped[str] = mapped_column(String(100), default="", server_default="")
     worker_id: Mapped[str | None] = mapped_column(String(200), default=None)
     lease_expires_at: Mapped[datetime | None] = mapped_column(default=None)
     heartbeat_at: Mapped[datetime | None] = mapped_column(default=None)
@@ -33,3 +35,5 @@ class Job(TimestampMixin, Base):
     result: Mapped[dict[str, Any] | None] = mapped_column(default=None)
     started_at: Mapped[datetime | None] = mapped_column(default=None)
     finished_at: Mapped[datetime | None] = mapped_column(default=None)
+    device: Mapped[str | None] = mapped_column(String(64), default=None)  # where it ran its networks: cpu, cuda:0
+    device_name: Mapped[str | None] = mapped_column(String(200), default=None)  # e.g. "NVIDIA H100 80GB HBM3"

@@ -175,6 +175,15 @@ function configView(job) {
     el("details", {}, el("summary", {}, "stored config"), stored));
 }
 
+// Where the job ran its networks (kinds that train or run one record it when they start).
+function deviceView(job) {
+  const needs = job.needs && job.needs.length ? `needs a worker that offers ${job.needs.join(", ")}` : null;
+  if (!job.device) return needs ? el("p", { id: "job-needs", class: "muted" }, needs) : null;
+  const name = job.device_name ? ` (${job.device_name})` : "";
+  const ran = `device: ${job.device}${name}`;
+  return el("p", { id: "job-device", class: "muted" }, needs ? `${ran} · ${needs}` : ran);
+}
+
 function workView(job) {
   if (!job.work) return null;
   return el("p", { id: "job-work" }, "Queued by this job: ",
@@ -213,6 +222,7 @@ export async function jobPage(jobId) {
             `evaluation #${job.result.evaluation_id}: success map`)) : null,
         el("p", { class: "muted" }, `attempts ${job.attempts}/${job.max_attempts} · worker ${job.worker_id ?? "–"}`
           + ` · started ${job.started_at ?? "–"} · finished ${job.finished_at ?? "–"}`),
+        deviceView(job),
       ].filter(Boolean));
       await metrics.refresh();
       if (job.result && job.result.quality && !quality.childElementCount) {
