@@ -31,4 +31,8 @@ def run_bench(name: str, settings: Settings, args: argparse.Namespace) -> dict[s
             control_steps=args.control_steps,
             device=args.device or settings.device,
         )
+    if name == "robot":
+        from server.bench.robot import bench_robot
+
+        return bench_robot(settings, seconds=args.robot_seconds, loop_steps=args.loop_steps, sim_driver=args.sim_driver)
     raise ValueError(f"unknown benchmark {name!r}")

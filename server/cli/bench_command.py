@@ -34,7 +34,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     p = add_verb(sub, "bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
-    p.add_argument("name", choices=["queue", "sim", "descriptors", "policy", "teleop"], help="benchmark name")
+    p.add_argument("name", choices=["queue", "sim", "descriptors", "policy", "teleop", "robot"], help="benchmark name")
     p.add_argument("--jobs", type=int, default=500, help="jobs per run (queue)")
     p.add_argument("--task", default="push_box", help="task to simulate (sim, teleop)")
     p.add_argument("--episodes", type=int, default=2, help="expert episodes per mode (sim)")
@@ -47,6 +47,15 @@ def register(sub: Any) -> None:
         help="where the networks run (descriptors, policy): auto, cpu, cuda or cuda:N (default: VMC_DEVICE)",
     )
     p.add_argument("--teleop-steps", type=int, default=60, help="loop steps timed per resolution (teleop)")
+    p.add_argument("--robot-seconds", type=float, default=3.0, help="seconds per status and latency phase (robot)")
+    p.add_argument("--loop-steps", type=int, default=50, help="control steps of the station over LCM timed (robot)")
+    p.add_argument(
+        "--sim-driver",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="start a simulated driver for the run (robot; default: the drivers on VMC_LCM_URL, the arm moves)",
+    )
+    p.add_argument("--lcm-url", help="LCM URL (VMC_LCM_URL; robot)")
     p.add_argument(
         "--store",
         action=argparse.BooleanOptionalAction,

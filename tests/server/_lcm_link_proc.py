@@ -67,6 +67,11 @@ def main() -> None:
             report["fault"] = None
         except ArmFault as exc:
             report["fault"] = str(exc)
+        bench = [sys.executable, "-m", "server.cli", "bench", "robot", "--sim-driver", "--no-store", "--lcm-url", URL]
+        bench += ["--robot-seconds", "0.5", "--loop-steps", "5"]
+        benched = subprocess.run(bench, capture_output=True, text=True, timeout=120)
+        lines = benched.stdout.strip().splitlines()
+        report["bench"] = json.loads(lines[-1]) if benched.returncode == 0 else benched.stderr
     finally:
         if driver.poll() is None:
             driver.kill()

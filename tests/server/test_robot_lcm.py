@@ -36,3 +36,7 @@ def test_the_arm_moves_and_jogs_through_the_simulated_driver_over_udp_multicast(
     assert opened["gripper"]["after_mm"] == pytest.approx(110.0, abs=0.5)  # the WSG 50's stroke, measured
     assert report["driver_stopped"]["aborted"] is None  # no command the driver would refuse
     assert report["fault"] is not None and "ms old" in report["fault"]
+    bench = report["bench"]
+    assert isinstance(bench, dict), bench  # `vmc bench robot --sim-driver` failed: its stderr
+    assert bench["arm_status"]["hz"] > 0 and bench["gripper_status"]["hz"] > 0
+    assert bench["command_to_status"]["commands"] > 0 and bench["control_loop"]["steps"] == 5
