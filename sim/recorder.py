@@ -21,7 +21,8 @@ from pydrake.math import RigidTransform
 from sim.commands import action_from_setpoint
 from sim.episode_store import EpisodeWriter
 from sim.object_points import object_points_O, project
-from sim.simulation import Observation, StationSim
+from sim.robot import Robot
+from sim.simulation import Observation
 from sim.station import CameraSpec
 from sim.task_runtime import ObjectConfig
 
@@ -78,7 +79,7 @@ class EpisodeRecording:
     the control rate, the cameras and label values, then `attrs`), then a frame per control step."""
 
     def __init__(
-        self, path: Path, sim: StationSim, config: ObjectConfig, seed: int | None, attrs: dict[str, Any] | None = None
+        self, path: Path, sim: Robot, config: ObjectConfig, seed: int | None, attrs: dict[str, Any] | None = None
     ) -> None:
         task = sim.scenario.task
         meta = {

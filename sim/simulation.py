@@ -57,7 +57,9 @@ class Observation:
 
 
 class StationSim:
-    """Owns a station diagram, its simulator and context."""
+    """Owns a station diagram, its simulator and context (a `sim.robot.Robot`, as the real station over LCM is)."""
+
+    simulated = True
 
     def __init__(self, scenario: Scenario, parallel_render: bool = False) -> None:
         """With `parallel_render`, cameras render in one process each (sim/render_pool.py), beside physics."""

@@ -11,7 +11,7 @@ from pydrake.geometry import Box, Capsule, Cylinder, Ellipsoid, Mesh, Role, Sphe
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import BodyIndex, RigidBody
 
-from sim.simulation import StationSim
+from sim.robot import Robot
 
 DEFAULT_RGBA = (0.7, 0.7, 0.7, 1.0)
 
@@ -55,7 +55,7 @@ def _mesh_for(shape: Any) -> trimesh.Trimesh | None:
     return None
 
 
-def station_geometry(sim: StationSim) -> list[BodyGeometry]:
+def station_geometry(sim: Robot) -> list[BodyGeometry]:
     """Every illustration geometry of the station, coloured as Drake's illustration properties say."""
     plant = sim.station.plant
     inspector = sim.station.scene_graph.model_inspector()
@@ -75,7 +75,7 @@ def station_geometry(sim: StationSim) -> list[BodyGeometry]:
     return out
 
 
-def body_poses(sim: StationSim) -> dict[str, np.ndarray]:
+def body_poses(sim: Robot) -> dict[str, np.ndarray]:
     """World pose X_WB (4x4) of every body that has geometry to draw, by body key."""
     plant = sim.station.plant
     context = plant.GetMyContextFromRoot(sim.context)

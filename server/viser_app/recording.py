@@ -21,7 +21,8 @@ from server.db.models import Episode, EpisodeSource, EpisodeSplit, EpisodeStatus
 from server.services import episodes, store_paths
 from server.services import tasks as task_service
 from sim.recorder import EpisodeRecording
-from sim.simulation import Observation, StationSim
+from sim.robot import Robot
+from sim.simulation import Observation
 from sim.task_runtime import ObjectConfig
 from sim.tasks import TaskConfig
 
@@ -80,7 +81,7 @@ class TeleopRecorder:
     def episode_id(self) -> int | None:
         return self._episode_id
 
-    def start(self, task: TaskChoice, sim: StationSim, config: ObjectConfig, seed: int | None) -> int:
+    def start(self, task: TaskChoice, sim: Robot, config: ObjectConfig, seed: int | None) -> int:
         """Create the episode's row and its store; returns the episode id."""
         if self.state is not RecordingState.idle:
             raise RuntimeError("save or discard the current recording first")

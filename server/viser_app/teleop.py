@@ -1,9 +1,10 @@
-"""Real-time teleoperation: a StationSim stepped at the control rate toward the operator's target, through the clamps.
+"""Real-time teleoperation: a robot (the simulated station, or the real one over LCM: `sim.robot.Robot`) stepped at
+the control rate toward the operator's target, through the clamps.
 
 Threads: GUI callbacks (viser's pool) call the command methods, which only change the operator's target under a
 lock or queue work for the loop; the loop thread alone touches the simulation (`tick`). Safety:
 
-- every setpoint goes through `StationSim.command_setpoint`, the clamps policies use (workspace box, 2 cm and
+- every setpoint goes through the robot's `command_setpoint`, the clamps policies use (workspace box, 2 cm and
   4 degrees per step, gripper stroke); the target itself stays inside the workspace and within `MAX_LEAD_M` of
   the setpoint, so a burst of key presses cannot store up a long move;
 - one client controls at a time (`take_control`); commands from others are refused;
@@ -27,6 +28,7 @@ from server.viser_app.drake_geometry import body_poses
 from server.viser_app.recording import RecordingState, TaskChoice, TeleopRecorder
 from sim.disturbances import Push
 from sim.objects import object_dimensions
+from sim.robot import Robot
 from sim.scenario import CPU_RESOLUTION, Scenario
 from sim.simulation import Observation, StationSim
 from sim.task_runtime import ObjectConfig, configurations, judge
@@ -83,7 +85,9 @@ class TeleopSession:
         resolution: tuple[int, int] = CPU_RESOLUTION,
         clock: Callable[[], float] = time.monotonic,
         seed: int = 0,
+        make_robot: Callable[[Scenario], Robot] = StationSim,
     ) -> None:
+        """`make_robot` builds what the session drives from the task's scenario (default: the simulation)."""
         if task not in tasks:
             raise ValueError(f"unknown task {task!r}; known: {', '.join(tasks)}")
         self.tasks = tasks
@@ -105,7 +109,8 @@ class TeleopSession:
         self._push_next: Push | None = None
         self._recording_config_seed: tuple[ObjectConfig, int | None] | None = None
         self.task = tasks[task]
-        self.sim = StationSim(teleop_scenario(self.task, resolution))
+        self._make_robot = make_robot
+        self.sim: Robot = make_robot(teleop_scenario(self.task, resolution))
         self.object_config = ObjectConfig(0.0, 0.0, 0.0)
         self.config_seed: int | None = None
         self._obs = self._reset_sim(self._sample_config())
@@ -227,6 +232,9 @@ class TeleopSession:
 
     # -- the loop's work -------------------------------------------------------------------------------------
     def _sample_config(self) -> ObjectConfig:
+        if not self.sim.simulated:  # the operator places the real object; its placement is not measured
+            self.config_seed = None
+            return ObjectConfig(0.0, 0.0, 0.0)
         self.config_seed = int(self._rng.integers(0, 2**31 - 1))
         return configurations(self.task.config, "train", self.config_seed, 1)[0]
 
@@ -258,12 +266,14 @@ class TeleopSession:
         self._discard_unsaved()
         self.sim.close()
         self.task = self.tasks[name]
-        self.sim = StationSim(teleop_scenario(self.task, self.resolution))
+        self.sim = self._make_robot(teleop_scenario(self.task, self.resolution))
         self._geometry_version += 1
         self._obs = self._reset_sim(self._sample_config())
         return f"task {name}"
 
     def _do_push(self) -> str:
+        if not self.sim.simulated:
+            return "pushes exist only in the simulation: push the real object by hand"
         disturbances = self.task.config.disturbances
         force = disturbances.max_force_n if disturbances.max_force_n > 0 else DEFAULT_PUSH_N
         angle = float(self._rng.uniform(0.0, 2.0 * np.pi))
@@ -302,21 +312,24 @@ class TeleopSession:
             return "nothing to save"
         if self.recorder.frame_count == 0:
             return "no frames yet"
+        saved = self.recorder.save(success, self._outcome_attrs())
+        label = "success" if success else "failure"
+        return f"saved episode {saved.episode_id} ({saved.frame_count} frames, {label})"
+
+    def _outcome_attrs(self) -> dict[str, Any]:
+        """What the simulation knows of the outcome (the task's own judgement, the pushes); the real robot: none."""
+        if not self.sim.simulated:
+            return {}
         obs = self._obs
         task = self.task.config
         height = object_dimensions(task.object)[2]
         outcome = judge(task, self.sim.scenario.object_nominal_W, obs.X_WE, obs.object_pose(), height)
-        saved = self.recorder.save(
-            success,
-            {
-                "task_success": outcome.success,
-                "translation_error_m": outcome.translation_error_m,
-                "rotation_error_deg": outcome.rotation_error_deg,
-                "pushes": [{"start_s": p.start_s, "force_W": p.force_W.tolist()} for p in self._pushes],
-            },
-        )
-        label = "success" if success else "failure"
-        return f"saved episode {saved.episode_id} ({saved.frame_count} frames, {label})"
+        return {
+            "task_success": outcome.success,
+            "translation_error_m": outcome.translation_error_m,
+            "rotation_error_deg": outcome.rotation_error_deg,
+            "pushes": [{"start_s": p.start_s, "force_W": p.force_W.tolist()} for p in self._pushes],
+        }
 
     def _do_discard(self) -> str:
         if self.recorder is None or self.recorder.state is RecordingState.idle:

@@ -22,11 +22,14 @@ from sim.commands import clamp_setpoint, ramp_point, robot_observation, setpoint
 from sim.lcm import driver_rules as rules
 from sim.lcm.iiwa_arm import IiwaArm
 from sim.lcm.wsg_gripper import WsgGripper
+from sim.robot import SimulationOnlyError
 from sim.scenario import Scenario
 from sim.simulation import CameraFrame, Observation
-from sim.station import build_station, differential_ik
+from sim.station import CameraSpec, build_station, differential_ik
+from sim.task_runtime import ObjectConfig
 
 STATUS_TIMEOUT_S = 1.0
+OUT_OF_SIGHT_M = -100.0  # where the drawn station keeps the object, whose pose nobody knows on the real robot
 
 CameraSource = Callable[[], dict[str, CameraFrame]]
 
@@ -35,8 +38,12 @@ class LcmStation:
     """The arm and gripper of a real (or simulated-driver) setup, stepped at the controller's rate.
 
     `next_cycle` waits for the arm's next status (default: take in LCM messages until one arrives); a test passes
-    one that steps the simulated drivers. `cameras` gives the newest images of each camera (none: no images).
+    one that steps the simulated drivers. `cameras` gives the newest images of each camera (none: no images), and
+    `camera_specs` their intrinsics and calibrated poses. `station` and `context` hold the measured arm and gripper
+    (for drawing the robot as it is; the object is kept out of sight).
     """
+
+    simulated = False
 
     def __init__(
         self,
@@ -46,6 +53,7 @@ class LcmStation:
         gripper: WsgGripper,
         next_cycle: Callable[[], None] | None = None,
         cameras: CameraSource | None = None,
+        camera_specs: list[CameraSpec] | None = None,
     ) -> None:
         # The IK plans joint speeds the arm client will pass, so that the hand keeps to its path when it is slowed.
         fraction = min(scenario.controller.joint_speed_fraction, arm.speed_fraction)
@@ -54,8 +62,14 @@ class LcmStation:
         self.lcm, self.arm, self.gripper = lcm, arm, gripper
         self._next_cycle = next_cycle or self._wait_for_status
         self._cameras = cameras
-        station = build_station(self.scenario)  # the controller's arm model and hand frame E, as in the simulation
-        self._plant, self._frame = station.controller_plant, station.ee_frame
+        self.cameras = list(camera_specs or [])
+        self.station = build_station(self.scenario)  # the arm model and hand frame E the simulation controls with
+        self.context = self.station.diagram.CreateDefaultContext()
+        self._drawn = self.station.plant.GetMyMutableContextFromRoot(self.context)
+        self.station.plant.SetFreeBodyPose(
+            self._drawn, self.station.object_body, RigidTransform(np.array([0.0, 0.0, OUT_OF_SIGHT_M]))
+        )
+        self._plant, self._frame = self.station.controller_plant, self.station.ee_frame
         self._plant_context = self._plant.CreateDefaultContext()
         self._ik = differential_ik(self.scenario, self._plant, self._frame)
         self._ik_sim = Simulator(self._ik)
@@ -84,16 +98,31 @@ class LcmStation:
     def gripper_width(self) -> float:
         return self.gripper.width_m
 
+    def reset(self, config: ObjectConfig) -> Observation:
+        """`start`: the app never places the object or moves the arm home on a real robot (`config` is where the
+        operator put the object, for the record)."""
+        return self.start()
+
+    def set_object_wrench(self, wrench_W: np.ndarray) -> None:
+        if np.any(np.asarray(wrench_W) != 0.0):
+            raise SimulationOnlyError("pushes exist only in the simulation: push the real object by hand")
+
     def start(self) -> Observation:
         """Take the robot as it is: wait for both drivers, hold the measured hand pose and width; time starts at 0.
         The real robot is never reset by the app: putting the object (and the arm) where an episode starts is the
         operator's."""
-        self.arm.wait_for_status(STATUS_TIMEOUT_S)
-        self.gripper.wait_for_status(STATUS_TIMEOUT_S)
+        for _ in range(round(STATUS_TIMEOUT_S / rules.STATUS_PERIOD_S)):
+            if self.arm.status is not None and self.gripper.status is not None:
+                break
+            self._next_cycle()
+        else:
+            missing = self.arm.status_channel if self.arm.status is None else self.gripper.status_channel
+            raise TimeoutError(f"no status on {missing} in {STATUS_TIMEOUT_S:g} s: are the drivers running?")
         self._t0 = self.arm.clock()
         q = self.arm.measured
         self._ik.SetPositions(self._ik_context, q)
         self._ik_context.SetTime(0.0)
+        self._ik_sim.Initialize()
         self._q_target = q
         X_WE = self.hand_pose()
         self.X_WE_cmd, self._ramp_from, self._ramp_t0 = X_WE, X_WE, 0.0
@@ -147,9 +176,14 @@ class LcmStation:
         """What the robot measures now, and the cameras' newest images when `render`; no ground truth."""
         X_WE = self.hand_pose()
         width = self.gripper.width_m
+        q = self.arm.measured
+        plant = self.station.plant
+        plant.SetPositions(self._drawn, self.station.iiwa, q)
+        plant.SetPositions(self._drawn, self.station.wsg, np.array([width / 2.0, width / 2.0]))
+        self.context.SetTime(self.time_s)
         return Observation(
             time_s=self.time_s,
-            q=self.arm.measured,
+            q=q,
             gripper_width_m=width,
             X_WE=X_WE,
             o_robot=robot_observation(X_WE, self._R_WE_start, width),
@@ -158,6 +192,7 @@ class LcmStation:
         )
 
     def _wait_for_status(self) -> None:
+        """The next arm status (taking in whatever else arrives)."""
         before = self.arm.status_at
         deadline = time.monotonic() + STATUS_TIMEOUT_S
         while self.arm.status_at == before:

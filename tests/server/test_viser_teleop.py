@@ -12,6 +12,7 @@ from pydrake.math import RigidTransform
 from server.viser_app.drake_geometry import body_poses, station_geometry
 from server.viser_app.recording import TaskChoice
 from server.viser_app.teleop import MAX_LEAD_M, TeleopSession
+from sim.simulation import StationSim
 from sim.task_runtime import ObjectConfig
 from sim.tasks import paper_tasks
 
@@ -39,6 +40,11 @@ def session(clock: Clock) -> Iterator[TeleopSession]:
     s = TeleopSession(tasks, "reach_t", hold_after_s=HOLD_S, clock=clock)
     yield s
     s.close()
+
+
+def simulated(session: TeleopSession) -> StationSim:
+    assert isinstance(session.sim, StationSim)
+    return session.sim
 
 
 def hand(session: TeleopSession) -> np.ndarray:
@@ -145,20 +151,20 @@ def test_reset_samples_the_train_distribution_or_takes_a_typed_configuration(ses
     session.reset(1, ObjectConfig(0.03, -0.1, 0.0))
     snapshot = session.tick()
     assert snapshot.object_config == ObjectConfig(0.03, -0.1, 0.0)
-    X_WO = session.sim.object_pose().translation()
+    X_WO = simulated(session).object_pose().translation()
     nominal = session.sim.scenario.object_nominal_W
     assert np.allclose(X_WO[:2], [nominal[0] + 0.03, nominal[1] - 0.1], atol=0.005)
 
 
 def test_the_push_button_moves_the_object(session: TeleopSession) -> None:
     session.take_control(1)
-    before = np.asarray(session.sim.object_pose().translation())
+    before = np.asarray(simulated(session).object_pose().translation())
     session.push(1)
     snapshot = session.tick()
     assert any(m.startswith("push") for m in snapshot.messages)
     for _ in range(3):
         session.tick()
-    assert np.linalg.norm(np.asarray(session.sim.object_pose().translation())[:2] - before[:2]) > 0.002
+    assert np.linalg.norm(np.asarray(simulated(session).object_pose().translation())[:2] - before[:2]) > 0.002
 
 
 def test_switching_task_rebuilds_the_station(session: TeleopSession) -> None:

@@ -1,0 +1,100 @@
+"""Teleoperation and recording on the real station over LCM, against the simulated drivers in this process
+(`memq://`): the session drives `LcmStation` as it drives the simulation; the recorded episode has the robot's
+frames and no ground truth; what only a simulation can do is refused with a message."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from pydrake.lcm import DrakeLcm
+
+from server.db.engine import Database
+from server.settings import Settings
+from server.viser_app.recording import RecordingState, TeleopRecorder, load_tasks
+from server.viser_app.teleop import TeleopSession
+from sim.episode_store import EpisodeReader
+from sim.lcm import driver_rules as rules
+from sim.lcm.iiwa_arm import IiwaArm
+from sim.lcm.sim_driver import SimulatedIiwaDriver
+from sim.lcm.sim_wsg import SimulatedWsgDriver
+from sim.lcm.station import OUT_OF_SIGHT_M, LcmStation
+from sim.lcm.wsg_gripper import WsgGripper
+from sim.recorder import GROUND_TRUTH
+from sim.scenario import Scenario
+
+ME = 3
+PER_GRIPPER_CYCLE = round(rules.WSG_PERIOD_S / rules.STATUS_PERIOD_S)
+
+
+class Drivers:
+    """The simulated drivers on one in-process bus; `station` builds the LCM station a teleop session drives."""
+
+    def __init__(self) -> None:
+        self.lcm = DrakeLcm("memq://")
+        self.arm_driver: SimulatedIiwaDriver | None = None
+        self.wsg_driver = SimulatedWsgDriver(self.lcm, width_mm=50.0)
+        self.cycle = 0
+
+    def next_cycle(self) -> None:
+        assert self.arm_driver is not None
+        self.arm_driver.step()
+        self.cycle += 1
+        if self.cycle % PER_GRIPPER_CYCLE == 0:
+            self.wsg_driver.step()
+        self.lcm.HandleSubscriptions(0)
+
+    def station(self, scenario: Scenario) -> LcmStation:
+        self.arm_driver = SimulatedIiwaDriver(self.lcm, np.deg2rad(scenario.q0_deg))
+        clock = lambda: self.arm_driver.time_s if self.arm_driver is not None else 0.0  # noqa: E731
+        arm, gripper = IiwaArm(self.lcm, clock=clock), WsgGripper(self.lcm, clock=clock)
+        for _ in range(round(0.4 / rules.STATUS_PERIOD_S)):  # the drivers' first statuses, past the start guard
+            self.next_cycle()
+        return LcmStation(scenario, self.lcm, arm, gripper, self.next_cycle)
+
+
+@pytest.fixture
+def session(settings: Settings, db: Database) -> Iterator[TeleopSession]:
+    drivers = Drivers()
+    recorder = TeleopRecorder(db, settings.data_dir)
+    s = TeleopSession(load_tasks(db), "push_plate", recorder=recorder, hold_after_s=60.0, make_robot=drivers.station)
+    s.take_control(ME)
+    yield s
+    s.close()
+
+
+def test_the_operator_drives_the_real_station_and_records_an_episode_without_ground_truth(
+    session: TeleopSession, settings: Settings
+) -> None:
+    first = session.tick()
+    start, drawn_start = first.X_WE[:3, 3], first.body_poses["wsg50/body"][:3, 3]
+    assert session.start_recording(ME)
+    assert session.tick().recording is RecordingState.recording
+    for _ in range(6):
+        session.jog(ME, dp_W=(0.01, 0.0, 0.0))
+        snapshot = session.tick()
+    moved = snapshot.X_WE[:3, 3] - start
+    assert moved[0] > 0.04 and np.abs(moved[1:]).max() < 0.005  # measured through the driver
+    drawn = snapshot.body_poses
+    np.testing.assert_allclose(drawn["wsg50/body"][:3, 3] - drawn_start, moved, atol=0.002)  # drawn as measured
+    assert drawn["plate/plate"][2, 3] == OUT_OF_SIGHT_M  # nobody knows where the real plate is
+    session.save_recording(ME, success=True)
+    snapshot = session.tick()
+    saved = next(m for m in snapshot.messages if m.startswith("saved episode"))
+    assert "(7 frames, success)" in saved
+    (store,) = (settings.data_dir / "episodes").rglob("*.zarr")
+    reader = EpisodeReader(store)
+    assert len(reader) == 7 and reader.attrs["success"] is True and "task_success" not in reader.attrs
+    x = reader.array("X_WE")[:, 0, 3]
+    assert x[-1] - x[0] > 0.04
+    assert reader.array("q").shape == (7, 7) and reader.array("action").shape == (7, 7)
+    recorded = reader.keys()
+    assert recorded and not any(name.startswith(GROUND_TRUTH) for name in recorded)
+
+
+def test_what_only_a_simulation_does_is_refused_with_a_message(session: TeleopSession) -> None:
+    session.push(ME)
+    assert "pushes exist only in the simulation" in " ".join(session.tick().messages)
+    before = session.tick().object_config
+    assert before.x == 0.0 and before.y == 0.0  # the real object's placement is not measured
