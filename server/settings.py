@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -92,6 +92,11 @@ class Settings(BaseSettings):
     )
     iiwa_speed_fraction: float = Field(
         default=0.5, gt=0, le=1, description="Each joint moves at most this fraction of its velocity limit."
+    )
+    robot: Literal["sim", "lcm"] = Field(
+        default="sim",
+        description="What the viser app's teleop drives: the Drake simulation, or the real arm and gripper through "
+        "Drake's LCM drivers on VMC_LCM_URL (`vmc robot sim-driver` stands in for them).",
     )
     device: DeviceSpec = Field(
         default="auto",

@@ -72,6 +72,10 @@ def settings_env(settings: Settings) -> dict[str, str]:
     env["VMC_WORKER_HEARTBEAT_SECONDS"] = str(settings.worker_heartbeat_seconds)
     env["VMC_WORKER_POLL_SECONDS"] = str(settings.worker_poll_seconds)
     env["VMC_DEVICE"] = settings.device
+    env["VMC_ROBOT"] = settings.robot
+    env["VMC_LCM_URL"] = settings.lcm_url
+    env["VMC_LCM_CHANNEL_SUFFIX"] = settings.lcm_channel_suffix
+    env["VMC_IIWA_SPEED_FRACTION"] = str(settings.iiwa_speed_fraction)
     if settings.worker_offers is not None:
         env["VMC_WORKER_OFFERS"] = ",".join(settings.worker_offers)
     return env

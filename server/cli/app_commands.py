@@ -80,6 +80,11 @@ def cmd_auth_revoke(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robot_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", choices=["sim", "lcm"], help="what teleop drives (VMC_ROBOT, default sim)")
+    p.add_argument("--lcm-url", help="the drivers' LCM URL with --robot lcm (VMC_LCM_URL)")
+
+
 def register(sub: Any) -> None:
     p = add_verb(sub, "serve", cmd_serve, "start the API, the web pages and local workers")
     p.add_argument("--host", help="bind address (VMC_HOST, default 127.0.0.1)")
@@ -88,11 +93,13 @@ def register(sub: Any) -> None:
     p.add_argument("--workers", type=int, help="local worker processes (VMC_WORKERS, default 1)")
     p.add_argument("--viser-port", type=int, help="port of the viser teleop app (VMC_VISER_PORT, default 8001)")
     p.add_argument("--no-viser", action="store_true", help="do not start the viser teleop app")
+    _robot_flags(p)
 
     p = add_verb(sub, "viser", cmd_viser, "run only the viser teleop and recording app (`vmc serve` starts it too)")
     p.add_argument("--host", help="bind address (VMC_HOST, default 127.0.0.1)")
     p.add_argument("--viser-port", type=int, help="port (VMC_VISER_PORT, default 8001)")
     p.add_argument("--token", dest="api_token", help="access token clients must give (VMC_API_TOKEN)")
+    _robot_flags(p)
 
     p = add_verb(sub, "worker", cmd_worker, "run queued jobs until stopped (SIGTERM releases the running job)")
     p.add_argument("--once", action="store_true", help="run at most one job, then exit")

@@ -27,6 +27,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
             "viser_port",
             "lcm_url",
             "worker_offers",
+            "robot",
         )
         if getattr(args, key, None) is not None
     }

@@ -18,10 +18,16 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from server.settings import Settings
 from server.supervisor import redact_tokens_in_logs, settings_env
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from sim.robot import Robot
+    from sim.scenario import Scenario
 
 log = logging.getLogger("vmc.viser")
 
@@ -69,6 +75,21 @@ def check_port_free(host: str, port: int) -> None:
             ) from exc
 
 
+def robot_factory(settings: Settings) -> Callable[[Scenario], Robot]:
+    """What teleop drives, as `VMC_ROBOT` says: the simulation, or the real station over LCM."""
+    from sim.simulation import StationSim
+
+    if settings.robot == "sim":
+        return StationSim
+
+    def over_lcm(scenario: Scenario) -> Robot:
+        from sim.lcm.station import connect
+
+        return connect(scenario, settings.lcm_url, settings.lcm_channel_suffix, settings.iiwa_speed_fraction)
+
+    return over_lcm
+
+
 def run_viser_app(settings: Settings) -> int:
     """Serve the viser app until SIGTERM/SIGINT, the parent `vmc serve` exits, or the teleop loop fails."""
     from server.db.engine import Database
@@ -95,6 +116,7 @@ def run_viser_app(settings: Settings) -> int:
             recorder=TeleopRecorder(db, settings.data_dir),
             hold_after_s=settings.teleop_hold_after_s,
             resolution=settings.teleop_resolution,
+            make_robot=robot_factory(settings),
         )
     )
     app = ViserApp(settings, [tool, *inspection_tools(settings, db)], port=port)

@@ -34,6 +34,13 @@ OUT_OF_SIGHT_M = -100.0  # where the drawn station keeps the object, whose pose 
 CameraSource = Callable[[], dict[str, CameraFrame]]
 
 
+def connect(scenario: Scenario, lcm_url: str, suffix: str = "", speed_fraction: float = 0.5) -> LcmStation:
+    """The station of the drivers on `lcm_url`: a bus, the arm and gripper clients, waiting for each status in real
+    time."""
+    lcm = DrakeLcm(lcm_url)
+    return LcmStation(scenario, lcm, IiwaArm(lcm, speed_fraction, suffix), WsgGripper(lcm, suffix))
+
+
 class LcmStation:
     """The arm and gripper of a real (or simulated-driver) setup, stepped at the controller's rate.
 
