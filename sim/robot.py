@@ -3,7 +3,7 @@
 
 Both hold a built station (`station`, and `context` with the robot's measured state in its plant, for drawing), the
 controller's clamps and rate, and the latest setpoint. Only a simulation places the object (`reset`) and pushes it
-(`set_object_wrench`); `simulated` says which one it is.
+(`set_object_wrench`); `simulated` says which one it is. Only the real one faults (`fault`, cleared by `rearm`).
 """
 
 from __future__ import annotations
@@ -34,6 +34,11 @@ class Robot(Protocol):
     width_cmd: float
     simulated: bool
 
+    @property
+    def fault(self) -> str | None:
+        """Why the robot is not being commanded (the real one: a stale status, a torque), until `rearm()`."""
+        ...
+
     def reset(self, config: ObjectConfig) -> Observation: ...
 
     def hand_pose(self) -> RigidTransform: ...
@@ -47,5 +52,7 @@ class Robot(Protocol):
     def observe(self, render: bool = True) -> Observation: ...
 
     def set_object_wrench(self, wrench_W: np.ndarray) -> None: ...
+
+    def rearm(self) -> None: ...
 
     def close(self) -> None: ...

@@ -60,6 +60,10 @@ class StationSim:
     """Owns a station diagram, its simulator and context (a `sim.robot.Robot`, as the real station over LCM is)."""
 
     simulated = True
+    fault: str | None = None  # a simulation never faults
+
+    def rearm(self) -> None:
+        """Nothing to re-arm in a simulation."""
 
     def __init__(self, scenario: Scenario, parallel_render: bool = False) -> None:
         """With `parallel_render`, cameras render in one process each (sim/render_pool.py), beside physics."""

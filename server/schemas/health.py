@@ -16,6 +16,10 @@ class ViserHealth(BaseModel):
     )
     error: str | None = Field(default=None, description="Why it last exited (its exit code and error), if it did.")
     restarts: int = Field(default=0, description="How many times it was started again.")
+    robot_fault: str | None = Field(
+        default=None,
+        description="Why the real robot (VMC_ROBOT=lcm) is not being commanded, until it is re-armed in the app.",
+    )
 
 
 class HealthPublic(BaseModel):

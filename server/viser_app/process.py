@@ -7,6 +7,7 @@ the restarted app recovers it at start (server/startup.py), so the frames alread
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -38,6 +39,9 @@ MAX_START_FAILURES = 5  # exits in a row, each before the child stayed up MAX_RE
 STDERR_LINES_KEPT = 40
 MAX_ERROR_CHARS = 1000
 DEFAULT_TASK = "reach_tr"
+# What the app's teleop logs when the real robot faults and when it is re-armed; `vmc serve` follows them for /health.
+ROBOT_FAULT = "robot fault: "
+ROBOT_REARMED = "robot re-armed"
 
 
 class ViserPortBusyError(RuntimeError):
@@ -152,6 +156,7 @@ class ViserState:
     status: Literal["running", "restarting", "failed"]
     error: str | None = None  # why it last exited, from its exit code and the end of its stderr
     restarts: int = 0
+    robot_fault: str | None = None  # the real robot's fault, as the app's teleop last logged it
 
 
 _supervised: ViserProcess | None = None  # the one viser child this process supervises (`vmc serve`), if any
@@ -191,10 +196,18 @@ class ViserProcess:
         )
         self._stderr_tail = deque(maxlen=STDERR_LINES_KEPT)
         self._reader = threading.Thread(
-            target=_forward_stderr, args=(proc, self._stderr_tail), name="viser-stderr", daemon=True
+            target=_forward_stderr, args=(proc, self._stderr_tail, self._on_line), name="viser-stderr", daemon=True
         )
         self._reader.start()
         return proc
+
+    def _on_line(self, line: str) -> None:
+        """Follow the robot's fault in the app's log (`robot fault: ...`, `robot re-armed`)."""
+        if ROBOT_FAULT in line:
+            fault = line.split(ROBOT_FAULT, 1)[1].strip()
+            self.state = dataclasses.replace(self.state, robot_fault=fault)
+        elif ROBOT_REARMED in line:
+            self.state = dataclasses.replace(self.state, robot_fault=None)
 
     def start(self) -> None:
         global _supervised
@@ -253,8 +266,9 @@ class ViserProcess:
                 self.proc.wait()
 
 
-def _forward_stderr(proc: subprocess.Popen[bytes], tail: deque[str]) -> None:
-    """Copy the child's stderr to ours line by line (its logs stay visible) and keep the last lines."""
+def _forward_stderr(proc: subprocess.Popen[bytes], tail: deque[str], on_line: Callable[[str], None]) -> None:
+    """Copy the child's stderr to ours line by line (its logs stay visible), keep the last lines, and hand each to
+    `on_line`."""
     assert proc.stderr is not None
     for raw in iter(proc.stderr.readline, b""):
         line = raw.decode(errors="replace")
@@ -262,6 +276,7 @@ def _forward_stderr(proc: subprocess.Popen[bytes], tail: deque[str]) -> None:
         sys.stderr.flush()
         if line.strip():
             tail.append(line.rstrip())
+            on_line(line)
     proc.stderr.close()
 
 

@@ -25,8 +25,10 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
 from server.viser_app.drake_geometry import body_poses
+from server.viser_app.process import ROBOT_FAULT, ROBOT_REARMED
 from server.viser_app.recording import RecordingState, TaskChoice, TeleopRecorder
 from sim.disturbances import Push
+from sim.lcm.iiwa_arm import ArmFault
 from sim.objects import object_dimensions
 from sim.robot import Robot
 from sim.scenario import CPU_RESOLUTION, Scenario
@@ -65,6 +67,7 @@ class Snapshot:
     messages: list[str] = field(default_factory=list)
     command_times: list[float] = field(default_factory=list)  # perf_counter of commands this step applied
     geometry_version: int = 0  # bumped when the task (and so the drawn station) changes
+    fault: str | None = None  # why the real robot is not being commanded, until re-armed
 
 
 def teleop_scenario(task: TaskChoice, resolution: tuple[int, int] = CPU_RESOLUTION) -> Scenario:
@@ -230,6 +233,10 @@ class TeleopSession:
     def discard_recording(self, client_id: int) -> bool:
         return self._queue(client_id, self._do_discard)
 
+    def rearm(self, client_id: int) -> bool:
+        """Clear the real robot's fault (its statuses fresh again); the arm holds where it is."""
+        return self._queue(client_id, self._do_rearm)
+
     # -- the loop's work -------------------------------------------------------------------------------------
     def _sample_config(self) -> ObjectConfig:
         if not self.sim.simulated:  # the operator places the real object; its placement is not measured
@@ -331,6 +338,20 @@ class TeleopSession:
             "pushes": [{"start_s": p.start_s, "force_W": p.force_W.tolist()} for p in self._pushes],
         }
 
+    def _do_rearm(self) -> str:
+        if self.sim.fault is None:
+            return "nothing to re-arm"
+        self.sim.rearm()  # ArmFault, shown as the command's error, when the robot still cannot be commanded
+        X = self.sim.hand_pose()
+        with self._lock:
+            self._X_cmd, self._target, self._width_target = X, X, self.sim.width_cmd
+            self._target_source = None
+            self._target_version += 1
+            self._holding = True
+        self._X_hold, self._width_hold = X, self.sim.width_cmd
+        log.info(ROBOT_REARMED)
+        return "re-armed"
+
     def _do_discard(self) -> str:
         if self.recorder is None or self.recorder.state is RecordingState.idle:
             return "nothing to discard"
@@ -365,15 +386,27 @@ class TeleopSession:
                 (self._X_hold, self._width_hold) if self._holding else (self._target, self._width_target)
             )
             command_times, self._command_times = self._command_times, []
-        clamped = self.sim.command_setpoint(X_goal, width_goal)
-        with self._lock:
-            self._X_cmd = self.sim.X_WE_cmd
-        obs = self._obs
-        if self.recorder is not None and self.recorder.state is RecordingState.recording:
-            self.recorder.append(obs, self.sim.X_WE_cmd, self.sim.width_cmd)
-        self._advance()
+        clamped = self._command(X_goal, width_goal, messages)
         self._obs = self.sim.observe(render=True)
         return self._snapshot(clamped, messages, command_times)
+
+    def _command(self, X_goal: RigidTransform, width_goal: float, messages: list[str]) -> bool:
+        """Command the setpoint, record the step, advance; while the robot is faulted, nothing is commanded (the
+        drivers hold the last command) and nothing is recorded."""
+        if self.sim.fault is not None:
+            return False
+        try:
+            clamped = self.sim.command_setpoint(X_goal, width_goal)
+            with self._lock:
+                self._X_cmd = self.sim.X_WE_cmd
+            if self.recorder is not None and self.recorder.state is RecordingState.recording:
+                self.recorder.append(self._obs, self.sim.X_WE_cmd, self.sim.width_cmd)
+            self._advance()
+        except ArmFault as fault:
+            log.error("%s%s", ROBOT_FAULT, fault)  # `vmc serve` follows this line for /api/v1/health
+            messages.append(f"robot fault: {fault}: re-arm when it is safe")
+            return False
+        return clamped
 
     def _advance(self) -> None:
         push, self._push_next = self._push_next, None
@@ -415,6 +448,7 @@ class TeleopSession:
             messages=messages,
             command_times=command_times,
             geometry_version=self._geometry_version,
+            fault=self.sim.fault,
         )
 
     def close(self) -> None:

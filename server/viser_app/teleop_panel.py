@@ -64,6 +64,11 @@ class TeleopPanel:
         self.status = gui.add_markdown("connecting ...")
         self.take = gui.add_button("take control", color="orange", hint="become the one client that moves the arm")
         self.take.on_click(_by_user(lambda: session.take_control(me)))
+        self.rearm = gui.add_button(
+            "re-arm the robot", color="red", hint="clear the fault once the robot is safe", visible=False
+        )
+        self.rearm.on_click(_by_user(lambda: session.rearm(me)))
+        self._controls.append(self.rearm)
 
         with gui.add_folder("Task and configuration"):
             self.task = gui.add_dropdown("task", tuple(task_names), initial_value=session.task.name)
@@ -155,11 +160,13 @@ class TeleopPanel:
         p = s.X_WE[:3, 3]
         yaw = np.rad2deg(np.arctan2(s.X_WE[1, 0], s.X_WE[0, 0]))
         state = "holding still" if s.holding else ("moving (clamped)" if s.clamped else "moving")
+        fault = f"  \n**robot fault: {s.fault}** (nothing is commanded until re-armed)" if s.fault else ""
         self.status.content = (
             f"**{s.task}** · t {s.time_s:.1f} s · controlled by **{who}**  \n"
             f"hand x {p[0]:.3f} y {p[1]:.3f} z {p[2]:.3f} m, yaw {yaw:+.1f} deg · "
-            f"gripper {s.gripper_width_m * 1000:.0f} mm · {state}"
+            f"gripper {s.gripper_width_m * 1000:.0f} mm · {state}{fault}"
         )
+        self.rearm.visible = s.fault is not None
         c = s.object_config
         for handle, value in ((self.x, c.x), (self.y, c.y), (self.yaw, c.yaw_deg)):
             if abs(handle.value - value) > 1e-9:

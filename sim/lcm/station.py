@@ -110,6 +110,23 @@ class LcmStation:
         operator put the object, for the record)."""
         return self.start()
 
+    @property
+    def fault(self) -> str | None:
+        """Why the arm or the gripper is not being commanded (until `rearm`), or None."""
+        return self.arm.fault or self.gripper.fault
+
+    def rearm(self) -> None:
+        """Clear the faults once both statuses are fresh again; the setpoint and the IK start from where the robot
+        is now. ArmFault when it cannot be re-armed yet."""
+        self.arm.rearm()
+        self.gripper.rearm()
+        q = self.arm.measured
+        self._ik.SetPositions(self._ik_context, q)
+        self._q_target = q
+        X_WE = self.hand_pose()
+        self.X_WE_cmd, self._ramp_from, self._ramp_t0 = X_WE, X_WE, self.time_s
+        self.width_cmd = self.gripper.width_m
+
     def set_object_wrench(self, wrench_W: np.ndarray) -> None:
         if np.any(np.asarray(wrench_W) != 0.0):
             raise SimulationOnlyError("pushes exist only in the simulation: push the real object by hand")

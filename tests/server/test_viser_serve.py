@@ -120,7 +120,7 @@ def test_a_viser_app_that_keeps_failing_at_start_is_given_up(tmp_path: Path, tak
         with TestClient(create_app(settings)) as client:
             body = client.get("/api/v1/health").json()
         assert body["viser_url"] is None
-        assert body["viser"] == {"status": "failed", "error": viser.state.error, "restarts": 2}
+        assert body["viser"] == {"status": "failed", "error": viser.state.error, "restarts": 2, "robot_fault": None}
     finally:
         viser.stop()
     assert supervised_viser() is None

@@ -1,6 +1,7 @@
 """Teleoperation and recording on the real station over LCM, against the simulated drivers in this process
 (`memq://`): the session drives `LcmStation` as it drives the simulation; the recorded episode has the robot's
-frames and no ground truth; what only a simulation can do is refused with a message."""
+frames and no ground truth; what only a simulation can do is refused with a message; a fault stops commanding
+until re-armed, and `vmc serve` follows it for /api/v1/health."""
 
 from __future__ import annotations
 
@@ -55,8 +56,12 @@ class Drivers:
 
 
 @pytest.fixture
-def session(settings: Settings, db: Database) -> Iterator[TeleopSession]:
-    drivers = Drivers()
+def drivers() -> Drivers:
+    return Drivers()
+
+
+@pytest.fixture
+def session(settings: Settings, db: Database, drivers: Drivers) -> Iterator[TeleopSession]:
     recorder = TeleopRecorder(db, settings.data_dir)
     s = TeleopSession(load_tasks(db), "push_plate", recorder=recorder, hold_after_s=60.0, make_robot=drivers.station)
     s.take_control(ME)
@@ -98,3 +103,39 @@ def test_what_only_a_simulation_does_is_refused_with_a_message(session: TeleopSe
     assert "pushes exist only in the simulation" in " ".join(session.tick().messages)
     before = session.tick().object_config
     assert before.x == 0.0 and before.y == 0.0  # the real object's placement is not measured
+
+
+def test_a_stale_status_faults_the_session_until_it_is_rearmed(session: TeleopSession, drivers: Drivers) -> None:
+    station = session.sim
+    assert isinstance(station, LcmStation)
+    session.tick()
+    assert station.arm.fault is None
+    assert drivers.arm_driver is not None
+    drivers.arm_driver.stall(0.2)  # a cable pulled for 200 ms
+    session.jog(ME, dp_W=(0.01, 0.0, 0.0))
+    snapshot = session.tick()
+    assert snapshot.fault is not None and "ms old" in snapshot.fault
+    assert any(m.startswith("robot fault:") for m in snapshot.messages)
+    for _ in range(3):  # nothing is commanded while faulted; the session keeps publishing what it measures
+        assert session.tick().fault is not None
+    for _ in range(round(0.25 / rules.STATUS_PERIOD_S)):  # the stall ends: statuses again, the fault stays
+        drivers.next_cycle()
+    assert session.tick().fault is not None
+    session.rearm(ME)
+    snapshot = session.tick()
+    assert snapshot.fault is None and "re-armed" in snapshot.messages
+    before = snapshot.X_WE[0, 3]
+    for _ in range(3):
+        session.jog(ME, dp_W=(0.01, 0.0, 0.0))
+        snapshot = session.tick()
+    assert snapshot.X_WE[0, 3] - before > 0.015  # commanded again
+
+
+def test_vmc_serve_follows_the_robot_fault_for_health(settings: Settings) -> None:
+    from server.viser_app.process import ROBOT_FAULT, ROBOT_REARMED, ViserProcess
+
+    supervisor = ViserProcess(settings)
+    supervisor._on_line(f"2026-12-23 20:00:00,000 ERROR vmc.teleop {ROBOT_FAULT}status 62 ms old: stopped commanding")
+    assert supervisor.state.robot_fault == "status 62 ms old: stopped commanding"
+    supervisor._on_line(f"2026-12-23 20:00:01,000 INFO vmc.teleop {ROBOT_REARMED}")
+    assert supervisor.state.robot_fault is None

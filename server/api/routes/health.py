@@ -39,7 +39,7 @@ def viser_health(port: int) -> ViserHealth:
     state = supervised_viser()
     if state is None:
         return ViserHealth(status="not_supervised")
-    return ViserHealth(status=state.status, error=state.error, restarts=state.restarts)
+    return ViserHealth(status=state.status, error=state.error, restarts=state.restarts, robot_fault=state.robot_fault)
 
 
 def viser_url(port: int, request: Request) -> str | None:
