@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -13,6 +13,7 @@ from playwright.sync_api import Browser, Page
 
 from tests.browser.conftest import ACTION_TIMEOUT_MS, LiveServer, screenshot, start_server, stop_server
 from tests.server.test_serve import free_port
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -56,17 +57,6 @@ def hand(page: Page) -> tuple[float, float, float]:
     match = HAND.search(text)
     assert match, text
     return float(match[1]), float(match[2]), float(match[3])
-
-
-def wait_for(
-    check: Callable[[], bool], what: str, timeout_s: float = 120.0, shown: Callable[[], str] | None = None
-) -> None:
-    """Poll `check`; on timeout say what the page showed (`shown`)."""
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}" + (f"; the page showed: {shown()!r}" if shown else ""))
-        time.sleep(0.2)
 
 
 def button(page: Page, name: str) -> object:

@@ -12,8 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -31,6 +30,7 @@ from server.settings import Settings
 from server.viser_app.app import ViserApp
 from tests.server.test_serve import free_port
 from tests.server.test_viser_explorer import SocketClient
+from tests.waiting import wait_for
 
 TOKEN = "hostile-probe-token"
 
@@ -149,13 +149,6 @@ def report_camera(ws: websockets.sync.connection.Connection) -> None:
         "up_direction": [0.0, 0.0, 1.0],
     }
     ws.send(msgspec.msgpack.encode(camera))
-
-
-def wait_for(check: Callable[[], bool], what: str, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
 
 
 def test_the_viser_websocket_refuses_other_sites_and_admits_its_own_page(viser_app: tuple[ViserApp, Attached]) -> None:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 
 import pytest
@@ -20,6 +19,7 @@ from server.schemas.jobs import JobCreate
 from server.services import jobs, workers
 from server.settings import Settings
 from tests.conftest import worker_env
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -55,15 +55,6 @@ def queue(db: Database, needs: str, count: int) -> list[int]:
     return ids
 
 
-def wait_until(predicate: object, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():  # type: ignore[operator]
-            return
-        time.sleep(0.1)
-    raise AssertionError("condition not reached in time")
-
-
 @pytest.mark.parametrize("database_url", ["postgresql"], indirect=True)
 def test_each_job_runs_once_on_a_machine_that_offers_what_it_needs(
     db: Database, settings: Settings, machines: dict[str, subprocess.Popen[bytes]]
@@ -78,7 +69,7 @@ def test_each_job_runs_once_on_a_machine_that_offers_what_it_needs(
             statuses = s.scalars(select(Job.status).where(Job.id.in_(training + rollouts + anywhere))).all()
         return all(status.finished for status in statuses)
 
-    wait_until(finished)
+    wait_for(finished)
     with db.read() as s:
         names = {w.pid: w.name for w in s.scalars(select(WorkerProcess))}
         ran = {j.id: j for j in s.scalars(select(Job))}

@@ -13,6 +13,7 @@ from server.queue.worker import Worker
 from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.settings import Settings
+from tests.waiting import wait_for
 
 
 def submit(db: Database, **body: object) -> int:
@@ -23,15 +24,6 @@ def submit(db: Database, **body: object) -> int:
 def status_of(db: Database, job_id: int) -> Job:
     with db.read() as s:
         return jobs.get(s, job_id)
-
-
-def wait_for(predicate: object, timeout_s: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():  # type: ignore[operator]
-            return
-        time.sleep(0.05)
-    raise AssertionError("condition not reached in time")
 
 
 def test_higher_priority_first_then_oldest(db: Database) -> None:

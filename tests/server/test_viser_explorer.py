@@ -7,8 +7,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from functools import partial
 from typing import Any
 
@@ -31,6 +30,7 @@ from server.viser_app.image_board import pixel_point_W
 from server.viser_app.inspection import inspection_tools
 from tests.conftest import worker_env
 from tests.server.test_serve import free_port
+from tests.waiting import wait_for
 
 
 @pytest.fixture(scope="module")
@@ -100,13 +100,6 @@ class SocketClient:
 
     def close(self) -> None:
         self.ws.close()
-
-
-def wait_for(check: Callable[[], bool], what: str, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ import os
 import signal
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ from server.settings import Settings
 from server.viser_app.process import ViserProcess, supervised_viser
 from tests.browser.conftest import start_server, stop_server
 from tests.server.test_serve import children_of, free_port
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -40,13 +41,6 @@ def viser_answers(url: str) -> bool:
         return httpx.get(url, timeout=2).status_code == 200
     except httpx.TransportError:
         return False
-
-
-def wait_for(check: Callable[[], bool], what: str, timeout_s: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not check():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.3)
 
 
 def test_a_crashed_viser_app_leaves_the_api_up_and_comes_back(tmp_path: Path) -> None:

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from datetime import timedelta
@@ -23,6 +22,7 @@ from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.settings import Settings
 from tests.conftest import worker_env
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -79,15 +79,6 @@ def metric_points(db: Database, job_id: int) -> list[tuple[int, float]]:
         return [(m.step, m.value) for m in rows]
 
 
-def wait_until(predicate: object, timeout_s: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():  # type: ignore[operator]
-            return
-        time.sleep(0.1)
-    raise AssertionError("condition not reached in time")
-
-
 def test_four_workers_run_two_hundred_jobs_exactly_once(db: Database, settings: Settings, workers: Workers) -> None:
     ids = submit(db, 200, config={"steps": 1})
     for _ in range(4):
@@ -98,7 +89,7 @@ def test_four_workers_run_two_hundred_jobs_exactly_once(db: Database, settings: 
             statuses = s.scalars(select(Job.status).where(Job.id.in_(ids))).all()
         return all(st.finished for st in statuses)
 
-    wait_until(all_done, timeout_s=300)
+    wait_for(all_done, timeout_s=300)
     with db.read() as s:
         rows = s.scalars(select(Job).where(Job.id.in_(ids))).all()
     assert Counter(r.status for r in rows) == {JobStatus.succeeded: 200}
@@ -115,12 +106,12 @@ def test_sigkilled_worker_job_is_finished_by_another_from_its_checkpoint(
 ) -> None:
     [job_id] = submit(db, config={"steps": 40, "step_seconds": 0.1}, max_attempts=3)
     victim = workers.start()
-    wait_until(lambda: get(db, job_id).progress >= 0.25)
+    wait_for(lambda: get(db, job_id).progress >= 0.25)
     victim.send_signal(signal.SIGKILL)
     victim.wait(timeout=10)
     assert get(db, job_id).status is JobStatus.running  # nobody knows yet: the lease has to expire
     workers.start()
-    wait_until(lambda: get(db, job_id).status.finished)
+    wait_for(lambda: get(db, job_id).status.finished)
     job = get(db, job_id)
     assert job.status is JobStatus.succeeded
     assert job.attempts == 2
@@ -135,12 +126,12 @@ def test_a_job_resumed_after_sigkill_stores_each_steps_metric_once(
     # No checkpoint before step 30, well after the kill: the second attempt repeats every step the first stored.
     [job_id] = submit(db, config={"steps": 60, "step_seconds": 0.1, "checkpoint_every": 30}, max_attempts=3)
     victim = workers.start()
-    wait_until(lambda: get(db, job_id).progress >= 0.2)
+    wait_for(lambda: get(db, job_id).progress >= 0.2)
     victim.send_signal(signal.SIGKILL)
     victim.wait(timeout=10)
     assert metric_points(db, job_id), "the first attempt stored no points before it was killed"
     workers.start()
-    wait_until(lambda: get(db, job_id).status.finished)
+    wait_for(lambda: get(db, job_id).status.finished)
     job = get(db, job_id)
     assert job.status is JobStatus.succeeded and job.attempts == 2
     assert metric_points(db, job_id) == [(step, float(step + 1)) for step in range(60)]
@@ -151,13 +142,13 @@ def test_sigterm_releases_the_job_and_another_worker_resumes_it(
 ) -> None:
     [job_id] = submit(db, config={"steps": 40, "step_seconds": 0.1, "checkpoint_every": 1000})
     first = workers.start()
-    wait_until(lambda: get(db, job_id).progress >= 0.2)
+    wait_for(lambda: get(db, job_id).progress >= 0.2)
     first.send_signal(signal.SIGTERM)
     assert first.wait(timeout=30) == 0
     job = get(db, job_id)
     assert job.status is JobStatus.queued and job.attempts == 0
     workers.start()
-    wait_until(lambda: get(db, job_id).status.finished)
+    wait_for(lambda: get(db, job_id).status.finished)
     job = get(db, job_id)
     assert job.status is JobStatus.succeeded and job.attempts == 1
     assert job.result is not None and job.result["resumed_from"] >= 8
@@ -166,13 +157,13 @@ def test_sigterm_releases_the_job_and_another_worker_resumes_it(
 def test_cancelling_a_running_job_in_a_worker_process(db: Database, workers: Workers) -> None:
     [long_job] = submit(db, config={"steps": 100000, "step_seconds": 0.01})
     workers.start()
-    wait_until(lambda: get(db, long_job).status is JobStatus.running)
+    wait_for(lambda: get(db, long_job).status is JobStatus.running)
     with db.write() as s:
         jobs.cancel(s, long_job)
-    wait_until(lambda: get(db, long_job).status.finished, timeout_s=60)
+    wait_for(lambda: get(db, long_job).status.finished, timeout_s=60)
     assert get(db, long_job).status is JobStatus.cancelled
     [next_job] = submit(db, config={"steps": 2})
-    wait_until(lambda: get(db, next_job).status.finished, timeout_s=60)
+    wait_for(lambda: get(db, next_job).status.finished, timeout_s=60)
     assert get(db, next_job).status is JobStatus.succeeded
 
 
@@ -206,10 +197,10 @@ def orphan_the_worker_running(db: Database, settings: Settings, job_id: int, sta
     assert parent.stdout is not None
     worker_pid = int(parent.stdout.readline())
     try:
-        wait_until(lambda: started(get(db, job_id)))
+        wait_for(lambda: started(get(db, job_id)))
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout=10)
-        wait_until(lambda: not running(worker_pid), timeout_s=60)
+        wait_for(lambda: not running(worker_pid), timeout_s=60)
     finally:
         if running(worker_pid):
             os.kill(worker_pid, signal.SIGKILL)
@@ -232,7 +223,7 @@ def test_a_worker_whose_vmc_serve_is_sigkilled_releases_its_job_and_exits(
     log = (settings.data_dir / "jobs" / str(job_id) / "log.txt").read_text()
     assert "released: vmc serve is gone" in log
     workers.start()  # another worker resumes it from the checkpoint saved on the way out
-    wait_until(lambda: get(db, job_id).status.finished)
+    wait_for(lambda: get(db, job_id).status.finished)
     job = get(db, job_id)
     assert job.status is JobStatus.succeeded and job.attempts == 1
     assert job.result is not None and job.result["resumed_from"] >= 10
