@@ -13,7 +13,8 @@ import viser
 from server.viser_app.drake_geometry import BodyGeometry, station_geometry
 from server.viser_app.recording import RecordingState
 from server.viser_app.scene import StationScene, rigid_transform
-from server.viser_app.teleop import Snapshot, TeleopLoop, TeleopSession
+from server.viser_app.teleop import Snapshot, TeleopSession
+from server.viser_app.teleop_loop import TeleopLoop
 from server.viser_app.teleop_panel import TeleopPanel
 from sim.station import CameraSpec
 

@@ -7,15 +7,15 @@ from pathlib import Path
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import MetaData, Table, delete, func, insert, inspect, select, text
+from sqlalchemy import delete, func, inspect, select, text
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
 
 import server.db.models  # noqa: F401
 from server.db.base import Base
 from server.db.engine import Database
 from server.db.migrate import current_revision, upgrade
 from server.db.models import Artifact, Job, JobDependency, Task
+from tests.old_rows import old_job
 
 
 def test_models_and_migrations_agree(database_url: str) -> None:
@@ -60,14 +60,6 @@ def test_a_deleted_rows_id_is_never_given_to_a_new_row(db: Database) -> None:
         s.add(new)
         s.flush()
         assert new.id > last
-
-
-def old_job(session: Session) -> int:
-    """A `count` job with only the columns the database has at its revision (the model has more by now); its id."""
-    jobs = Table("jobs", MetaData(), autoload_with=session.connection())
-    values = {"kind": "count", "config": {}, "status": "queued", "priority": 0, "attempts": 0, "max_attempts": 3}
-    values |= {"cancel_requested": False, "progress": 0.0, "message": ""}
-    return int(session.execute(insert(jobs).values(**values).returning(jobs.c.id)).scalar_one())
 
 
 def test_the_sqlite_rebuild_keeps_every_row_and_link_and_stops_reusing_ids(tmp_path: Path) -> None:

@@ -10,11 +10,12 @@ from sqlalchemy.exc import IntegrityError
 
 from server.db.engine import Database
 from server.db.migrate import current_revision, upgrade
-from server.db.models import Job, Metric
+from server.db.models import Metric
 from server.queue import leases
 from server.queue.context import JobContext
 from server.services import jobs
 from server.settings import Settings
+from tests.old_rows import old_job
 from tests.server.test_worker_processes import metric_points, submit
 
 
@@ -61,13 +62,11 @@ def test_the_migration_keeps_the_newest_point_of_each_step_and_refuses_new_dupli
     db = Database.from_url(database_url)
     upgrade(db.engine, "0002")
     with db.write() as s:
-        job, other = Job(kind="count"), Job(kind="count")
-        s.add_all([job, other])
-        s.flush()
-        points = [(job.id, 0, 1.0), (job.id, 1, 2.0), (job.id, 1, 20.0), (job.id, 1, 200.0), (other.id, 1, 5.0)]
+        job, other = old_job(s), old_job(s)
+        points = [(job, 0, 1.0), (job, 1, 2.0), (job, 1, 20.0), (job, 1, 200.0), (other, 1, 5.0)]
         s.add_all(Metric(job_id=j, step=step, name="loss", value=v) for j, step, v in points)
-        s.add(Metric(job_id=job.id, step=1, name="accuracy", value=0.5))
-        ids = (job.id, other.id)
+        s.add(Metric(job_id=job, step=1, name="accuracy", value=0.5))
+        ids = (job, other)
 
     upgrade(db.engine, "0003")
 
