@@ -26,7 +26,20 @@ DEMOS_FLAGS = {
     "render": None,
     "hold_after_done_s": "--hold-after-done",
 }
-DESCRIPTOR_FLAGS = {"task": None, "preset": None, "steps": None, "max_episodes": None, "seed": None, "device": None}
+DESCRIPTOR_FLAGS = {
+    "task": None,
+    "preset": None,
+    "steps": None,
+    "max_episodes": None,
+    "seed": None,
+    "device": None,
+    "batch_size": None,
+    "nproc_per_node": None,
+    "nnodes": None,
+    "master_addr": None,
+    "master_port": None,
+}
+LAUNCH_FLAGS = ("nproc_per_node", "nnodes", "master_addr", "master_port")  # what a machine joining a run needs
 POLICY_FLAGS = {
     "task": None,
     "representation": None,
@@ -59,9 +72,12 @@ def add_model_flags(
     flags: Flags,
     metavars: Mapping[str, str | tuple[str, ...]] | None = None,
 ) -> None:
-    """A flag for each named field of `model`; unset flags stay None, so the model's default applies."""
+    """A flag for each named field of `model` (of its flat form where it has one, `flat_fields()`: a nested
+    config's fields by their own names); unset flags stay None, so the model's default applies."""
+    flat_fields = getattr(model, "flat_fields", None)
+    fields = flat_fields() if callable(flat_fields) else model.model_fields
     for name, flag in flags.items():
-        info = model.model_fields[name]
+        info = fields[name]
         option = flag or "--" + name.replace("_", "-")
         kind = _kind(info.annotation)
         if metavars and name in metavars:

@@ -151,23 +151,45 @@ def _object_members(schema: dict[str, Any], root: dict[str, Any]) -> list[dict[s
     return [m for m in found if m.get("type") == "object" and "properties" in m]
 
 
+def _tags(member: dict[str, Any], tag: str) -> list[Any]:
+    """The values of a discriminated union member's tag field (`kind`: "dd_2d", "dd_3d")."""
+    prop = member.get("properties", {}).get(tag, {})
+    return list(prop.get("enum", [])) or ([prop["const"]] if "const" in prop else [])
+
+
 def field_rows(
-    schema: dict[str, Any], root: dict[str, Any], prefix: str = "", link: Callable[[str], str] | None = None
+    schema: dict[str, Any],
+    root: dict[str, Any],
+    prefix: str = "",
+    link: Callable[[str], str] | None = None,
+    only: tuple[str, list[Any]] | None = None,
 ) -> Iterator[list[str]]:
-    """One row per field (nested objects as dotted names): name, type, default, bounds, description."""
+    """One row per field (nested objects as dotted names): name, type, default, bounds, description. A
+    discriminated union's members follow its row, each field's description led by the tags it belongs to (`only`:
+    the tag field, left out, and the member's tags)."""
     required = set(schema.get("required", []))
     for name, prop in schema.get("properties", {}).items():
+        if only is not None and name == only[0]:
+            continue
         nested = _object_members(prop, root)
         if len(nested) == 1 and "default" not in prop:
             yield from field_rows(nested[0], root, f"{prefix}{name}.", link)
             continue
+        tag = prop.get("discriminator", {}).get("propertyName")
         if name in required:
             default = "required"
+        elif tag and tag in prop.get("default", {}):
+            default = f"{tag} {_code(prop['default'][tag])}"
         elif "default" in prop:
             default = _code(prop["default"])
         else:
             default = "see fields below" if nested else "computed"
         description = prop.get("description") or _resolve(prop, root).get("description", "")
+        if only is not None:
+            description = f"*{', '.join(map(str, only[1]))}*: {description}"
+        if tag:
+            kinds = ", ".join(_code(t) for member in nested for t in _tags(member, tag))
+            description = f"{description} Its `{tag}`: {kinds}; the fields below go with the kinds they name."
         yield [
             f"`{prefix}{name}`",
             _cell(schema_type(prop, link)),
@@ -176,7 +198,8 @@ def field_rows(
             _cell(description),
         ]
         for member in nested if len(nested) > 1 else []:
-            yield from field_rows(member, root, f"{prefix}{name}.", link)
+            inner = (tag, _tags(member, tag)) if tag else None
+            yield from field_rows(member, root, f"{prefix}{name}.", link, inner)
 
 
 FIELD_HEADER = ["field", "type", "default", "bounds", "description"]

@@ -1,4 +1,5 @@
-"""The `train_descriptors` config: which episodes, a preset (cpu / paper) and overrides, the seed.
+"""The `train_descriptors` config: which episodes, a preset (cpu / paper) and overrides, the seed, and how many
+processes on how many machines train it (the same run whatever their number).
 
 `resolve()` fills every preset-dependent field, so the stored config says exactly what ran.
 """
@@ -55,6 +56,26 @@ RowId = Annotated[int, Field(ge=1, le=MAX_ROW_ID)]
 MAX_STEPS = 10_000_000  # optimizer steps (and intervals counted in steps)
 MAX_EPISODES = 100_000
 MAX_SEED = 2**63 - 1
+MAX_BATCH = 4096  # image pairs per step
+MAX_PROCESSES = 1024  # per machine, and machines
+# Fields that say how a run is carried out (where, over how many processes, how often it checkpoints), not what it
+# trains: a run may go on with other values (`resume_job_id`).
+EXECUTION_FIELDS = frozenset(
+    {"device", "nproc_per_node", "nnodes", "master_addr", "master_port", "checkpoint_every", "resume_job_id"}
+)
+
+
+def check_world(batch_size: int, nproc_per_node: int, nnodes: int, master_addr: str | None) -> None:
+    """Each process takes an equal share of the batch; machines beyond the first need the first one's address."""
+    world_size = nproc_per_node * nnodes
+    if batch_size % world_size:
+        raise ValueError(
+            f"batch_size {batch_size} is not divisible by the world size {world_size} (nproc_per_node "
+            f"{nproc_per_node} x nnodes {nnodes}): each process takes batch_size / world size pairs, so give a "
+            f"multiple of {world_size}"
+        )
+    if nnodes > 1 and master_addr is None:
+        raise ValueError(f"nnodes {nnodes} needs master_addr: the address of the job's machine the others reach")
 
 
 def check_stride(output_stride: int | None, stride8: str | None) -> None:
@@ -112,12 +133,49 @@ class DescriptorTrainingConfig(BaseModel):
     eval_pairs: int = Field(default=20, ge=1, le=10_000)
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
     device: DeviceSpec | None = Field(default=None, description=DEVICE_DESCRIPTION)
+    batch_size: int = Field(
+        default=1,
+        ge=1,
+        le=MAX_BATCH,
+        description="Image pairs per optimization step, all processes together (each of the world size's "
+        "processes takes batch_size / world size of them); the step's loss is the mean of the pairs' losses.",
+    )
+    nproc_per_node: int = Field(
+        default=1,
+        ge=1,
+        le=MAX_PROCESSES,
+        description="Training processes on each machine (torchrun's --nproc-per-node), one per GPU; more than "
+        "one process in all trains data-parallel under torch.distributed, rank 0 writing.",
+    )
+    nnodes: int = Field(
+        default=1,
+        ge=1,
+        le=MAX_PROCESSES,
+        description="Machines taking part (torchrun's --nnodes); the job runs on the first (node rank 0) and the "
+        "others join with `vmc train descriptors --node-rank R`.",
+    )
+    master_addr: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=255,
+        pattern=r"^[A-Za-z0-9.:_-]+$",
+        description="Address of the job's machine that the other machines reach (needed with nnodes > 1).",
+    )
+    master_port: int = Field(
+        default=29500, ge=1, le=65535, description="Port of the rendezvous on master_addr (with nnodes > 1)."
+    )
+    resume_job_id: RowId | None = Field(
+        default=None,
+        description="Go on from the newest checkpoint of this train_descriptors job: the same run (config) trained "
+        "with any number of processes, say one cut short. Later attempts of this job resume from their own.",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> DescriptorTrainingConfig:
         for name, value in self._from_preset().items():  # resolved here, so a stored config says what ran
             setattr(self, name, value)
         check_stride(self.output_stride, self.stride8)
+        check_world(self.batch_size, self.nproc_per_node, self.nnodes, self.master_addr)
         # A crop larger than the images is refused where pairs are built (ml/correspondence/pairs), not here:
         # configs stored beside trained models must keep loading.
         return self
@@ -149,6 +207,11 @@ class DescriptorTrainingConfig(BaseModel):
             stride8=r.stride8 or "dilated",
             pretrained=r.pretrained,
         )
+
+    @property
+    def world_size(self) -> int:
+        """How many training processes take part: nproc_per_node on each of nnodes machines."""
+        return self.nproc_per_node * self.nnodes
 
     @property
     def size(self) -> tuple[int, int]:

@@ -1,19 +1,22 @@
 """Train dense descriptors on demonstrations (pixelwise contrastive loss), checkpoint, resume, evaluate.
 
-The function is independent of the job queue: callers pass callbacks for metrics, checkpoints and stopping. The
-network trains on one device (`ml.device`): pairs are sampled on the CPU and copied there, the forward pass runs
-under that device's autocast, the loss in float32.
+The functions are independent of the job queue: callers pass callbacks for metrics, checkpoints and stopping. A
+step takes `batch_size` image pairs, each drawn from streams of its own (`pair_streams`), and minimizes the mean of
+their losses. The network trains on one device (`ml.device`): pairs are sampled on the CPU and copied there, the
+forward pass runs under that device's autocast, the loss in float32. Run as one rank of several
+(`ml.descriptors.distributed`), it takes its share of each batch and DDP averages the gradients.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from ml.correspondence.loss import ContrastiveLossConfig, LossTerms, NonMatches, PixelPairs, pixelwise_contrastive_loss
 from ml.correspondence.pairs import CorrespondencePairs, TrainingPair
@@ -22,6 +25,7 @@ from ml.descriptors.model import DescriptorModel, save_descriptor_model
 from ml.descriptors.network import DenseDescriptorNet
 from ml.descriptors.quality import cdf_plot_png, cross_episode_case, cross_view_case
 from ml.device import autocast, module_device, prepare_module, resolve, to_device
+from ml.distributed import BatchNormStatistics, RankGroup, accumulating, batch_mean, data_parallel
 from ml.frames import FrameImages, load_frame, open_episode
 from ml.training_loop import Optimization, TrainingHooks, run_steps
 
@@ -65,46 +69,107 @@ def pair_on(pair: TrainingPair, device: torch.device) -> TrainingPair:
     )
 
 
+def pair_streams(seed: int, step: int, index: int) -> tuple[np.random.Generator, torch.Generator]:
+    """The random streams the `index`-th pair of step `step` is drawn from: made from the run's seed and the
+    pair's place alone, so whichever rank draws it (or one process drawing the whole batch) gets the same pair,
+    and a run resumed at a step draws what it would have drawn."""
+    rng = np.random.default_rng([seed, step, index, 0])
+    torch_seed = int(np.random.SeedSequence([seed, step, index, 1]).generate_state(1, np.uint64)[0])
+    return rng, torch.Generator().manual_seed(torch_seed)
+
+
+def draw_pair(pairs: CorrespondencePairs, seed: int, step: int, index: int) -> TrainingPair:
+    """The `index`-th training pair of step `step` (draws again from its streams where a draw finds no matches)."""
+    rng, generator = pair_streams(seed, step, index)
+    pair = None
+    while pair is None:
+        pair = pairs.sample(rng, generator)
+    return pair
+
+
+def pair_loss(model: nn.Module, pair: TrainingPair, loss_config: ContrastiveLossConfig) -> LossTerms:
+    """The contrastive loss of one image pair on the network's device: both images forwarded together (under the
+    device's autocast; a DDP-wrapped network too), the loss in float32."""
+    device = module_device(model)
+    pair = pair_on(pair, device)
+    with autocast(device):
+        des = model(torch.stack([pair.image_a, pair.image_b]))
+    des = des.float()
+    return pixelwise_contrastive_loss(
+        des[0], des[1], PixelPairs(pair.uv_a, pair.uv_b), pair.non_match_masked, pair.non_match_background, loss_config
+    )
+
+
 def training_step(
     net: DenseDescriptorNet, optimizer: torch.optim.Optimizer, pair: TrainingPair, loss_config: ContrastiveLossConfig
 ) -> LossTerms:
-    """One optimization step on one image pair, on the network's device: forward both images (under the device's
-    autocast), contrastive loss in float32, backward, update."""
-    device = module_device(net)
-    pair = pair_on(pair, device)
-    with autocast(device):
-        des = net(torch.stack([pair.image_a, pair.image_b]))
-    des = des.float()
-    terms = pixelwise_contrastive_loss(
-        des[0], des[1], PixelPairs(pair.uv_a, pair.uv_b), pair.non_match_masked, pair.non_match_background, loss_config
-    )
+    """One optimization step on one image pair: `pair_loss`, backward, update."""
+    terms = pair_loss(net, pair, loss_config)
     optimizer.zero_grad(set_to_none=True)
     terms.total.backward()
     optimizer.step()
     return terms
 
 
-def train_descriptors(
+def batch_step(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    pairs: Sequence[TrainingPair],
+    loss_config: ContrastiveLossConfig,
+) -> list[dict[str, float]]:
+    """One optimization step on this rank's pairs of a batch; the logs of each pair.
+
+    Each pair is forwarded on its own (its BatchNorm statistics are its two images', however the batch is split)
+    and backpropagated with its loss over the number of pairs, so the gradient is that of the mean loss; under DDP
+    the last backward averages it over the ranks, which makes it the mean over the global batch.
+    """
+    optimizer.zero_grad(set_to_none=True)
+    logs = []
+    for n, pair in enumerate(pairs):
+        with accumulating(model, last=n == len(pairs) - 1):
+            terms = pair_loss(model, pair, loss_config)
+            (terms.total / len(pairs)).backward()
+        logs.append(terms.logs())
+    optimizer.step()
+    return logs
+
+
+def check_resume(resume: dict[str, Any] | None, config: DescriptorTrainingConfig) -> None:
+    """A checkpoint continues only the run with its global batch (checkpoints before batches had one pair)."""
+    if resume is not None and int(resume.get("batch_size", 1)) != config.batch_size:
+        raise ValueError(
+            f"the checkpoint at step {resume['step']} was trained with batch_size {resume.get('batch_size', 1)}; "
+            f"this run asks for {config.batch_size}: resume with the same global batch (any world size)"
+        )
+
+
+def fit_descriptor_net(
     config: DescriptorTrainingConfig,
     train_paths: list[Path],
-    eval_paths: list[Path],
-    out_dir: Path,
     resume: dict[str, Any] | None = None,
     hooks: TrainingHooks | None = None,
     device: str | torch.device | None = None,
-) -> dict[str, Any]:
-    """Train on `device` (default: the config's, auto when it names none), save the model to
-    `out_dir/descriptor_model.pt`, evaluate; returns the summary."""
+    group: RankGroup | None = None,
+) -> tuple[DenseDescriptorNet, CorrespondencePairs]:
+    """Optimize a descriptor network on pairs of `train_paths`; the trained network and the pair sampler.
+
+    Alone on `device` (default: the config's, auto when it names none), or as one rank of `group` (on its device),
+    taking its share of every step's batch. The checkpoints hold the step and the global batch, nothing of the
+    world size: a run resumes from one with any number of processes.
+    """
     hooks = hooks or TrainingHooks()
     cfg = config.resolve()
-    assert cfg.steps is not None and cfg.matches_per_pair is not None and cfg.lr_decay_every is not None
-    net = prepare_module(_make_net(cfg), resolve(device if device is not None else cfg.device))
+    assert cfg.steps is not None and cfg.lr_decay_every is not None
+    check_resume(resume, cfg)
+    on = group.device if group is not None else resolve(device if device is not None else cfg.device)
+    net = prepare_module(_make_net(cfg), on)
     net.train()
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_decay_every, gamma=cfg.lr_decay)
-    rng = np.random.default_rng(cfg.seed)
-    generator = torch.Generator().manual_seed(cfg.seed)
-    optimization = Optimization({"net": net}, optimizer, schedule, rng, generator)
+    # The pairs draw from their own streams (`pair_streams`); these two stay in the checkpoint's format.
+    rng, generator = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
+    extra = {"batch_size": cfg.batch_size}
+    optimization = Optimization({"net": net}, optimizer, schedule, rng, generator, extra=lambda: dict(extra))
     start = optimization.restore(resume)
     if resume is not None:
         hooks.log(f"resumed descriptor training at step {start}")
@@ -114,16 +179,36 @@ def train_descriptors(
     hooks.log(
         f"loaded {pairs.frame_count} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s"
     )
+    share = group.ranks.share(cfg.batch_size) if group is not None else range(cfg.batch_size)
+    model, statistics = net, None
+    if group is not None and group.ranks.world_size > 1:
+        model, statistics = data_parallel(net, group), BatchNormStatistics(net, group, len(share))
 
     def step(i: int) -> dict[str, float]:
-        pair = None
-        while pair is None:
-            pair = pairs.sample(rng, generator)
-        terms = training_step(net, optimizer, pair, loss_config)
+        batch = [draw_pair(pairs, cfg.seed, i, j) for j in share]
+        if statistics is not None:
+            statistics.before_step()
+        logs = batch_step(model, optimizer, batch, loss_config)
+        if statistics is not None:
+            statistics.after_step()
         schedule.step()
-        return {**terms.logs(), "lr": float(schedule.get_last_lr()[0]), "progress": (i + 1) / cfg.steps}
+        mean = batch_mean(logs, cfg.batch_size, group)
+        return {**mean, "lr": float(schedule.get_last_lr()[0]), "progress": (i + 1) / cfg.steps}
 
     run_steps(optimization, start, cfg.steps, step, hooks, cfg.checkpoint_every)
+    return net, pairs
+
+
+def finish_descriptor_training(
+    net: DenseDescriptorNet,
+    pairs: CorrespondencePairs,
+    config: DescriptorTrainingConfig,
+    eval_paths: list[Path],
+    out_dir: Path,
+    train_episodes: int,
+) -> dict[str, Any]:
+    """Save the trained network as `out_dir/descriptor_model.pt` and evaluate it on `eval_paths`; the summary."""
+    cfg = config.resolve()
     net.eval()
     model = DescriptorModel(net=net, config=cfg, stats=_descriptor_stats(net, pairs))
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -139,11 +224,27 @@ def train_descriptors(
         "steps": cfg.steps,
         "model_path": str(model_path),
         "plot_path": str(plot_path) if plot_path else None,
-        "train_episodes": len(train_paths),
+        "train_episodes": train_episodes,
         "held_out_episodes": len(eval_paths),
         "initialized_from": net.initialized_from,
         "quality": quality,
     }
+
+
+def train_descriptors(
+    config: DescriptorTrainingConfig,
+    train_paths: list[Path],
+    eval_paths: list[Path],
+    out_dir: Path,
+    resume: dict[str, Any] | None = None,
+    hooks: TrainingHooks | None = None,
+    device: str | torch.device | None = None,
+) -> dict[str, Any]:
+    """Train in this process on `device` (default: the config's, auto when it names none), save the model to
+    `out_dir/descriptor_model.pt`, evaluate; returns the summary. (Several processes:
+    `ml.descriptors.distributed.train_descriptors_on_ranks`.)"""
+    net, pairs = fit_descriptor_net(config, train_paths, resume, hooks, device)
+    return finish_descriptor_training(net, pairs, config, eval_paths, out_dir, len(train_paths))
 
 
 @torch.no_grad()

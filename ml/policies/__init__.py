@@ -1,4 +1,5 @@
-"""Visuomotor policies learnt by behaviour cloning: the `train_policy` config (`config`), demonstrations as training
+"""Visuomotor policies learnt by behaviour cloning: the `train_policy` config (`config`) and its representations, each
+with only its own fields (`representation_configs`), demonstrations as training
 data (`data`) and the robot observation and action targets (`targets`), the MLP and LSTM policy networks
 (`networks`), the correspondence function from descriptors to keypoints (`keypoints`) and how well a descriptor set's
 keypoints follow the object (`keypoint_tracking`), one module per input

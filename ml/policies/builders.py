@@ -11,6 +11,8 @@ from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig
 from ml.policies.config import PolicyTrainingConfig
 from ml.policies.data import GT_2D, GT_3D, camera_from_json, camera_to_json
 from ml.policies.networks import LSTMPolicy, MLPPolicy, make_policy_net
+from ml.policies.representation_configs import Autoencoder, EndToEnd, EndToEndResNet, GroundTruth
+from ml.policies.representation_configs import DescriptorKeypoints as DescriptorKeypointsConfig
 from ml.policies.representations import (
     ChannelKeypoints,
     DescriptorKeypoints,
@@ -20,6 +22,7 @@ from ml.policies.representations import (
 )
 from ml.policies.spatial_softmax import SpatialSoftmaxEncoder
 from sim.commands import O_ROBOT_DIM
+from sim.object_points import POINTS_PER_OBJECT
 from sim.station import CameraSpec
 
 E2E_RESNET_CHANNELS = 16  # E2E on the DD architecture: ResNet-34, D = 16 (PAPER)
@@ -48,56 +51,69 @@ def make_representation(
     rep = config.representation
     init: dict[str, Any] = {}
     module: nn.Module
-    if rep in ("gt_3d", "gt_2d"):
-        module = GroundTruthPoints(GT_3D if rep == "gt_3d" else GT_2D, config.keypoints)
-    elif rep in ("dd_2d", "dd_3d"):
-        if descriptor_net is None:
-            raise ValueError(f"{rep} needs a trained descriptor network")
-        init["network"] = descriptor_net.config.model_dump(mode="json")
-        if config.descriptor_mode == "pretrained_channels":
-            module = ChannelKeypoints(descriptor_net)
-        else:
-            if descriptor_set is None:
-                raise ValueError(f"{rep} needs a descriptor set")
-            init["descriptor_set_shape"] = list(descriptor_set.shape)
-            module = _descriptor_keypoints(config, camera, descriptor_net, descriptor_set)
-            if config.second_camera is not None:
-                if second_camera is None or second_descriptor_set is None:
-                    raise ValueError(f"second_camera {config.second_camera!r} needs that camera and its descriptor set")
-                init["second_camera"] = camera_to_json(second_camera)
-                init["second_descriptor_set_shape"] = list(second_descriptor_set.shape)
-                second = _descriptor_keypoints(config, second_camera, descriptor_net, second_descriptor_set)
-                module = TwoCameraKeypoints(module, second)
-    elif rep == "e2e_resnet34":
-        module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("auto")))
-    elif rep == "e2e":
-        module = FeaturePoints(SpatialSoftmaxEncoder(feature_points=config.keypoints), trainable=True)
-    elif rep == "ae":
-        if encoder is None:
-            raise ValueError("ae needs the pre-trained autoencoder's encoder")
-        module = FeaturePoints(encoder, trainable=config.ae_finetune)
-    else:
-        raise ValueError(f"unknown representation {rep!r}")
+    match rep:
+        case GroundTruth():
+            module = GroundTruthPoints(GT_3D if rep.three_d else GT_2D, POINTS_PER_OBJECT)
+        case DescriptorKeypointsConfig():
+            second = (second_camera, second_descriptor_set)
+            module = _descriptor_module(rep, camera, descriptor_net, descriptor_set, second, init)
+        case EndToEndResNet():
+            module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("auto")))
+        case EndToEnd():
+            module = FeaturePoints(SpatialSoftmaxEncoder(feature_points=rep.keypoints), trainable=True)
+        case Autoencoder():
+            if encoder is None:
+                raise ValueError("ae needs the pre-trained autoencoder's encoder")
+            module = FeaturePoints(encoder, trainable=rep.ae_finetune)
     module.init_args = init
     return module
 
 
+def _descriptor_module(
+    rep: DescriptorKeypointsConfig,
+    camera: CameraSpec,
+    descriptor_net: DenseDescriptorNet | None,
+    descriptor_set: torch.Tensor | None,
+    second: tuple[CameraSpec | None, torch.Tensor | None],
+    init: dict[str, Any],
+) -> nn.Module:
+    """dd_2d / dd_3d's module (one camera's keypoints, both cameras', or the network's channels); `second` is the
+    second camera and its descriptor set; what rebuilds the module goes into `init`."""
+    if descriptor_net is None:
+        raise ValueError(f"{rep.kind} needs a trained descriptor network")
+    init["network"] = descriptor_net.config.model_dump(mode="json")
+    if rep.descriptor_mode == "pretrained_channels":
+        return ChannelKeypoints(descriptor_net)
+    if descriptor_set is None:
+        raise ValueError(f"{rep.kind} needs a descriptor set")
+    init["descriptor_set_shape"] = list(descriptor_set.shape)
+    module = _descriptor_keypoints(rep, camera, descriptor_net, descriptor_set)
+    if rep.second_camera is None:
+        return module
+    second_camera, second_descriptor_set = second
+    if second_camera is None or second_descriptor_set is None:
+        raise ValueError(f"second_camera {rep.second_camera!r} needs that camera and its descriptor set")
+    init["second_camera"] = camera_to_json(second_camera)
+    init["second_descriptor_set_shape"] = list(second_descriptor_set.shape)
+    return TwoCameraKeypoints(module, _descriptor_keypoints(rep, second_camera, descriptor_net, second_descriptor_set))
+
+
 def _descriptor_keypoints(
-    config: PolicyTrainingConfig, camera: CameraSpec, net: DenseDescriptorNet, descriptor_set: torch.Tensor
+    rep: DescriptorKeypointsConfig, camera: CameraSpec, net: DenseDescriptorNet, descriptor_set: torch.Tensor
 ) -> DescriptorKeypoints:
-    if config.eta is None:
+    if rep.eta is None:
         raise ValueError("eta is unset: resolve the config first")
     return DescriptorKeypoints(
         descriptor_set,
-        config.eta,
-        config.descriptor_mode,
-        three_d=config.representation == "dd_3d",
+        rep.eta,
+        rep.descriptor_mode,
+        three_d=rep.three_d,
         camera_K=torch.as_tensor(camera.K),
         camera_X_WC=torch.as_tensor(camera.X_WC),
         image_hw=(camera.height, camera.width),
-        net=net if config.descriptor_mode == "dense" else None,
-        resolution=config.descriptor_resolution,
-        exclude_robot=bool(config.exclude_robot),  # None in policies saved before the option
+        net=net if rep.descriptor_mode == "dense" else None,
+        resolution=rep.descriptor_resolution,
+        exclude_robot=bool(rep.exclude_robot),  # None in policies saved before the option
     )
 
 
@@ -116,16 +132,18 @@ def build_policy_parts(
     """Empty modules of the right shapes for a saved policy (its weights are loaded next)."""
     net: DenseDescriptorNet | None = frozen_net
     descriptor_set = None
-    if config.uses_descriptors:
-        if "network" in init and (net is None or config.descriptor_mode in ("dense", "pretrained_channels")):
+    dd = config.descriptor_keypoints
+    if dd is not None:
+        if "network" in init and (net is None or not dd.frozen_descriptors):
             net = DenseDescriptorNet(DescriptorNetConfig.model_validate({**init["network"], "pretrained": "none"}))
         if "descriptor_set_shape" in init:
             descriptor_set = torch.zeros(*init["descriptor_set_shape"])
     second_camera = camera_from_json(init["second_camera"]) if "second_camera" in init else None
     second_set = torch.zeros(*init["second_descriptor_set_shape"]) if "second_descriptor_set_shape" in init else None
-    encoder = SpatialSoftmaxEncoder(feature_points=config.keypoints) if config.representation == "ae" else None
-    if config.representation == "e2e_resnet34":
-        rep: nn.Module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("none")))
+    rep = config.representation
+    encoder = SpatialSoftmaxEncoder(feature_points=rep.keypoints) if isinstance(rep, Autoencoder) else None
+    if isinstance(rep, EndToEndResNet):
+        module: nn.Module = ChannelKeypoints(DenseDescriptorNet(_e2e_resnet_config("none")))
     else:
-        rep = make_representation(config, camera, net, descriptor_set, encoder, second_camera, second_set)
-    return rep, make_net(config, z_dim)
+        module = make_representation(config, camera, net, descriptor_set, encoder, second_camera, second_set)
+    return module, make_net(config, z_dim)

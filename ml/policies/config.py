@@ -5,26 +5,26 @@ Validation fills every preset-dependent field left None (`resolve()`), so a stor
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic.fields import FieldInfo
 
 from ml.descriptors.config import MAX_EPISODES, MAX_SEED, MAX_STEPS, RowId
 from ml.device import DESCRIPTION as DEVICE_DESCRIPTION
 from ml.device import DeviceSpec
-from sim.object_points import POINTS_PER_OBJECT
-from sim.scenario import ImageSize
+from ml.policies.representation_configs import (
+    DEFAULT_KIND,
+    FIELD_OWNERS,
+    KINDS,
+    DescriptorKeypoints,
+    Representation,
+    RepresentationKind,
+    inert_value,
+    nest_flat,
+)
 
-Representation = Literal["gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e", "e2e_resnet34"]
-DescriptorMode = Literal["fixed", "optimize", "dense", "pretrained_channels"]
 PolicyKind = Literal["mlp", "lstm"]
-
-# Representations that need a trained descriptor network.
-DESCRIPTOR_REPRESENTATIONS = frozenset({"dd_2d", "dd_3d"})
-# Representations whose z is 3D points (world frame) rather than 2D image coordinates.
-THREE_D = frozenset({"gt_3d", "dd_3d"})
-# Representations whose encoder sees camera images while the policy trains (slow on a CPU).
-IMAGE_TRAINED = frozenset({"ae", "e2e", "e2e_resnet34"})
 
 PRESETS: dict[str, dict[str, dict[str, object]]] = {
     # A 2-core CPU: fewer steps with a larger learning rate than the paper's, about a minute per gt/dd MLP
@@ -33,12 +33,14 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "cpu": {
         "mlp": {"steps": 20_000, "lr": 1e-3, "lr_decay_every": 5000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 3000, "lr": 2e-3, "lr_decay_every": 1000, "lr_decay": 0.75, "batch_size": 8},
-        # The kernel spans a few cells of the cpu descriptors' stride-4 map, the mask's border cells (object mixed
-        # with table) are left out, and so are the cells that see the robot. dd_2d on reach_tr over three policy
-        # seeds: 71 % pooled (70-72) with these, 63 % without the robot exclusion, 59 % with stride-8 descriptors
-        # at eta 0.2 (there eta 0.02 was an argmax over cells), 30 % with the dilated D = 3 descriptors at eta
-        # 0.02 and no erosion (README, Measured).
-        "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.05, "reference_erosion": 1, "exclude_robot": True},
+        # "representation": for the representations with these fields (dd_2d, dd_3d). The kernel spans a few
+        # cells of the cpu descriptors' stride-4 map, the mask's border cells (object mixed with table) are left out,
+        # and so are the cells that see the robot. dd_2d on reach_tr over three policy seeds: 71 % pooled (70-72)
+        # with these, 63 % without the robot exclusion, 59 % with stride-8 descriptors at eta 0.2 (there eta 0.02
+        # was an argmax over cells), 30 % with the dilated D = 3 descriptors at eta 0.02 and no erosion (README,
+        # Measured).
+        "common": {"action_scale": (100.0, 10.0, 100.0)},
+        "representation": {"eta": 0.05, "reference_erosion": 1, "exclude_robot": True},
     },
     # The paper: MLP RMSProp lr 1e-4 halved every 10k steps, 75k steps, batch 16; LSTM lr 2e-3 x0.75 every 40k,
     # 200k steps. The loss weights are the cpu preset's: the paper's (1 m = 0.1 rad = 1 m) on our 10 Hz per-step
@@ -47,7 +49,8 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "paper": {
         "mlp": {"steps": 75_000, "lr": 1e-4, "lr_decay_every": 10_000, "lr_decay": 0.5, "batch_size": 16},
         "lstm": {"steps": 200_000, "lr": 2e-3, "lr_decay_every": 40_000, "lr_decay": 0.75, "batch_size": 8},
-        "common": {"action_scale": (100.0, 10.0, 100.0), "eta": 0.02, "reference_erosion": 0, "exclude_robot": False},
+        "common": {"action_scale": (100.0, 10.0, 100.0)},
+        "representation": {"eta": 0.02, "reference_erosion": 0, "exclude_robot": False},
     },
 }
 
@@ -71,7 +74,12 @@ class NoiseConfig(BaseModel):
 
 
 class PolicyTrainingConfig(BaseModel):
-    """Everything a policy-training run needs; `None` fields come from the preset."""
+    """Everything a policy-training run needs; `None` fields come from the preset.
+
+    The representation's own fields sit inside it (`{"representation": {"kind": "dd_2d", "eta": 0.05}}`); the flat
+    form of older rows, policy files, flags and API calls (`{"representation": "dd_2d", "eta": 0.05}`) reads the
+    same, and a field of another representation than the one named is refused.
+    """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -81,45 +89,10 @@ class PolicyTrainingConfig(BaseModel):
     max_episodes: int | None = Field(default=None, ge=1, le=MAX_EPISODES)
     demos_job_id: RowId | None = Field(default=None, description="Use the episodes this generate_demos job made.")
     held_out_episodes: int = Field(default=2, ge=0, le=1000, description="Kept out of training for the held-out loss.")
-    representation: Representation = "dd_2d"
-    descriptor_mode: DescriptorMode = Field(default="optimize", description="How dd_2d / dd_3d train.")
-    descriptor_job_id: RowId | None = Field(
-        default=None, description="train_descriptors job whose model to use (default: the task's newest)."
-    )
-    descriptor_set_artifact_id: RowId | None = Field(
-        default=None, description="A picked descriptor set (default: sampled from a reference frame)."
-    )
-    descriptor_resolution: Literal["image", "coarse_x2", "coarse"] = Field(
-        default="coarse",
-        description="Keypoints on the stride-8 descriptor map (as the paper's code), on that map bilinearly "
-        "upsampled to twice its size (finer keypoints for 4 times the pixels), or upsampled to the image (64 times).",
-    )
-    keypoints: int = Field(default=16, ge=1, le=256, description="P, the number of descriptors / feature points.")
-    reference_erosion: int | None = Field(
-        default=None, ge=0, le=16, description="Border cells of the reference mask left out when sampling descriptors."
-    )
-    reference_frame: int = Field(
-        default=0,
-        ge=-100_000,
-        le=100_000,
-        description="Frame of the first training episode the descriptor set is sampled from (-1: the last).",
-    )
-    eta: float | None = Field(default=None, gt=0, description="Kernel width of the correspondence softmax.")
-    exclude_robot: bool | None = Field(
-        default=None,
-        description="Leave the cells that see the robot (from depth and the hand pose) out of the correspondence "
-        "softmax of dd_2d / dd_3d (fixed or optimized descriptor set).",
+    representation: Representation = Field(
+        default=DescriptorKeypoints(), description="The representation z the policy sees, with its own settings."
     )
     camera: str | None = Field(default=None, description="The policy's camera (default: the first).")
-    second_camera: str | None = Field(
-        default=None,
-        description="A second camera for dd_2d / dd_3d with a fixed or optimized descriptor set: the keypoints of "
-        "its own descriptor set (sampled from the same reference frame) follow the first camera's in z.",
-    )
-    image_size: ImageSize | None = Field(
-        default=None,
-        description="(width, height) images are resized to for ae / e2e, 16..4096 each (default: as recorded).",
-    )
     policy: PolicyKind = "mlp"
     mlp_hidden: int = Field(
         default=128,
@@ -144,52 +117,40 @@ class PolicyTrainingConfig(BaseModel):
     )
     sequence_length: int = Field(default=50, ge=2, le=1000, description="Truncated backprop length of the LSTM.")
     grad_clip: float | None = Field(default=None, gt=0, description="Default: 1.0 for the LSTM, none for the MLP.")
-    ae_pretrain_steps: int = Field(default=1500, ge=1, le=MAX_STEPS, description="Autoencoder pre-training steps (ae).")
-    ae_masked: bool = Field(default=False, description="Masked reconstruction (the paper's AE w/ mask).")
-    ae_finetune: bool = Field(default=False, description="Train the autoencoder's encoder with the policy.")
-    int8_copy: bool = Field(
-        default=True,
-        description="Write the int8 copy of a frozen descriptor network beside the policy (for precision int8; "
-        "5-20 s before training starts).",
-    )
     eval_every: int = Field(default=250, ge=1, le=MAX_STEPS, description="Held-out loss every this many steps.")
     checkpoint_every: int = Field(default=500, ge=1, le=MAX_STEPS)
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
     device: DeviceSpec | None = Field(default=None, description=DEVICE_DESCRIPTION)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _nest(cls, data: Any) -> Any:
+        """The flat form as the nested one (see the class docstring)."""
+        if not isinstance(data, dict):
+            return data
+        preset = PRESETS.get(str(data.get("preset", "cpu")), PRESETS["cpu"])["representation"]
+        return nest_flat(data, cls.model_fields, lambda name, value: inert_value(name, value, preset))
+
     @model_validator(mode="after")
     def _check(self) -> PolicyTrainingConfig:
-        if self.descriptor_mode == "pretrained_channels" and self.representation != "dd_2d":
-            raise ValueError("descriptor_mode 'pretrained_channels' goes with representation 'dd_2d'")
-        if self.representation in ("gt_2d", "gt_3d") and self.keypoints != POINTS_PER_OBJECT:
-            raise ValueError(
-                f"{self.representation} uses the {POINTS_PER_OBJECT} object points the demonstrations recorded; "
-                f"keypoints {self.keypoints} is for the learned representations"
-            )
-        if self.noise.keypoints_px > 0 and self.representation in THREE_D:
-            raise ValueError(f"noise.keypoints_px is for 2D keypoints; {self.representation} gives 3D points")
-        if self.second_camera is not None and not self.frozen_descriptors:
-            raise ValueError(
-                "second_camera goes with dd_2d / dd_3d and a fixed or optimized descriptor set "
-                f"(got {self.representation} with descriptor_mode {self.descriptor_mode!r})"
-            )
-        if self.second_camera is not None and self.second_camera == self.camera:
-            raise ValueError(f"second_camera {self.second_camera!r} is the policy's camera; name another")
-        if self.exclude_robot and not self.frozen_descriptors:
-            raise ValueError(
-                "exclude_robot goes with dd_2d / dd_3d and a fixed or optimized descriptor set "
-                f"(got {self.representation} with descriptor_mode {self.descriptor_mode!r})"
-            )
+        rep = self.representation
+        if self.noise.keypoints_px > 0 and rep.three_d:
+            raise ValueError(f"noise.keypoints_px is for 2D keypoints; {rep.kind} gives 3D points")
+        second = self.descriptor_keypoints.second_camera if self.descriptor_keypoints is not None else None
+        if second is not None and second == self.camera:
+            raise ValueError(f"second_camera {second!r} is the policy's camera; name another")
         for name, value in self._from_preset().items():  # resolved here, so a stored config says what ran
             setattr(self, name, value)
         return self
 
     def _from_preset(self) -> dict[str, object]:
-        """The values the preset gives the fields left None."""
-        preset = {**PRESETS[self.preset][self.policy], **PRESETS[self.preset]["common"]}
-        filled: dict[str, object] = {k: v for k, v in preset.items() if getattr(self, k) is None}
-        if self.exclude_robot is None and not self.frozen_descriptors:
-            filled["exclude_robot"] = False  # only descriptor-set keypoints can leave cells out
+        """The values the preset gives the fields left None (the representation's as a new representation)."""
+        preset = PRESETS[self.preset]
+        values = {**preset[self.policy], **preset["common"]}
+        filled: dict[str, object] = {k: v for k, v in values.items() if getattr(self, k) is None}
+        representation = self.representation.from_preset(preset["representation"])
+        if representation:
+            filled["representation"] = self.representation.model_copy(update=representation)
         if self.grad_clip is None and self.policy == "lstm":
             filled["grad_clip"] = 1.0
         return filled
@@ -199,26 +160,27 @@ class PolicyTrainingConfig(BaseModel):
         made with fields set back to None, as the job view does to show what the preset gives)."""
         return self.model_copy(update=self._from_preset())
 
-    @property
-    def uses_descriptors(self) -> bool:
-        return self.representation in DESCRIPTOR_REPRESENTATIONS
+    @classmethod
+    def flat_fields(cls) -> dict[str, FieldInfo]:
+        """The fields of the flat form (command-line flags): the representation as its kind, then every
+        representation's own fields (the first kind's where several have one)."""
+        fields = dict(cls.model_fields)
+        kind = FieldInfo.from_annotated_attribute(RepresentationKind, DEFAULT_KIND)
+        kind.description = "The representation z the policy sees."
+        fields["representation"] = kind
+        for name, kinds in FIELD_OWNERS.items():
+            fields.setdefault(name, KINDS[kinds[0]].model_fields[name])
+        return fields
 
     @property
-    def frozen_descriptors(self) -> bool:
-        """Descriptor images can be computed once per dataset (fixed set or descriptor-set optimization)."""
-        return self.uses_descriptors and self.descriptor_mode in ("fixed", "optimize")
+    def descriptor_keypoints(self) -> DescriptorKeypoints | None:
+        """The representation when it is descriptor keypoints (dd_2d, dd_3d), else None."""
+        return self.representation if isinstance(self.representation, DescriptorKeypoints) else None
 
     @property
     def method(self) -> str:
-        """A short name for tables: the representation, its training mode, the policy."""
-        name = self.representation
-        if self.uses_descriptors and self.descriptor_mode != "optimize":
-            name += f"[{self.descriptor_mode}]"
-        if self.second_camera is not None:
-            name += "[2-cameras]"
-        if self.representation == "ae":
-            name += "[mask]" if self.ae_masked else ""
-            name += "[e2e]" if self.ae_finetune else ""
+        """A short name for tables: the representation and what sets it apart, the policy."""
+        name = self.representation.method_name
         if not self.noise.enabled:
             name += "[no-noise]"
         elif self.noise.keypoints_px > 0:

@@ -14,12 +14,13 @@ from ml.descriptors.network import DenseDescriptorNet
 from ml.policies.config import PolicyTrainingConfig
 from ml.policies.data import PolicyDataset, PolicyEpisode
 from ml.policies.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
+from ml.policies.representation_configs import DescriptorKeypoints
 from ml.training_loop import TrainingHooks
 from sim.episode_store import EpisodeReader
 
 
 def reference_descriptor_set(
-    des: np.ndarray, frame: int, episode: PolicyEpisode, config: PolicyTrainingConfig
+    des: np.ndarray, frame: int, episode: PolicyEpisode, rep: DescriptorKeypoints, seed: int
 ) -> tuple[torch.Tensor, np.ndarray]:
     """P descriptors spread over the object in `des` (D, h, w), the descriptor image of frame `frame` of the
     first training episode (masked by that frame's label), and their pixels in the recorded image (P, 2)."""
@@ -34,24 +35,24 @@ def reference_descriptor_set(
     coarse_mask = mask[rows[:, None], cols[None, :]]
     if not coarse_mask.any():
         raise ValueError(f"the object is not visible in frame {frame} of {episode.path} (camera {cam})")
-    assert config.reference_erosion is not None, "a resolved config"
-    coarse_mask = erode_keeping(coarse_mask, config.reference_erosion, config.keypoints)
-    generator = torch.Generator().manual_seed(config.seed)
-    uv = farthest_point_pixels(coarse_mask, config.keypoints, generator)
+    assert rep.reference_erosion is not None, "a resolved config"
+    coarse_mask = erode_keeping(coarse_mask, rep.reference_erosion, rep.keypoints)
+    generator = torch.Generator().manual_seed(seed)
+    uv = farthest_point_pixels(coarse_mask, rep.keypoints, generator)
     descriptors = reference[:, uv[:, 1], uv[:, 0]].t().contiguous()
     return descriptors, map_to_image(uv.numpy(), (h, w), (int(mask.shape[0]), int(mask.shape[1])))
 
 
-def reference_frame_index(config: PolicyTrainingConfig, frames: int) -> int:
+def reference_frame_index(rep: DescriptorKeypoints, frames: int) -> int:
     """The frame of the reference episode the descriptor set is sampled from (`reference_frame`, -1 = the last)."""
-    frame = config.reference_frame if config.reference_frame >= 0 else frames + config.reference_frame
+    frame = rep.reference_frame if rep.reference_frame >= 0 else frames + rep.reference_frame
     if not 0 <= frame < frames:
-        raise ValueError(f"reference_frame {config.reference_frame} is outside the reference episode ({frames} frames)")
+        raise ValueError(f"reference_frame {rep.reference_frame} is outside the reference episode ({frames} frames)")
     return frame
 
 
 def keypoint_tracking(
-    cfg: PolicyTrainingConfig,
+    rep: DescriptorKeypoints,
     data: PolicyDataset,
     reference: PolicyEpisode,
     frame: int,
@@ -61,9 +62,9 @@ def keypoint_tracking(
     """Tracking error on `data` of the keypoints of the descriptor set sampled at pixels `uv` of frame `frame` of
     `reference` (see ml.policies.keypoint_tracking)."""
     points = reference_points(reference.path, reference.camera.name, uv, frame)
-    assert cfg.eta is not None, "a resolved config"
+    assert rep.eta is not None, "a resolved config"
     errors = [
-        tracking_errors_px(e.path, e.des, d_set, cfg.eta, points, e.robot) for e in data.episodes if e.des is not None
+        tracking_errors_px(e.path, e.des, d_set, rep.eta, points, e.robot) for e in data.episodes if e.des is not None
     ]
     return tracking_summary(errors, points.image_hw[1])
 
@@ -79,11 +80,12 @@ def choose_descriptor_sets(
 ) -> tuple[torch.Tensor | None, torch.Tensor | None, dict[str, float] | None]:
     """(the policy camera's set, the second camera's set, the keypoints' tracking on held-out frames): the user's
     pick, else the checkpoint's, else sampled from the reference frame of the first training episode."""
-    if not cfg.uses_descriptors or cfg.descriptor_mode == "pretrained_channels":
+    rep = cfg.descriptor_keypoints
+    if rep is None or rep.descriptor_mode == "pretrained_channels":
         return None, None, None
     if picked is not None:
         d_set = torch.as_tensor(picked, dtype=torch.float32)
-        return d_set, d_set.clone() if cfg.second_camera is not None else None, None  # view-invariant descriptors
+        return d_set, d_set.clone() if rep.second_camera is not None else None, None  # view-invariant descriptors
     if resume is not None:
         second = resume.get("second_descriptor_set")
         return (
@@ -92,21 +94,21 @@ def choose_descriptor_sets(
             None,
         )
     first = train.episodes[0]
-    frame = reference_frame_index(cfg, len(first))
+    frame = reference_frame_index(rep, len(first))
     if first.des is not None:  # frozen network: the cached descriptor images
         reference = first.des[frame]
     else:  # dense: the network's own descriptor image of the reference frame
         assert first.rgb is not None and descriptor_net is not None
-        reference = episode_descriptors(descriptor_net, first.rgb[frame : frame + 1], cfg.descriptor_resolution)[0]
-    d_set, reference_uv = reference_descriptor_set(reference, frame, first, cfg)
+        reference = episode_descriptors(descriptor_net, first.rgb[frame : frame + 1], rep.descriptor_resolution)[0]
+    d_set, reference_uv = reference_descriptor_set(reference, frame, first, rep, cfg.seed)
     second_set = None
     if first.second is not None:
         assert first.second.des is not None, "a second camera goes with a frozen network"
-        second_set, _ = reference_descriptor_set(first.second.des[frame], frame, first.second, cfg)
+        second_set, _ = reference_descriptor_set(first.second.des[frame], frame, first.second, rep, cfg.seed)
     tracking = None
-    if first.des is not None and cfg.representation == "dd_2d":
+    if first.des is not None and not rep.three_d:
         check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
-        tracking = keypoint_tracking(cfg, check, first, frame, reference_uv, d_set)
+        tracking = keypoint_tracking(rep, check, first, frame, reference_uv, d_set)
         hooks.log(
             f"descriptor-set keypoints vs ground truth on {len(check.episodes)} episode(s): "
             f"median {tracking['median_px']:.1f} px, 90 % {tracking['p90_px']:.1f} px"

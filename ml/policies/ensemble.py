@@ -30,6 +30,7 @@ MAX_MEMBERS = 32
 def _inputs(model: PolicyModel) -> dict[str, Any]:
     """What a member sees and how often it acts: members must agree on all of it."""
     cfg = model.config
+    dd = cfg.descriptor_keypoints
     return {
         "camera": camera_to_json(model.camera),
         "second camera": None if model.second_camera is None else camera_to_json(model.second_camera),
@@ -39,7 +40,9 @@ def _inputs(model: PolicyModel) -> dict[str, Any]:
         "policy rate": cfg.lstm_rate_hz if cfg.policy == "lstm" else None,
         # load_policy_model has checked each member's descriptor model against its SHA-256: one file, one network.
         "descriptor model": None if model.descriptor_model_path is None else str(model.descriptor_model_path.resolve()),
-        "descriptor resolution": cfg.descriptor_resolution if model.descriptor_net is not None else None,
+        "descriptor resolution": dd.descriptor_resolution
+        if dd is not None and model.descriptor_net is not None
+        else None,
         "frozen descriptor network": model.descriptor_net is not None,
     }
 

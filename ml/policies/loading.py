@@ -13,6 +13,7 @@ from ml.descriptors.int8 import calibration_frames, write_int8_net
 from ml.descriptors.network import DenseDescriptorNet
 from ml.policies.config import PolicyTrainingConfig
 from ml.policies.data import DEPTH, GT_2D, GT_3D, MASK, RGB, PolicyDataset, PolicyEpisode, load_policy_episode
+from ml.policies.representation_configs import Autoencoder, DescriptorKeypoints
 from ml.policies.runtime import file_sha256
 
 SAMPLES_PER_VIEW = 3  # frames of each episode and camera kept to calibrate the int8 descriptor network
@@ -21,14 +22,12 @@ SAMPLES_PER_VIEW = 3  # frames of each episode and camera kept to calibrate the 
 def needs_for(config: PolicyTrainingConfig) -> set[str]:
     """The batch fields a config's representation trains on (before descriptor images replace the images)."""
     rep = config.representation
-    if rep == "gt_3d":
-        return {GT_3D}
-    if rep == "gt_2d":
-        return {GT_2D}
+    if not rep.uses_camera_images:
+        return {GT_3D if rep.three_d else GT_2D}
     needs = {RGB}
-    if rep == "dd_3d":
-        needs.add(DEPTH)
-    if rep == "ae" and config.ae_masked:
+    if rep.three_d:
+        needs.add(DEPTH)  # dd_3d back-projects its keypoints
+    if isinstance(rep, Autoencoder) and rep.ae_masked:
         needs.add(MASK)
     return needs
 
@@ -44,17 +43,18 @@ def load_dataset(
 ) -> PolicyDataset:
     needs = needs_for(config)
     episodes = [load_policy_episode(p, config.camera, needs, image_size) for p in paths]
-    if config.second_camera is not None:
+    dd = config.descriptor_keypoints
+    if dd is not None and dd.second_camera is not None:
         for e in episodes:
-            e.second = load_policy_episode(e.path, config.second_camera, needs, image_size)
+            e.second = load_policy_episode(e.path, dd.second_camera, needs, image_size)
             if e.second.camera.name == e.camera.name:
-                raise ValueError(f"second_camera {config.second_camera!r} is the policy's camera; name another")
+                raise ValueError(f"second_camera {dd.second_camera!r} is the policy's camera; name another")
     if descriptor_net is not None:
-        assert descriptor_sha is not None
+        assert descriptor_sha is not None and dd is not None, "a frozen descriptor network goes with dd_2d / dd_3d"
         for e in episodes:
             for view in (e, e.second):
                 if view is not None:
-                    _describe_view(view, descriptor_net, descriptor_sha, cache_dir, config)
+                    _describe_view(view, descriptor_net, descriptor_sha, cache_dir, dd)
     for cameras in ([e.camera for e in episodes], [e.second.camera for e in episodes if e.second is not None]):
         sizes = {(c.name, c.width, c.height) for c in cameras}
         if len(sizes) > 1:
@@ -63,17 +63,15 @@ def load_dataset(
 
 
 def _describe_view(
-    view: PolicyEpisode, net: DenseDescriptorNet, sha: str, cache_dir: Path | None, config: PolicyTrainingConfig
+    view: PolicyEpisode, net: DenseDescriptorNet, sha: str, cache_dir: Path | None, rep: DescriptorKeypoints
 ) -> None:
     """Replace one camera's images of an episode by their (cached) descriptor images, and its robot cells."""
     assert view.rgb is not None
-    view.des = cached_descriptors(
-        net, sha, view.path, view.camera.name, view.rgb, cache_dir, config.descriptor_resolution
-    )
+    view.des = cached_descriptors(net, sha, view.path, view.camera.name, view.rgb, cache_dir, rep.descriptor_resolution)
     picks = np.linspace(0, len(view.rgb) - 1, min(SAMPLES_PER_VIEW, len(view.rgb))).round().astype(int)
     view.rgb_samples = view.rgb[picks]  # to calibrate the int8 copy of the network on
     view.rgb = None  # the frozen network never runs during training
-    if config.exclude_robot:
+    if rep.exclude_robot:
         hw = (int(view.des.shape[-2]), int(view.des.shape[-1]))
         view.robot = episode_robot_cells(view.path, view.camera.name, hw)
 

@@ -210,7 +210,9 @@ def load_policy_model(path: Path, device: str | torch.device = "cpu") -> PolicyM
         camera=camera,
         object_name=str(payload["object_name"]),
         control_rate_hz=float(payload.get("control_rate_hz", 10.0)),
-        descriptor_net=inference_net(frozen_net) if frozen_net is not None and config.frozen_descriptors else None,
+        descriptor_net=inference_net(frozen_net)
+        if frozen_net is not None and config.representation.frozen_descriptors
+        else None,
         descriptor_model_path=descriptor_path,
         second_camera=second_camera,
         int8_descriptor=None if not int8 else (path.parent / str(int8["file"]), str(int8["sha256"])),
@@ -269,7 +271,9 @@ class Policy:
             self._descriptor_net = int8_descriptor_net(model)
         lstm = isinstance(model.net, LSTMPolicy)
         self.stride = max(1, round(model.control_rate_hz / model.config.lstm_rate_hz)) if lstm else 1
-        self._points_O = object_points_O(model.object_name, model.config.keypoints)
+        self._points_O = object_points_O(model.object_name)  # the ground truth's object points
+        dd = model.config.descriptor_keypoints
+        self._resolution = dd.descriptor_resolution if dd is not None else "coarse"
         self.last_keypoints: np.ndarray | None = None
         self.reset()
 
@@ -302,7 +306,7 @@ class Policy:
             if self.precision != "int8":  # the int8 copy runs on the CPU
                 rgb = to_device(rgb, self.device)
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
-                des = describe(self._descriptor_net, rgb, self.model.config.descriptor_resolution).float()
+                des = describe(self._descriptor_net, rgb, self._resolution).float()
             for i, (prefix, _) in enumerate(views):
                 batch[prefix + DES] = des[i : i + 1]
         if ROBOT in self._needs:

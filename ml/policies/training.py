@@ -25,6 +25,7 @@ from ml.policies.data import PolicyDataset
 from ml.policies.descriptor_sets import choose_descriptor_sets
 from ml.policies.fitting import Fitter, Parts, fit_normalization
 from ml.policies.loading import load_dataset, write_int8
+from ml.policies.representation_configs import Autoencoder
 from ml.policies.runtime import Normalization, PolicyModel, file_sha256, save_policy
 from ml.training_loop import Optimization, TrainingHooks, run_steps
 from sim.episode_store import EpisodeReader
@@ -108,7 +109,8 @@ def train_policy(
     rng = np.random.default_rng(cfg.seed)
     descriptors = _descriptor_model(cfg, descriptor_model_path, run_on)
     data = _load(cfg, train_paths, eval_paths, descriptors, cache_dir, out_dir, hooks)
-    pretrain_steps = cfg.ae_pretrain_steps if cfg.representation == "ae" else 0  # counted in the progress
+    rep = cfg.representation
+    pretrain_steps = rep.ae_pretrain_steps if isinstance(rep, Autoencoder) else 0  # counted in the progress
     built = _build(cfg, data, descriptors, descriptor_set, resume, hooks, rng, pretrain_steps, run_on)
 
     def extra() -> dict[str, Any]:
@@ -164,14 +166,15 @@ def _load(
     control_rate = float(EpisodeReader(train_paths[0]).attrs.get("control_rate_hz", 10.0))
     stride = max(1, round(control_rate / cfg.lstm_rate_hz)) if cfg.policy == "lstm" else 1
     t_load = time.perf_counter()
-    # Descriptor networks see the images at the size they were trained on; the other encoders at cfg.image_size.
-    image_size = descriptors.image_size if cfg.uses_descriptors else cfg.image_size
+    # Descriptor networks see the images at the size they were trained on; the other encoders at their image_size.
+    dd = cfg.descriptor_keypoints
+    image_size = descriptors.image_size if dd is not None else cfg.representation.resize_images_to
     load = (cfg, stride, descriptors.frozen, descriptors.sha, cache_dir, image_size)
     train = load_dataset(train_paths, *load)
     held_out = load_dataset(eval_paths, *load) if eval_paths else None
     hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
     data = _Data(train, held_out, control_rate)
-    if descriptors.frozen is not None and cfg.int8_copy:
+    if descriptors.frozen is not None and dd is not None and dd.int8_copy:
         out_dir.mkdir(parents=True, exist_ok=True)
         data.int8 = write_int8(descriptors.frozen, train, out_dir / INT8_FILE)
         hooks.log(f"int8 descriptor network written ({len(train.episodes)} episodes' frames calibrate it)")
@@ -197,8 +200,9 @@ def _build(
         cfg, train, held_out, descriptors.net, descriptor_set, resume, hooks
     )
     encoder = None
-    if pretrain_steps:
-        encoder = _pretrain_autoencoder(cfg, train, resume, hooks, pretrain_steps + cfg.steps, device)
+    if isinstance(cfg.representation, Autoencoder):
+        total_steps = pretrain_steps + cfg.steps
+        encoder = _pretrain_autoencoder(cfg.representation, cfg.seed, train, resume, hooks, total_steps, device)
     representation = make_representation(
         cfg, train.camera, descriptors.net, d_set, encoder, train.second_camera, second_set
     )
@@ -219,12 +223,13 @@ def _build(
 
 
 def _descriptor_model(cfg: PolicyTrainingConfig, path: Path | None, device: torch.device) -> _Descriptors:
-    if not cfg.uses_descriptors:
+    rep = cfg.representation
+    if not rep.needs_descriptors:
         return _Descriptors()
     if path is None:
-        raise ValueError(f"{cfg.representation} needs a descriptor model")
+        raise ValueError(f"{rep.kind} needs a descriptor model")
     model = load_descriptor_model(path, device)
-    frozen = model.net.requires_grad_(False) if cfg.frozen_descriptors else None
+    frozen = model.net.requires_grad_(False) if rep.frozen_descriptors else None
     return _Descriptors(model.net, frozen, file_sha256(path), model.image_size, path)
 
 
@@ -294,7 +299,8 @@ def _object_of(path: Path) -> str:
 
 
 def _pretrain_autoencoder(
-    cfg: PolicyTrainingConfig,
+    rep: Autoencoder,
+    seed: int,
     train: PolicyDataset,
     resume: dict[str, Any] | None,
     hooks: TrainingHooks,
@@ -306,12 +312,12 @@ def _pretrain_autoencoder(
     from ml.policies.spatial_softmax import SpatialSoftmaxEncoder, pretrain_autoencoder
 
     if resume is not None and resume.get("encoder") is not None:
-        encoder = SpatialSoftmaxEncoder(feature_points=cfg.keypoints)
+        encoder = SpatialSoftmaxEncoder(feature_points=rep.keypoints)
         encoder.load_state_dict(resume["encoder"])
         return encoder
     images = np.concatenate([e.rgb for e in train.episodes if e.rgb is not None])
-    masks = np.concatenate([e.mask for e in train.episodes if e.mask is not None]) if cfg.ae_masked else None
-    hooks.log(f"pre-training the autoencoder on {len(images)} images for {cfg.ae_pretrain_steps} steps")
+    masks = np.concatenate([e.mask for e in train.episodes if e.mask is not None]) if rep.ae_masked else None
+    hooks.log(f"pre-training the autoencoder on {len(images)} images for {rep.ae_pretrain_steps} steps")
 
     def on_step(step: int, loss: float) -> None:
         if (step + 1) % LOG_EVERY == 0:
@@ -320,9 +326,9 @@ def _pretrain_autoencoder(
     auto = pretrain_autoencoder(
         images,
         masks,
-        cfg.ae_pretrain_steps,
-        seed=cfg.seed,
-        feature_points=cfg.keypoints,
+        rep.ae_pretrain_steps,
+        seed=seed,
+        feature_points=rep.keypoints,
         on_step=on_step,
         device=device,
     )

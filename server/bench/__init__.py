@@ -22,6 +22,10 @@ def run_bench(name: str, settings: Settings, args: argparse.Namespace) -> dict[s
         from server.bench.descriptors import bench_descriptors
 
         return bench_descriptors(steps=args.steps, device=args.device or settings.device)
+    if name == "ddp":
+        from server.bench.ddp import bench_ddp
+
+        return bench_ddp(steps=args.steps, device=args.device or settings.device)
     if name == "policy":
         from server.bench.policy import bench_policy
 

@@ -8,7 +8,7 @@ from typing import Any
 
 from server.cli.common import add_verb, check_device, open_db, settings_from
 
-NETWORK_BENCHES = ("descriptors", "policy")  # the ones that train and run networks, on --device
+NETWORK_BENCHES = ("descriptors", "ddp", "policy")  # the ones that train and run networks, on --device
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -34,17 +34,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     p = add_verb(sub, "bench", cmd_bench, "run a benchmark; prints a JSON object on its last line")
-    p.add_argument("name", choices=["queue", "sim", "descriptors", "policy", "teleop", "robot"], help="benchmark name")
+    p.add_argument(
+        "name", choices=["queue", "sim", "descriptors", "ddp", "policy", "teleop", "robot"], help="benchmark name"
+    )
     p.add_argument("--jobs", type=int, default=500, help="jobs per run (queue)")
     p.add_argument("--task", default="push_box", help="task to simulate (sim, teleop)")
     p.add_argument("--episodes", type=int, default=2, help="expert episodes per mode (sim)")
-    p.add_argument("--steps", type=int, default=10, help="training steps of each kind (descriptors)")
+    p.add_argument("--steps", type=int, default=10, help="training steps of each kind (descriptors), timed steps (ddp)")
     p.add_argument("--policy-steps", type=int, default=200, help="dd_2d training steps (policy)")
     p.add_argument("--resnet-steps", type=int, default=10, help="e2e_resnet34 training steps (policy)")
     p.add_argument("--control-steps", type=int, default=50, help="closed-loop steps timed (policy)")
     p.add_argument(
         "--device",
-        help="where the networks run (descriptors, policy): auto, cpu, cuda or cuda:N (default: VMC_DEVICE)",
+        help="where the networks run (descriptors, ddp, policy): auto, cpu, cuda or cuda:N (default: VMC_DEVICE)",
     )
     p.add_argument("--teleop-steps", type=int, default=60, help="loop steps timed per resolution (teleop)")
     p.add_argument("--robot-seconds", type=float, default=3.0, help="seconds per status and latency phase (robot)")

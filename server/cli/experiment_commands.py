@@ -17,10 +17,17 @@ DEFAULT_METHODS = ("gt_2d", "dd_2d", "e2e", "ae")
 def _methods(args: argparse.Namespace) -> list[dict[str, Any]]:
     """`--methods gt_2d,dd_2d:second_camera=right` -> one policy config per method; `:key=value` sets any
     train_policy field of that method (as `--set` does)."""
+    from ml.policies.representation_configs import KINDS
+    from server.errors import InvalidInputError
+
     names = [m.strip() for m in (args.methods or ",".join(DEFAULT_METHODS)).split(",") if m.strip()]
     variants = []
     for name in names:
         representation, *overrides = name.split(":")
+        if representation not in KINDS:
+            raise InvalidInputError(
+                "--methods", f"unknown representation {representation!r}; choose from {','.join(KINDS)}"
+            )
         variant = {**parse_set(overrides), "representation": representation}
         variants.append(variant)
         if args.ablation == "noise":
@@ -30,7 +37,7 @@ def _methods(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 def _shared_jobs(db: Any, args: argparse.Namespace, variants: list[dict[str, Any]]) -> tuple[int, int | None]:
     """The demonstrations and descriptor jobs of a comparison: the given ones, or queued here."""
-    from ml.policies.config import DESCRIPTOR_REPRESENTATIONS
+    from server.services.experiment_table import needs_descriptors
     from sim.scenario import POLICY_RESOLUTION
 
     demos_job = args.demos_job
@@ -40,7 +47,7 @@ def _shared_jobs(db: Any, args: argparse.Namespace, variants: list[dict[str, Any
             demos_cfg["resolution"] = list(POLICY_RESOLUTION)  # the cpu presets' image size
         demos_job = submit(db, "generate_demos", demos_cfg)
     descriptor_job = args.descriptor_job
-    if descriptor_job is None and any(v["representation"] in DESCRIPTOR_REPRESENTATIONS for v in variants):
+    if descriptor_job is None and any(needs_descriptors(v["representation"]) for v in variants):
         descriptor_cfg = {"task": args.task, "preset": args.preset, "demos_job_id": demos_job}
         descriptor_job = submit(db, "train_descriptors", descriptor_cfg, [demos_job])
     return demos_job, descriptor_job
@@ -48,8 +55,8 @@ def _shared_jobs(db: Any, args: argparse.Namespace, variants: list[dict[str, Any
 
 def cmd_experiment_compare(args: argparse.Namespace) -> int:
     """Demonstrations -> descriptors -> one policy per method -> evaluations, as dependent jobs; then the table."""
-    from ml.policies.config import DESCRIPTOR_REPRESENTATIONS
     from server.services.comparisons import compare_table, store_table
+    from server.services.experiment_table import needs_descriptors
 
     settings = settings_from(args)
     db = open_db(settings)
@@ -63,7 +70,7 @@ def cmd_experiment_compare(args: argparse.Namespace) -> int:
     for variant in variants:
         cfg = {**common, **variant, "demos_job_id": demos_job}
         parents = [demos_job]
-        if variant["representation"] in DESCRIPTOR_REPRESENTATIONS and descriptor_job is not None:
+        if needs_descriptors(variant["representation"]) and descriptor_job is not None:
             cfg["descriptor_job_id"] = descriptor_job
             parents.append(descriptor_job)
         policy_job = submit(db, "train_policy", cfg, parents)
@@ -114,12 +121,12 @@ def _plan_table1(
         demos_cfg = et.demos_config(task, methods, args.preset, args.demos, args.demo_seed)
         demos_job = reuse_or_submit(db, "generate_demos", demos_cfg, [], counts)
         descriptor_job = None
-        if any(m in et.DESCRIPTOR_METHODS for m in methods):
+        if any(et.needs_descriptors(m) for m in methods):
             descriptor_cfg = et.descriptor_config(task, args.preset, demos_job)
             descriptor_job = reuse_or_submit(db, "train_descriptors", descriptor_cfg, [demos_job], counts)
         shared += [demos_job] + ([descriptor_job] if descriptor_job is not None else [])
         for method in methods:
-            parents = [demos_job] + ([descriptor_job] if method in et.DESCRIPTOR_METHODS and descriptor_job else [])
+            parents = [demos_job] + ([descriptor_job] if et.needs_descriptors(method) and descriptor_job else [])
             for seed in range(args.demo_seed, args.demo_seed + args.seeds):
                 policy_cfg = et.policy_config(
                     task, method, args.preset, seed, args.steps, args.demos, demos_job, descriptor_job

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
+from pathlib import Path
 from typing import Any
 
 from server.cli.common import (
@@ -22,12 +24,49 @@ from server.cli.common import (
 
 
 def cmd_train_descriptors(args: argparse.Namespace) -> int:
+    """A train_descriptors job run here; with `--node-rank R` > 0, this machine's ranks of another's job."""
     from server.cli_flags import DESCRIPTOR_FLAGS
 
     settings = settings_from(args)
     config = config_from(args, DESCRIPTOR_FLAGS)
+    if args.node_rank:
+        return join_descriptor_run(args, settings, config)
     check_device(config.get("device"), settings)
     return run_verb_jobs(settings, open_db(settings), "train_descriptors", [config])
+
+
+def join_descriptor_run(args: argparse.Namespace, settings: Any, config: dict[str, Any]) -> int:
+    """Run this machine's ranks of a descriptor training whose job runs on node 0 (at --master-addr): rank 0
+    sends the plan, so only the launch flags count here. Prints a JSON line when the run ends."""
+    from ml.descriptors.distributed import RankFailedError, join_descriptor_training
+    from ml.launch import Launch
+    from server.cli_flags import LAUNCH_FLAGS
+
+    launch = Launch(
+        nproc_per_node=int(config.get("nproc_per_node", 1)),
+        nnodes=int(config.get("nnodes", 1)),
+        node_rank=int(args.node_rank),
+        master_addr=config.get("master_addr"),
+        master_port=int(config.get("master_port", 29500)),
+    )
+    if not 0 < launch.node_rank < launch.nnodes:
+        raise SystemExit(
+            f"--node-rank {launch.node_rank} must lie in 1..{launch.nnodes - 1} (--nnodes {launch.nnodes})"
+        )
+    if launch.master_addr is None:
+        raise SystemExit("--node-rank needs --master-addr: the address of node 0, where the job runs")
+    ignored = sorted(k for k in config if k not in LAUNCH_FLAGS)
+    if ignored:
+        print(f"joining a run: rank 0 sends its config, so {', '.join(ignored)} given here are not used", flush=True)
+    folder = Path(tempfile.mkdtemp(prefix=f"vmc-node-{launch.node_rank}-"))  # this machine's, not the shared folder
+    outcome: dict[str, Any] = {"node_rank": launch.node_rank, "nnodes": launch.nnodes, "log": str(folder)}
+    try:
+        join_descriptor_training(launch, settings.data_dir, folder)
+    except RankFailedError as exc:
+        print(json.dumps({**outcome, "status": "failed", "error": str(exc)}))
+        return 1
+    print(json.dumps({**outcome, "status": "succeeded"}))
+    return 0
 
 
 def policy_config(args: argparse.Namespace) -> dict[str, Any]:
@@ -99,6 +138,11 @@ def register(sub: Any) -> None:
     group = add_group(sub, "train", "train models here, as jobs")
     p = add_verb(group, "descriptors", cmd_train_descriptors, "train dense descriptors on recorded demonstrations")
     add_model_flags(p, DescriptorTrainingConfig, DESCRIPTOR_FLAGS)
+    node_help = (
+        "this machine's place in a run over --nnodes machines: 0 (default) runs the job here, R > 0 joins the run "
+        "whose job runs at --master-addr with this machine's --nproc-per-node processes"
+    )
+    p.add_argument("--node-rank", type=int, default=0, metavar="R", help=node_help)
     add_config_flags(p)
 
     p = add_verb(group, "policy", cmd_train_policy, "train a visuomotor policy on recorded demonstrations")

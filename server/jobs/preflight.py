@@ -168,19 +168,22 @@ def check_train_descriptors(
     cfg: DescriptorTrainingConfig, frames: int, cameras: int, data_dir: Path, checkpoints: int = CHECKPOINT_COPIES
 ) -> None:
     """Memory for `frames` x `cameras` views held at image_size, a step's activations at crop_size and its
-    matches x non-matches, and disk for the checkpoints of a resolved config."""
+    matches x non-matches (each of this machine's nproc_per_node processes holds them all), and disk for the
+    checkpoints of a resolved config."""
     assert cfg.image_size is not None and cfg.crop_size is not None and cfg.matches_per_pair is not None
     (w, h), (cw, ch) = cfg.image_size, cfg.crop_size
     d = cfg.descriptor_dim or 3
     views = frames * cameras
+    n = cfg.nproc_per_node
+    each = f" in each of {n} processes" if n > 1 else ""
     require_memory(
         [
-            Estimate("image_size", f"{views} views held at {w}x{h}", views * w * h * LOADED_BYTES_PER_PIXEL),
-            Estimate("crop_size", f"a training step at {cw}x{ch}", 2 * cw * ch * ACTIVATION_BYTES_PER_PIXEL),
+            Estimate("image_size", f"{views} views held at {w}x{h}{each}", n * views * w * h * LOADED_BYTES_PER_PIXEL),
+            Estimate("crop_size", f"a training step at {cw}x{ch}{each}", n * 2 * cw * ch * ACTIVATION_BYTES_PER_PIXEL),
             Estimate(
                 "non_matches_per_match",
-                f"{cfg.matches_per_pair} matches x {cfg.non_matches_per_match} non-matches per step",
-                cfg.matches_per_pair * cfg.non_matches_per_match * 2 * (2 * 4 * d + 16),
+                f"{cfg.matches_per_pair} matches x {cfg.non_matches_per_match} non-matches per step{each}",
+                n * cfg.matches_per_pair * cfg.non_matches_per_match * 2 * (2 * 4 * d + 16),
             ),
         ]
     )
@@ -205,26 +208,29 @@ def check_train_policy(
 ) -> None:
     """Memory for the frames held (images at image_size or as `recorded`, descriptor maps), an image batch of
     batch_size x sequence_length, and disk for the cached descriptor maps, of a resolved config."""
-    from ml.policies.config import IMAGE_TRAINED
-
-    if cfg.representation in ("gt_2d", "gt_3d"):
+    rep = cfg.representation
+    if not rep.uses_camera_images:
         return  # ground-truth points: no images
-    w, h = cfg.image_size or recorded
-    views = frames * (2 if cfg.second_camera is not None else 1)
-    held = [Estimate("image_size", f"{views} views held at {w}x{h}", views * w * h * LOADED_BYTES_PER_PIXEL)]
-    if cfg.frozen_descriptors:
+    w, h = rep.resize_images_to or recorded
+    views = frames * rep.camera_views
+    sized_by = "representation.image_size" if rep.image_trained else "representation"  # ae / e2e resize
+    held = [Estimate(sized_by, f"{views} views held at {w}x{h}", views * w * h * LOADED_BYTES_PER_PIXEL)]
+    dd = cfg.descriptor_keypoints
+    if dd is not None and dd.frozen_descriptors:
         d, stride = descriptor
         per_view = {
             "coarse": 4 * d * (w // stride) * (h // stride),
             "coarse_x2": 4 * d * (2 * w // stride) * (2 * h // stride),
             "image": 2 * d * w * h,  # float16
-        }[cfg.descriptor_resolution]
+        }[dd.descriptor_resolution]
         maps = Estimate(
-            "descriptor_resolution", f"{views} descriptor maps ({cfg.descriptor_resolution})", views * per_view
+            "representation.descriptor_resolution",
+            f"{views} descriptor maps ({dd.descriptor_resolution})",
+            views * per_view,
         )
         held.append(maps)
         require_disk(data_dir, [maps])
-    if cfg.representation in IMAGE_TRAINED or (cfg.uses_descriptors and not cfg.frozen_descriptors):
+    if rep.image_trained or (rep.needs_descriptors and not rep.frozen_descriptors):
         assert cfg.batch_size is not None
         length = cfg.sequence_length if cfg.policy == "lstm" else 1
         images = cfg.batch_size * length
@@ -240,17 +246,20 @@ def check_train_policy(
 def check_evaluate(
     data_dir: Path, rollouts: int, task: str, policy_config: dict[str, Any], recorded: tuple[int, int] | None
 ) -> None:
-    """Disk for `rollouts` recorded rollouts of the paper task `task`, at the policy's camera size."""
+    """Disk for `rollouts` recorded rollouts of the paper task `task`, at the policy's camera size; `policy_config`
+    is the policy's stored training config (nested or, from older policies, flat)."""
+    from pydantic import ValidationError
+
+    from ml.policies.config import PolicyTrainingConfig
     from sim.scenario import scenario_for_task
 
     try:
         scenario = scenario_for_task(task)
-    except ValueError:
-        return  # the evaluation itself reports an unknown task
-    uses_images = policy_config.get("representation") not in ("gt_2d", "gt_3d")
-    size = tuple(policy_config.get("image_size") or recorded or (640, 480))
-    views = (2 if policy_config.get("second_camera") else 1) if uses_images else 0
-    cameras = [(int(size[0]), int(size[1]))] * views
+        rep = PolicyTrainingConfig.model_validate(policy_config).representation
+    except (ValueError, ValidationError):
+        return  # the evaluation itself reports an unknown task or a policy it cannot read
+    size = rep.resize_images_to or recorded or (640, 480)
+    cameras = [(int(size[0]), int(size[1]))] * rep.camera_views
     frames = episode_frames(scenario)
     per_rollout = frames * recorded_frame_bytes(cameras, labels=False)
     what = f"{rollouts} recorded rollouts of up to {frames} frames"
@@ -299,7 +308,7 @@ def before_train_policy(
     from server.db.models import Artifact
 
     recorded = _first_camera(episodes[0][1], cfg.camera) if episodes else None
-    if recorded is None and cfg.image_size is None:
+    if recorded is None and cfg.representation.resize_images_to is None:
         return  # nothing recorded to size by: the job's own loading reports it
     meta = None
     if descriptor_artifact_id is not None:

@@ -20,34 +20,34 @@ DESCRIPTOR_IMAGE_CACHE = Path("cache") / "descriptor_images"
 
 
 def _descriptor_model(cfg: PolicyTrainingConfig, ctx: JobContext) -> tuple[int | None, Path | None]:
-    if not cfg.uses_descriptors:
+    dd = cfg.descriptor_keypoints
+    if dd is None:
         return None, None
+    field = "config.representation.descriptor_job_id"
     with ctx.db.read() as s:
-        if cfg.descriptor_job_id is not None:
+        if dd.descriptor_job_id is not None:
             artifact, path = artifact_service.job_artifact(
-                s, ctx.data_dir, cfg.descriptor_job_id, "descriptor_model", "config.descriptor_job_id"
+                s, ctx.data_dir, dd.descriptor_job_id, "descriptor_model", field
             )
         else:
             artifact, path = artifact_service.newest_job_artifact(
-                s, ctx.data_dir, "train_descriptors", cfg.task, "descriptor_model", "config.descriptor_job_id"
+                s, ctx.data_dir, "train_descriptors", cfg.task, "descriptor_model", field
             )
         return artifact.id, path
 
 
-def _descriptor_set(
-    cfg: PolicyTrainingConfig, ctx: JobContext, model_artifact_id: int | None
-) -> list[list[float]] | None:
-    """A picked descriptor set: a JSON artifact {"descriptors": [[...], ...]}, picked with the policy's model
+def _descriptor_set(set_id: int | None, ctx: JobContext, model_artifact_id: int | None) -> list[list[float]] | None:
+    """The picked descriptor set `set_id`: a JSON artifact {"descriptors": [[...], ...]}, picked with the policy's model
     (descriptors mean nothing in another model's space)."""
-    if cfg.descriptor_set_artifact_id is None:
+    if set_id is None:
         return None
-    field = "config.descriptor_set_artifact_id"
+    field = "config.representation.descriptor_set_artifact_id"
     with ctx.db.read() as s:
         try:
-            artifact = artifact_service.get(s, cfg.descriptor_set_artifact_id)
+            artifact = artifact_service.get(s, set_id)
             path = artifact_service.resolve_file(ctx.data_dir, artifact.path)
         except Exception:
-            raise InvalidInputError(field, f"no descriptor set artifact {cfg.descriptor_set_artifact_id}") from None
+            raise InvalidInputError(field, f"no descriptor set artifact {set_id}") from None
     try:
         descriptors = json.loads(path.read_text())["descriptors"]
     except (OSError, ValueError, KeyError, TypeError) as e:
@@ -99,7 +99,8 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> PolicyResult:
     train, held_out = split_demonstrations(ctx, cfg)
     descriptor_artifact_id, descriptor_path = _descriptor_model(cfg, ctx)
     preflight.before_train_policy(ctx, cfg, train + held_out, descriptor_artifact_id)
-    picked = _descriptor_set(cfg, ctx, descriptor_artifact_id)
+    set_id = cfg.descriptor_keypoints.descriptor_set_artifact_id if cfg.descriptor_keypoints is not None else None
+    picked = _descriptor_set(set_id, ctx, descriptor_artifact_id)
     ctx.log(f"training {cfg.method} on episodes {[i for i, _ in train]}, held out {[i for i, _ in held_out]}")
     hooks = job_hooks(ctx, cfg.steps or 0, 0.98)
     result = train_policy(
@@ -118,7 +119,7 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> PolicyResult:
         "train_episode_ids": [i for i, _ in train],
         "held_out_episode_ids": [i for i, _ in held_out],
         "descriptor_model_artifact_id": descriptor_artifact_id,
-        "descriptor_set_artifact_id": cfg.descriptor_set_artifact_id,
+        "descriptor_set_artifact_id": set_id,
         "descriptor_set": result.pop("descriptor_set"),
         "seed": cfg.seed,
     }

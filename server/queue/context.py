@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pickle
 import threading
 import time
@@ -22,7 +23,7 @@ from server.queue import leases
 from server.schemas.jobs import JobCreate
 from server.services import artifacts
 from server.services import jobs as job_service
-from sim.atomic_io import atomic_open
+from sim.atomic_io import atomic_open, fsync_dir
 
 if TYPE_CHECKING:
     import torch
@@ -85,8 +86,8 @@ class JobContext:
         self.job_id = job_id
         self.worker_id = worker_id
         self.attempt = attempt
-        self.job_dir = self.data_dir / "jobs" / str(job_id)
-        self.checkpoint_dir = self.job_dir / "checkpoints"
+        self.checkpoint_dir = checkpoint_folder(self.data_dir, job_id)
+        self.job_dir = self.checkpoint_dir.parent
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         self._lease_seconds = lease_seconds
         self._heartbeat_seconds = heartbeat_seconds
@@ -165,10 +166,27 @@ class JobContext:
         `step=-1` means "at the step recorded inside `state`" and is ordered after every numbered checkpoint of
         the same attempt.
         """
-        seq = time.time_ns()
-        path = self.checkpoint_dir / f"ckpt_{seq:020d}.pkl"
+        path = self._next_checkpoint_path()
         with atomic_open(path, "wb") as f:
             pickle.dump({"step": step, "state": state}, f, protocol=pickle.HIGHEST_PROTOCOL)
+        self._keep_checkpoint(step, path)
+        return path
+
+    def adopt_checkpoint(self, step: int, source: Path) -> Path:
+        """Take a checkpoint file written in `save_checkpoint`'s format by another process (a pickle of
+        {"step": step, "state": state}; rank 0 of a distributed training writes them in the job's folder) as the
+        newest checkpoint: moved into the checkpoint folder (the same file system), registered, the oldest pruned."""
+        path = self._next_checkpoint_path()
+        os.replace(source, path)
+        fsync_dir(self.checkpoint_dir)
+        self._keep_checkpoint(step, path)
+        return path
+
+    def _next_checkpoint_path(self) -> Path:
+        return self.checkpoint_dir / f"ckpt_{time.time_ns():020d}.pkl"
+
+    def _keep_checkpoint(self, step: int, path: Path) -> None:
+        """Register the newest checkpoint `path`, dropping (files and rows) all but the last few."""
         old = sorted(self.checkpoint_dir.glob("ckpt_*.pkl"))[:-CHECKPOINTS_KEPT]
         for stale in old:
             stale.unlink(missing_ok=True)
@@ -178,17 +196,15 @@ class JobContext:
                 session.execute(delete(Artifact).where(Artifact.job_id == self.job_id, Artifact.path.in_(rels)))
             meta = {"step": step, "attempt": self.attempt}
             artifacts.register(session, self.data_dir, path, "checkpoint", job_id=self.job_id, meta=meta)
-        return path
 
     def load_checkpoint(self) -> Any | None:
         """The state of the newest readable checkpoint, or None when the job starts fresh."""
-        for path in sorted(self.checkpoint_dir.glob("ckpt_*.pkl"), reverse=True):
-            try:
-                with open(path, "rb") as f:
-                    return pickle.load(f)["state"]
-            except (OSError, EOFError, pickle.UnpicklingError, KeyError) as exc:
-                self.log(f"skipping unreadable checkpoint {path.name}: {exc}")
-        return None
+        newest = self.newest_checkpoint()
+        return newest[1] if newest is not None else None
+
+    def newest_checkpoint(self) -> tuple[Path, Any] | None:
+        """(file, state) of the newest readable checkpoint, or None when the job starts fresh."""
+        return newest_checkpoint(self.checkpoint_dir, self.log)
 
     def add_artifact(self, kind: str, path: Path, metadata: dict[str, Any] | None = None) -> int:
         """Register a file under the data folder as an artifact of this job; returns its id.
@@ -258,6 +274,22 @@ class JobContext:
                 self.flush()
             except Exception as exc:  # a database hiccup must not kill the job; the lease decides
                 self.log(f"heartbeat failed: {exc!r}")
+
+
+def checkpoint_folder(data_dir: Path, job_id: int) -> Path:
+    """Where a job's checkpoints are (`JobContext.checkpoint_dir`)."""
+    return data_dir / "jobs" / str(job_id) / "checkpoints"
+
+
+def newest_checkpoint(folder: Path, log: Callable[[str], None]) -> tuple[Path, Any] | None:
+    """(file, state) of the newest readable checkpoint in a job's checkpoint folder; unreadable ones are logged."""
+    for path in sorted(folder.glob("ckpt_*.pkl"), reverse=True):
+        try:
+            with open(path, "rb") as f:
+                return path, pickle.load(f)["state"]
+        except (OSError, EOFError, pickle.UnpicklingError, KeyError) as exc:
+            log(f"skipping unreadable checkpoint {path}: {exc}")
+    return None
 
 
 def write_metrics(db: Database, job_id: int, points: list[tuple[int, str, float]]) -> None:

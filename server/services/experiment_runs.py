@@ -22,6 +22,18 @@ def _identity(kind: str, config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k not in left_out}
 
 
+def _stored(kind: str, config: dict[str, Any]) -> dict[str, Any]:
+    """A config as a job of `kind` stores it today (a row stored in an older form, such as a flat train_policy
+    config, reads as its current form); a config the model no longer reads as it is."""
+    from server.errors import InvalidInputError
+    from server.jobs.catalogue import BUILTIN
+
+    try:
+        return BUILTIN.get(kind).validate_config(config).model_dump(mode="json")
+    except InvalidInputError:
+        return config
+
+
 def _evaluation_alive(session: Any, job: Any) -> bool:
     """An evaluate job whose shards and summary have not failed (done, or still on their way)."""
     from server.db.models import Job, JobStatus
@@ -53,7 +65,7 @@ def reuse_or_submit(
         same = [
             j
             for j in s.scalars(select(Job).where(Job.kind == kind).order_by(Job.id.desc()))
-            if _identity(kind, j.config) == wanted
+            if _identity(kind, _stored(kind, j.config)) == wanted
         ]
         alive = [j for j in same if j.status not in (JobStatus.failed, JobStatus.cancelled)]
         if kind == "evaluate":

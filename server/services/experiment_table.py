@@ -14,7 +14,6 @@ TASKS = ("reach_t", "reach_tr", "push_box", "push_plate")
 METHODS = ("gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e")
 # Methods that never look at a camera image: their demonstrations need not be rendered.
 IMAGE_FREE = frozenset({"gt_3d"})
-DESCRIPTOR_METHODS = frozenset({"dd_2d", "dd_3d"})
 # The paper (Florence et al., RA-L 2019), "Simulation tasks": push box needs an LSTM (a dynamic expert), an
 # MLP suffices elsewhere.
 PAPER_POLICY = {"push_box": "lstm"}
@@ -51,6 +50,13 @@ def parse_names(value: str | None, known: Sequence[str], flag: str) -> list[str]
     if unknown:
         raise InvalidInputError(flag, f"unknown {unknown}; choose from {','.join(known)}")
     return list(dict.fromkeys(names))  # in the order given, each once
+
+
+def needs_descriptors(method: str) -> bool:
+    """Whether `method`'s representation needs a trained descriptor network (a train_descriptors job)."""
+    from ml.policies.representation_configs import representation_of
+
+    return representation_of(method).needs_descriptors
 
 
 def policy_kind(task: str) -> str:
@@ -96,7 +102,7 @@ def policy_config(
     }
     if steps is not None:
         config["steps"] = steps
-    if method in DESCRIPTOR_METHODS:
+    if needs_descriptors(method):
         config["descriptor_job_id"] = descriptor_job_id
     return config
 

@@ -18,11 +18,20 @@ from server.services import jobs
 MAX_NODES = 200
 
 
-def _config_parents(session: Session, job: Job) -> list[tuple[int, str]]:
+def _job_fields(config: dict[str, Any], prefix: str = "config.") -> list[tuple[int, str]]:
+    """(job id, field) of every `*_job_id` of a config, those of its nested objects (a representation's) too."""
     out = []
-    for key, value in sorted(job.config.items()):
+    for key, value in sorted(config.items()):
         if key.endswith("_job_id") and isinstance(value, int):
-            out.append((value, f"config.{key}"))
+            out.append((value, f"{prefix}{key}"))
+        elif isinstance(value, dict):
+            out += _job_fields(value, f"{prefix}{key}.")
+    return out
+
+
+def _config_parents(session: Session, job: Job) -> list[tuple[int, str]]:
+    out = _job_fields(job.config)
+    for key, value in sorted(job.config.items()):
         if key == "evaluation_id" and isinstance(value, int):
             evaluation = session.get(Evaluation, value)
             if evaluation is not None and evaluation.job_id is not None and evaluation.job_id != job.id:

@@ -111,7 +111,8 @@ def preset_view(
     catalogue: JobCatalogue, kind: str, config: dict[str, Any]
 ) -> tuple[dict[str, Any] | None, dict[str, Any]]:
     """For a kind whose config has presets (`resolve()`): the config as it runs, and what the preset gives each
-    field it decides. (None, {}) for other kinds, or a stored config the current model no longer reads."""
+    field it decides (a nested config's fields by dotted name, `representation.eta`). (None, {}) for other kinds,
+    or a stored config the current model no longer reads."""
     try:
         model = catalogue.get(kind).config_model.model_validate(config)
     except (InvalidInputError, ValidationError):
@@ -121,16 +122,27 @@ def preset_view(
     resolved: BaseModel = model.resolve()
     preset: dict[str, Any] = {}
     for name, info in type(model).model_fields.items():
-        if info.default is not None:
-            continue  # a field with a value of its own: no preset decides it
-        try:
-            # The preset's value: what resolve() gives this field when the job left it null (others as they are).
-            base = model.model_copy(update={name: None}).resolve()
-        except Exception:  # a field resolve() cannot do without is not one the preset decides
-            continue
-        if getattr(base, name) is not None:
-            preset[name] = base.model_dump(mode="json", include={name})[name]
-    return resolved.model_dump(mode="json"), preset
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):  # a nested config (the representation): the preset may decide its fields
+            for inner, inner_info in type(value).model_fields.items():
+                if inner_info.default is None:
+                    unset = {name: value.model_copy(update={inner: None})}
+                    preset[f"{name}.{inner}"] = _preset_value(model, unset, name, inner)
+        elif info.default is None:  # a field with a value of its own: no preset decides it
+            preset[name] = _preset_value(model, {name: None}, name)
+    return resolved.model_dump(mode="json"), {k: v for k, v in preset.items() if v is not None}
+
+
+def _preset_value(model: Any, unset: dict[str, Any], name: str, inner: str | None = None) -> Any:
+    """What resolve() gives field `name` (or its field `inner`) when `unset` leaves it null, the others as they
+    are; None where the preset does not decide it."""
+    try:
+        base = model.model_copy(update=unset).resolve()
+    except Exception:  # a field resolve() cannot do without is not one the preset decides
+        return None
+    if inner is not None:
+        base, name = getattr(base, name), inner
+    return base.model_dump(mode="json", include={name})[name]
 
 
 def server_roots(data_dir: Path) -> list[str]:

@@ -25,8 +25,10 @@ const ROUTES = [
 ];
 
 let stopCurrent = null;
+let navigation = 0; // the newest route() call: a page whose data arrives after the user moved on is dropped
 
 async function route() {
+  const mine = ++navigation;
   if (stopCurrent) stopCurrent();
   stopCurrent = null;
   const view = document.getElementById("view");
@@ -40,10 +42,14 @@ async function route() {
     if (!match) continue;
     try {
       const { node, stop } = await make(match);
+      if (mine !== navigation) {
+        if (stop) stop();
+        return;
+      }
       view.replaceChildren(node);
       stopCurrent = stop || null;
     } catch (err) {
-      view.replaceChildren(errorBox(err));
+      if (mine === navigation) view.replaceChildren(errorBox(err));
     }
     return;
   }

@@ -3,6 +3,7 @@ the success map and the rollout replay, and the token rules. Every test saves a 
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -49,6 +50,68 @@ def test_launcher_queues_a_job_and_shows_it_finish(live_server: LiveServer, page
     row = page.locator("#jobs-body tr").first
     expect(row).to_have_attribute("data-status", "succeeded")
     screenshot(page, screenshot_dir, "jobs-list")
+
+
+# kind -> (one of its own fields, the value to give its input as JSON, or "check" for a checkbox).
+REPRESENTATION_INPUTS: dict[str, tuple[str, str] | None] = {
+    "gt_3d": None,
+    "gt_2d": None,
+    "dd_2d": ("descriptor_mode", '"fixed"'),
+    "dd_3d": ("eta", "0.3"),
+    "ae": ("ae_masked", "check"),
+    "e2e": ("keypoints", "8"),
+    "e2e_resnet34": ("image_size", "[64, 48]"),
+}
+
+
+def test_launcher_queues_a_train_policy_job_of_each_representation(
+    live_server: LiveServer, page: Page, screenshot_dir: Path
+) -> None:
+    """The representation is a choice of kinds, each showing only its own fields; the job stores the kind and what
+    was changed (and the preset's values), nested. The jobs wait behind a gate: without demonstrations they would
+    fail."""
+    from ml.policies.representation_configs import KINDS
+
+    body = {"kind": "count", "config": {"steps": 100_000, "step_seconds": 0.05}}
+    gate = httpx.post(f"{live_server.base}/api/v1/jobs", json=body, timeout=10).json()["id"]
+    for kind, change in REPRESENTATION_INPUTS.items():
+        page.goto(live_server.base + "/#/launch?kind=train_policy")
+        expect(page.locator("#field-representation")).to_have_value('"dd_2d"')  # the default kind
+        page.select_option("#field-representation", f'"{kind}"')
+        inputs = page.locator("#field-representation-fields [id^='field-representation-']")
+        own = {f"field-representation-{name}" for name in KINDS[kind].model_fields if name != "kind"}
+        expect(inputs).to_have_count(len(own))
+        assert {inputs.nth(i).get_attribute("id") for i in range(len(own))} == own
+        if change is not None:
+            name, value = change
+            target = f"#field-representation-{name}"
+            if value == "check":
+                page.check(target)
+            elif value.startswith('"'):
+                page.select_option(target, value)
+            else:
+                page.fill(target, value)
+        page.fill("#field-steps", "100")
+        page.fill("#job-depends-on", str(gate))
+        if kind == "dd_3d":
+            screenshot(page, screenshot_dir, "launcher-train-policy-dd_3d")
+        page.click("#launch-submit")
+        expect(page).to_have_url(re.compile(r"#/jobs/\d+$"))
+        job_id = int(page.url.rsplit("/", 1)[-1])
+        expect(page.locator("#job-config")).to_be_visible()  # the job page, before the next launch
+        stored = httpx.get(f"{live_server.base}/api/v1/jobs/{job_id}", timeout=10).json()["config"]
+        rep = stored["representation"]
+        assert rep["kind"] == kind and set(rep) == set(KINDS[kind].model_fields) and stored["steps"] == 100
+        if change is not None:
+            name, value = change
+            assert rep[name] == (True if value == "check" else json.loads(value)), (kind, rep)
+        if kind == "dd_3d":  # the job page marks the representation's fields the preset decides
+            eta = page.locator("#job-config tr[data-field='representation.eta']")
+            expect(eta).to_have_attribute("data-preset", "differs")
+            erosion = page.locator("#job-config tr[data-field='representation.reference_erosion']")
+            expect(erosion).to_have_attribute("data-preset", "from-preset")
+            screenshot(page, screenshot_dir, "job-config-representation")
+    httpx.post(f"{live_server.base}/api/v1/jobs/{gate}/cancel", timeout=10)
 
 
 def test_launcher_shows_the_servers_validation_error(live_server: LiveServer, page: Page, screenshot_dir: Path) -> None:

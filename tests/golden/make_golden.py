@@ -79,7 +79,7 @@ def _policy(name: str, fields: dict) -> dict:
     camera = camera_spec(scenario_for_task(config.task, render=False).cameras[0])
     torch.manual_seed(1)
     representation = make_representation(config, camera, None, None, None, None, None)
-    z_dim = POINTS_PER_OBJECT * (3 if config.representation == "gt_3d" else 2)
+    z_dim = POINTS_PER_OBJECT * (3 if config.representation.three_d else 2)
     rng = np.random.default_rng(2)
     normalization = Normalization.fit(
         o_robot=rng.normal(0.0, 0.2, (64, 13)),

@@ -12,6 +12,7 @@ import torch
 from ml.descriptors.int8 import Int8DescriptorNet, calibration_frames, write_int8_net
 from ml.descriptors.model import load_descriptor_model
 from ml.policies.config import PolicyTrainingConfig
+from ml.policies.representation_configs import DescriptorKeypoints
 from ml.policies.runtime import PolicyFileError, load_policy
 from ml.policies.training import INT8_FILE, train_policy
 from sim.episode_store import EpisodeReader
@@ -58,7 +59,7 @@ def test_the_int8_network_describes_images_as_the_float32_network_does(
 def test_a_policy_runs_its_descriptor_network_in_bfloat16_or_in_int8(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", descriptor_mode="fixed", steps=2, batch_size=2)
+    config = PolicyTrainingConfig(representation=DescriptorKeypoints(descriptor_mode="fixed"), steps=2, batch_size=2)
     result = train_policy(
         config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
     )
@@ -104,9 +105,8 @@ def test_int8_is_refused_for_a_policy_without_a_frozen_descriptor_network(
 def test_a_policy_trained_without_the_int8_copy_runs_in_float32_and_refuses_int8(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
-    config = PolicyTrainingConfig(
-        representation="dd_2d", descriptor_mode="fixed", steps=2, batch_size=2, int8_copy=False
-    )
+    fixed = DescriptorKeypoints(descriptor_mode="fixed", int8_copy=False)
+    config = PolicyTrainingConfig(representation=fixed, steps=2, batch_size=2)
     result = train_policy(
         config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
     )

@@ -32,7 +32,7 @@ def test_a_golden_policy_file_loads_and_gives_the_same_actions(name: str) -> Non
     payload = torch.load(path, weights_only=True)
     assert payload["format_version"] <= POLICY_FORMAT_VERSION
     model = load_policy_model(path)
-    assert (model.config.representation, model.config.policy) == (
+    assert (model.config.representation.kind, model.config.policy) == (
         POLICIES[name]["representation"],
         POLICIES[name]["policy"],
     )

@@ -14,6 +14,7 @@ from pydrake.math import RigidTransform
 from ml.descriptors.cache import cached_descriptors, describe
 from ml.descriptors.network import DenseDescriptorNet, DescriptorNetConfig
 from ml.evaluation.rollouts import rollout_scenario
+from ml.policies import representation_configs as rc
 from ml.policies.config import NoiseConfig, PolicyTrainingConfig
 from ml.policies.data import GT_2D, GT_3D, RGB, PolicyDataset, Z, load_policy_episode
 from ml.policies.representations import DescriptorKeypoints, FeaturePoints
@@ -167,30 +168,38 @@ def test_descriptor_images_come_at_three_resolutions() -> None:
         describe(net, images, "stride4")
 
 
+def _dd(config: PolicyTrainingConfig) -> rc.DescriptorKeypoints:
+    assert config.descriptor_keypoints is not None
+    return config.descriptor_keypoints
+
+
 def test_the_kernel_width_and_the_reference_erosion_come_from_the_preset() -> None:
-    cpu = PolicyTrainingConfig().resolve()
+    cpu = _dd(PolicyTrainingConfig().resolve())
     assert cpu.eta == 0.05 and cpu.reference_erosion == 1 and cpu.exclude_robot
-    paper = PolicyTrainingConfig(preset="paper").resolve()
+    paper = _dd(PolicyTrainingConfig(preset="paper").resolve())
     assert paper.eta == 0.02 and paper.reference_erosion == 0 and not paper.exclude_robot
-    asked = PolicyTrainingConfig(eta=0.2, reference_erosion=0, exclude_robot=False).resolve()
-    assert asked.eta == 0.2 and asked.reference_erosion == 0 and not asked.exclude_robot
+    asked = rc.DescriptorKeypoints(eta=0.2, reference_erosion=0, exclude_robot=False)
+    resolved = _dd(PolicyTrainingConfig(representation=asked).resolve())
+    assert resolved.eta == 0.2 and resolved.reference_erosion == 0 and not resolved.exclude_robot
 
 
 def test_robot_cells_are_left_out_only_where_descriptor_images_are_cached() -> None:
-    assert PolicyTrainingConfig(exclude_robot=True).resolve().exclude_robot
-    assert PolicyTrainingConfig(representation="e2e").resolve().exclude_robot is False
-    assert PolicyTrainingConfig(descriptor_mode="dense").resolve().exclude_robot is False
+    assert _dd(PolicyTrainingConfig(representation=rc.DescriptorKeypoints(exclude_robot=True))).exclude_robot
+    dense = PolicyTrainingConfig(representation=rc.DescriptorKeypoints(descriptor_mode="dense"))
+    assert _dd(dense).exclude_robot is False
     with pytest.raises(ValueError, match="exclude_robot goes with dd_2d / dd_3d"):
-        PolicyTrainingConfig(descriptor_mode="dense", exclude_robot=True)
-    with pytest.raises(ValueError, match="exclude_robot goes with dd_2d / dd_3d"):
-        PolicyTrainingConfig(representation="gt_2d", exclude_robot=True)
+        rc.DescriptorKeypoints(descriptor_mode="dense", exclude_robot=True)
+    with pytest.raises(ValueError, match="exclude_robot goes with representation dd_2d / dd_3d, not 'e2e'"):
+        PolicyTrainingConfig.model_validate({"representation": "e2e", "exclude_robot": True})
     # The ground truth is the 16 points the recorder stored; another count would not match them in the loop.
-    with pytest.raises(ValueError, match="uses the 16 object points"):
-        PolicyTrainingConfig(representation="gt_2d", keypoints=8)
+    with pytest.raises(ValueError, match="keypoints goes with representation dd_2d / dd_3d / ae / e2e, not 'gt_2d'"):
+        PolicyTrainingConfig.model_validate({"representation": "gt_2d", "keypoints": 8})
 
 
 def _train(paths: list[Path], out: Path, **overrides: Any) -> dict[str, object]:
-    config = PolicyTrainingConfig(representation="gt_2d", steps=30, eval_every=10, **overrides)
+    config = PolicyTrainingConfig.model_validate(
+        {"representation": "gt_2d", "steps": 30, "eval_every": 10, **overrides}
+    )
     return train_policy(config, paths[:1], paths[1:], out)
 
 
@@ -299,7 +308,9 @@ def test_every_representation_trains_and_acts(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path, representation: str, extra: dict[str, Any]
 ) -> None:
     # The int8 copy has tests of its own (tests/ml/test_descriptor_int8.py); here it would only cost time.
-    config = PolicyTrainingConfig(representation=representation, steps=2, batch_size=2, int8_copy=False, **extra)
+    if rc.representation_of(representation).needs_descriptors:
+        extra = {**extra, "int8_copy": False}
+    config = PolicyTrainingConfig(representation={"kind": representation, **extra}, steps=2, batch_size=2)
     result = train_policy(
         config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
     )
@@ -320,8 +331,8 @@ def test_every_representation_trains_and_acts(
 def test_a_second_cameras_keypoints_follow_the_first_cameras_in_z(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", steps=2, batch_size=2, second_camera="right")
-    assert config.resolve().exclude_robot and config.method == "dd_2d[2-cameras]/mlp"
+    config = PolicyTrainingConfig(representation=rc.DescriptorKeypoints(second_camera="right"), steps=2, batch_size=2)
+    assert _dd(config.resolve()).exclude_robot and config.method == "dd_2d[2-cameras]/mlp"
     result = train_policy(
         config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
     )
@@ -353,7 +364,8 @@ def test_a_second_cameras_keypoints_follow_the_first_cameras_in_z(
 def test_a_two_camera_run_resumes_exactly(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", steps=6, batch_size=2, second_camera="right", int8_copy=False)
+    two_cameras = rc.DescriptorKeypoints(second_camera="right", int8_copy=False)
+    config = PolicyTrainingConfig(representation=two_cameras, steps=6, batch_size=2)
     common: dict[str, Any] = {"descriptor_model_path": descriptor_model_file, "cache_dir": tmp_path / "cache"}
     straight = train_policy(config, reach_episodes[:1], [], tmp_path / "straight", **common)
     saved: dict[str, Any] = {}
@@ -378,21 +390,22 @@ def test_a_two_camera_run_resumes_exactly(
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        ({"representation": "gt_2d"}, "second_camera goes with dd_2d / dd_3d"),
+        ({"representation": "gt_2d"}, "second_camera goes with representation dd_2d / dd_3d, not 'gt_2d'"),
         ({"representation": "dd_2d", "descriptor_mode": "dense"}, "second_camera goes with dd_2d / dd_3d"),
         ({"representation": "dd_2d", "camera": "right"}, "is the policy's camera"),
     ],
 )
 def test_a_second_camera_is_refused_where_it_cannot_work(extra: dict[str, Any], message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        PolicyTrainingConfig(second_camera="right", **extra)
+        PolicyTrainingConfig.model_validate({"second_camera": "right", **extra})
 
 
 @pytest.mark.parametrize("frame", [0, -1])
 def test_the_descriptor_set_is_sampled_from_the_reference_frame_asked_for(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path, frame: int
 ) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", steps=1, batch_size=2, reference_frame=frame, int8_copy=False)
+    rep = rc.DescriptorKeypoints(reference_frame=frame, int8_copy=False)
+    config = PolicyTrainingConfig(representation=rep, steps=1, batch_size=2)
     result = train_policy(
         config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
     )
@@ -408,7 +421,9 @@ def test_the_descriptor_set_is_sampled_from_the_reference_frame_asked_for(
 def test_a_reference_frame_outside_the_episode_is_refused(
     reach_episodes: list[Path], tmp_path: Path, descriptor_model_file: Path
 ) -> None:
-    config = PolicyTrainingConfig(representation="dd_2d", steps=1, reference_frame=100_000, int8_copy=False)
+    config = PolicyTrainingConfig(
+        representation=rc.DescriptorKeypoints(reference_frame=100_000, int8_copy=False), steps=1
+    )
     with pytest.raises(ValueError, match="reference_frame 100000 is outside the reference episode"):
         train_policy(
             config, reach_episodes[:1], [], tmp_path, descriptor_model_path=descriptor_model_file, cache_dir=tmp_path
@@ -424,7 +439,9 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     model = load_descriptor_model(descriptor_model_file)
     model.config = model.config.model_copy(update={"image_size": (80, 60)})
     small = save_descriptor_model(model, tmp_path / "small.pt")
-    config = PolicyTrainingConfig(representation="dd_3d", steps=2, batch_size=2, int8_copy=False)
+    config = PolicyTrainingConfig(
+        representation=rc.DescriptorKeypoints(kind="dd_3d", int8_copy=False), steps=2, batch_size=2
+    )
     result = train_policy(config, reach_episodes[:1], [], tmp_path / "dd", descriptor_model_path=small)
     camera = load_policy(Path(str(result["model_path"]))).model.camera
     assert (camera.width, camera.height) == (80, 60)
@@ -478,7 +495,9 @@ def test_the_autoencoder_baseline_reports_progress_through_its_pre_training(
     hooks = TrainingHooks(
         on_metrics=lambda _step, m: progress.append(("ae" if "ae_loss" in m else "policy", m["progress"]))
     )
-    config = PolicyTrainingConfig(representation="ae", steps=25, batch_size=2, ae_pretrain_steps=25)  # one report each
+    config = PolicyTrainingConfig(
+        representation=rc.Autoencoder(ae_pretrain_steps=25), steps=25, batch_size=2
+    )  # one report each
     train_policy(config, reach_episodes[:1], [], tmp_path, hooks=hooks)
     values = [p for _, p in progress]
     assert progress[0][0] == "ae" and 0 < progress[0][1] <= 0.5  # the pre-training moves the bar

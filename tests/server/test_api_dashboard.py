@@ -209,6 +209,11 @@ def test_job_lineage(client: TestClient, app_db: Database) -> None:
             s, JobCreate(kind="evaluate", config={"policy_job_id": policy}, depends_on=[policy]), BUILTIN
         ).id
         unrelated = jobs.submit(s, JobCreate(kind="count"), BUILTIN).id
+        descriptors = jobs.submit(s, JobCreate(kind="train_descriptors", config={"demos_job_id": demos}), BUILTIN).id
+        dd = jobs.submit(s, JobCreate(kind="train_policy", config={"descriptor_job_id": descriptors}), BUILTIN).id
+    lineage = client.get(f"/api/v1/jobs/{dd}/lineage").json()  # a field of the (nested) representation names a job
+    edges = {(e["parent"], e["child"], e["via"]) for e in lineage["edges"]}
+    assert (descriptors, dd, "config.representation.descriptor_job_id") in edges
     lineage = client.get(f"/api/v1/jobs/{policy}/lineage").json()
     assert [n["id"] for n in lineage["nodes"]] == [demos, policy, evaluate]
     assert unrelated not in [n["id"] for n in lineage["nodes"]]

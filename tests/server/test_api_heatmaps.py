@@ -32,8 +32,10 @@ def heatmap_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[T
         demos = GenerateDemosConfig(task="reach_tr", episodes=2, resolution=(64, 48), seed=7)
         generate_demos(db, settings.data_dir, demos, "test")
         episodes = select_episodes(db, settings.data_dir, "reach_tr", "train")
+        # Stride 8: at stride 32 a 40 x 30 image makes a 2 x 1 map whose rows are all alike, and which row is the
+        # source pixel's best match would be left to rounding.
         config = DescriptorTrainingConfig(
-            image_size=(40, 30), steps=3, backbone="resnet18", output_stride=32, pretrained="none", descriptor_dim=3
+            image_size=(40, 30), steps=3, backbone="resnet18", output_stride=8, pretrained="none", descriptor_dim=3
         )
         out = settings.data_dir / "jobs" / "manual"
         result = train_descriptors(config, [p for _, p in episodes], [], out)

@@ -273,7 +273,11 @@ def test_the_job_shows_its_config_as_it_runs_and_what_differs_from_the_preset(cl
     assert resolved["steps"] == 100 and resolved["batch_size"] == cpu["batch_size"] and resolved["lr"] == 0.001
     assert preset["steps"] == cpu["steps"] and preset["batch_size"] == cpu["batch_size"] and preset["lr"] == cpu["lr"]
     assert "representation" not in preset and "seed" not in preset  # fields with a value of their own
-    assert resolved["exclude_robot"] is False  # gt_2d has no descriptor cells to leave out
+    assert resolved["representation"] == {"kind": "gt_2d"}  # gt_2d has none of the descriptor fields
+    dd = _submit(client, kind="train_policy", config={"representation": {"kind": "dd_3d", "eta": 0.3}})
+    assert dd["config"]["representation"]["reference_erosion"] == PRESETS["cpu"]["representation"]["reference_erosion"]
+    assert dd["preset_values"]["representation.eta"] == PRESETS["cpu"]["representation"]["eta"] != 0.3
+    assert "representation.eta" in dd["preset_values"] and "representation.kind" not in dd["preset_values"]
     descriptors = _submit(client, kind="train_descriptors", config={"preset": "paper"})
     assert descriptors["resolved_config"]["backbone"] == descriptors["preset_values"]["backbone"] != None  # noqa: E711
     assert _submit(client)["resolved_config"] is None  # a kind without presets

@@ -9,7 +9,8 @@ import pytest
 import torch
 from sqlalchemy import select
 
-from ml.policies.config import Representation
+from ml.policies.config import PolicyTrainingConfig
+from ml.policies.representation_configs import KINDS, RepresentationKind
 from server.cli.parser import build_parser
 from server.cli_flags import DEMOS_FLAGS, EVAL_FLAGS, POLICY_FLAGS, model_args
 from server.db.engine import Database
@@ -40,7 +41,20 @@ def test_a_choice_outside_the_models_literal_is_refused_by_the_parser(capsys: py
         build_parser().parse_args(["train", "policy", "--representation", "pixels"])
     err = capsys.readouterr().err
     assert "invalid choice: 'pixels'" in err
-    assert all(name in err for name in typing.get_args(Representation))
+    assert all(name in err for name in typing.get_args(RepresentationKind))
+    assert set(typing.get_args(RepresentationKind)) == set(KINDS)  # the flag's choices are the union's kinds
+
+
+def test_a_representations_own_flag_reaches_it_and_is_refused_for_another() -> None:
+    """`--descriptor-job` is a field of dd_2d / dd_3d: the flat flags nest into the representation they name."""
+    parser = build_parser()
+    args = parser.parse_args(["train", "policy", "--representation", "dd_3d", "--descriptor-job", "5"])
+    config = PolicyTrainingConfig.model_validate(model_args(args, POLICY_FLAGS))
+    assert config.descriptor_keypoints is not None and config.descriptor_keypoints.descriptor_job_id == 5
+    assert config.representation.kind == "dd_3d"
+    args = parser.parse_args(["train", "policy", "--representation", "gt_3d", "--descriptor-job", "5"])
+    with pytest.raises(ValueError, match="descriptor_job_id goes with representation dd_2d / dd_3d, not 'gt_3d'"):
+        PolicyTrainingConfig.model_validate(model_args(args, POLICY_FLAGS))
 
 
 def test_help_shows_the_models_defaults(capsys: pytest.CaptureFixture[str]) -> None:

@@ -147,6 +147,28 @@ def test_a_failed_job_is_queued_again_and_a_finished_one_reused(db: Database) ->
     assert counts == {"reused": 2, "queued": 3}
 
 
+@SQLITE
+def test_a_finished_job_stored_with_the_flat_policy_config_of_older_versions_is_reused(db: Database) -> None:
+    """Rows queued before representations were nested hold every field flat; they still count as the same cell."""
+    from ml.policies.config import PolicyTrainingConfig
+
+    demos = _job(db, "generate_demos", JobStatus.succeeded, {"episodes": 2})
+    descriptors = _job(db, "train_descriptors", JobStatus.succeeded, {})
+    config = et.policy_config("reach_t", "dd_2d", "cpu", 0, 20, 2, demos, descriptors)
+    stored = PolicyTrainingConfig.model_validate(config).model_dump(mode="json")
+    rep = stored.pop("representation")
+    flat = {**stored, "representation": rep.pop("kind"), **rep}  # as older versions stored it
+    flat.update(image_size=None, ae_pretrain_steps=1500, ae_masked=False, ae_finetune=False)  # unused, stored too
+    with db.write() as s:
+        row = Job(kind="train_policy", config=flat, status=JobStatus.succeeded)
+        s.add(row)
+        s.flush()
+        old = row.id
+    counts = {"reused": 0, "queued": 0}
+    assert reuse_or_submit(db, "train_policy", config, [demos, descriptors], counts) == old
+    assert counts == {"reused": 1, "queued": 0}
+
+
 def _table1(settings: Settings, results: Path) -> dict[str, Any]:
     # Two reach tasks: their rollouts last 10 s of simulation, a push task's 20 s (the page is the same code).
     args = ["--tasks", "reach_t,reach_tr", "--methods", "gt_3d", "--seeds", "1", "--demos", "2"]

@@ -322,8 +322,8 @@ CASES = [
         "policy images at 0 px",
         "POST",
         "/jobs",
-        job("train_policy", '{"image_size": [0, 0]}'),
-        loc=config("image_size", "0"),
+        job("train_policy", '{"representation": "e2e", "image_size": [0, 0]}'),
+        loc=config("representation", "e2e", "image_size", "0"),
     ),
     Case(
         "demos job id 2**70",
@@ -488,20 +488,23 @@ def test_descriptor_training_too_large_for_memory_is_refused_by_field() -> None:
 
 def test_policy_training_batches_too_large_for_memory_are_refused() -> None:
     from ml.policies.config import PolicyTrainingConfig
+    from ml.policies.representation_configs import DescriptorKeypoints, EndToEnd
 
     lstm = PolicyTrainingConfig(
-        representation="e2e", policy="lstm", image_size=(640, 480), batch_size=64, sequence_length=1000
+        representation=EndToEnd(image_size=(640, 480)), policy="lstm", batch_size=64, sequence_length=1000
     ).resolve()
     with pytest.raises(InvalidInputError) as refused:
         preflight.check_train_policy(lstm, frames=1000, recorded=(640, 480), data_dir=Path("."))
     assert refused.value.field == "config.sequence_length"
-    small = PolicyTrainingConfig(representation="dd_2d", descriptor_mode="fixed").resolve()
+    small = PolicyTrainingConfig(representation=DescriptorKeypoints(descriptor_mode="fixed")).resolve()
     preflight.check_train_policy(small, frames=5000, recorded=(320, 240), data_dir=Path("."))
 
 
 def test_an_evaluation_recording_too_large_for_the_disk_is_refused(tmp_path: Path) -> None:
-    policy = {"representation": "dd_2d", "image_size": [4096, 4096], "second_camera": "right"}
-    with pytest.raises(InvalidInputError) as refused:
-        preflight.check_evaluate(tmp_path, 10_000, "push_box", policy, recorded=None)
-    assert refused.value.field == "config.rollouts" and "data folder" in refused.value.message
+    flat = {"representation": "dd_2d", "second_camera": "right"}  # as older policies stored their config
+    nested = {"representation": {"kind": "e2e", "image_size": [4096, 4096]}}
+    for policy, recorded in ((flat, (4096, 4096)), (nested, None)):
+        with pytest.raises(InvalidInputError) as refused:
+            preflight.check_evaluate(tmp_path, 10_000, "push_box", policy, recorded=recorded)
+        assert refused.value.field == "config.rollouts" and "data folder" in refused.value.message
     preflight.check_evaluate(tmp_path, 50, "push_box", {"representation": "dd_2d"}, recorded=(320, 240))

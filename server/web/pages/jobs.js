@@ -150,6 +150,14 @@ function shown(value) {
   return typeof value === "object" ? JSON.stringify(value) : String(value);
 }
 
+// (field, value) rows of a config, a nested object's fields by dotted name (representation.eta) as the preset
+// marks name them.
+function configRows(config, prefix = "") {
+  return Object.entries(config).flatMap(([field, value]) =>
+    value && typeof value === "object" && !Array.isArray(value) && Object.keys(value).length
+      ? configRows(value, `${prefix}${field}.`) : [[`${prefix}${field}`, value]]);
+}
+
 // The config as the job runs it (stored resolved). Where the kind has presets, each field the preset decides is
 // marked: "from the preset" (its value) or "≠ preset" (set to something else than the preset gives).
 function configView(job) {
@@ -160,7 +168,7 @@ function configView(job) {
   }
   const preset = job.preset_values || {};
   const name = job.resolved_config.preset ? `${job.resolved_config.preset} preset` : "preset";
-  const rows = Object.entries(job.resolved_config).map(([field, value]) => {
+  const rows = configRows(job.resolved_config).map(([field, value]) => {
     let mark = "", kind = "";
     if (field in preset) {
       kind = shown(value) !== shown(preset[field]) ? "differs" : "from-preset";

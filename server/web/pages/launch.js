@@ -1,5 +1,6 @@
 // The job launcher: a form built from the chosen kind's config JSON schema (GET /job-kinds); only the fields the
-// user changed are sent, so the server fills in (and stores) every default.
+// user changed are sent, so the server fills in (and stores) every default. A discriminated union (train_policy's
+// representation) is a choice of its kinds with the chosen kind's own fields below it.
 import { get, post } from "../api.js";
 import { el, errorBox } from "../dom.js";
 
@@ -23,9 +24,56 @@ function unwrap(schema, root) {
   return [schema, false];
 }
 
-function inputFor(name, raw, root) {
-  const [schema, nullable] = unwrap(raw, root);
+// The kinds of a discriminated union, in the order of its members.
+function unionKinds(schema, root) {
+  const tag = schema.discriminator.propertyName;
+  return (schema.oneOf || schema.anyOf).flatMap((member) => {
+    const prop = (resolve(member, root).properties || {})[tag] || {};
+    return prop.enum || (prop.const !== undefined ? [prop.const] : []);
+  });
+}
+
+// A union's field: reads {tag: kind, ...the chosen kind's fields the user changed}; its `def` is the default kind
+// alone, so an untouched union is not sent.
+function unionFor(name, schema, root) {
+  const tag = schema.discriminator.propertyName;
+  const mapping = schema.discriminator.mapping;
+  const kinds = unionKinds(schema, root);
+  const chosen = (schema.default || {})[tag] ?? kinds[0];
   const id = `field-${name}`;
+  const select = el("select", { id, name },
+    kinds.map((k) => el("option", { value: JSON.stringify(k), selected: k === chosen }, String(k))));
+  const members = el("div", { class: "union-fields", id: `${id}-fields` });
+  let inner = [];
+  function build() {
+    const member = resolve({ $ref: mapping[JSON.parse(select.value)] }, root);
+    inner = Object.entries(member.properties || {}).filter(([key]) => key !== tag)
+      .map(([key, prop]) => inputFor(key, prop, root, `${name}-`));
+    members.replaceChildren(...inner.map((f) => f.row));
+  }
+  select.addEventListener("change", build);
+  build();
+  const read = () => {
+    const value = { [tag]: JSON.parse(select.value) };
+    for (const f of inner) {
+      const v = f.read();
+      if (JSON.stringify(v) !== JSON.stringify(f.def ?? null)) value[f.name] = v;
+    }
+    return value;
+  };
+  const row = el("div", { class: "union" },
+    el("div", { class: "field" }, el("label", { for: id }, name), select,
+      el("span", { class: "muted" }, schema.description || "")),
+    members);
+  return { name, def: { [tag]: chosen }, read, row };
+}
+
+// The input of field `name` (its id: field-<prefix><name>).
+function inputFor(name, raw, root, prefix = "") {
+  const whole = resolve(raw, root);
+  if (whole.discriminator && (whole.oneOf || whole.anyOf)) return unionFor(name, whole, root);
+  const [schema, nullable] = unwrap(raw, root);
+  const id = `field-${prefix}${name}`;
   const def = schema.default !== undefined ? schema.default : raw.default;
   let input;
   let read;
