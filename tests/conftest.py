@@ -67,3 +67,20 @@ def worker_env(settings: Settings) -> dict[str, str]:
     from server.supervisor import settings_env
 
     return settings_env(settings)
+
+
+@pytest.fixture(scope="module")
+def one_thread() -> Iterator[None]:
+    """torch on one thread, here and in the processes this module starts (OMP_NUM_THREADS): runs compared step by
+    step must sum in the same order, and training amplifies a last-bit difference into a different run."""
+    import torch
+
+    threads, env = torch.get_num_threads(), os.environ.get("OMP_NUM_THREADS")
+    torch.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"
+    yield
+    torch.set_num_threads(threads)
+    if env is None:
+        os.environ.pop("OMP_NUM_THREADS", None)
+    else:
+        os.environ["OMP_NUM_THREADS"] = env

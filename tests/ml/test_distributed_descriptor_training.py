@@ -22,6 +22,8 @@ from ml.descriptors.training import check_resume, train_descriptors
 from ml.distributed import Ranks
 from ml.training_loop import TrainingHooks
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # the runs compared sum in the same order
+
 STEPS = 20
 CHECKPOINT_AT = 10
 COMPARED = (

@@ -33,6 +33,8 @@ from server.startup import prepare
 from tests.conftest import worker_env
 from tests.vmc_in_process import vmc
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # the runs compared sum in the same order
+
 TINY = {
     "image_size": [40, 30],
     "backbone": "resnet18",
