@@ -114,9 +114,11 @@ def test_views_are_split_with_a_quarter_held_out_spread_over_the_run() -> None:
         split_views(3)
 
 
-@settings(max_examples=60, deadline=None)
+# OpenCV's Rodrigues reads a rotation under ~1e-5 rad (0.0006 degrees) from a matrix as none: the round trip is
+# checked from 1e-4 rad, far below what a calibration resolves. Derandomized: CI sees the same examples every run.
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(
-    st.tuples(*[st.floats(-3.0, 3.0)] * 3).filter(lambda w: 1e-6 < np.linalg.norm(w) < 3.1),
+    st.tuples(*[st.floats(-3.0, 3.0)] * 3).filter(lambda w: 1e-4 < np.linalg.norm(w) < 3.1),
     st.tuples(*[st.floats(-2.0, 2.0)] * 3),
 )
 def test_rotation_vector_and_pose_round_trip(w: tuple[float, float, float], t: tuple[float, float, float]) -> None:
