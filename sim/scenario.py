@@ -13,6 +13,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from sim.tasks import TaskConfig, paper_tasks
+from sim.yaml_files import problems, read_yaml
 
 Vec3 = tuple[float, float, float]
 
@@ -149,24 +150,13 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in err['loc']) or '(top level)'}: {err['msg']}" for err in exc.errors()
-        )
-        raise ScenarioError(f"{source}: {problems}") from exc
+        raise ScenarioError(f"{source}: {problems(exc)}") from exc
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Load a YAML scenario file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read: {exc.strerror}") from exc
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ScenarioError(f"{path}: not valid YAML: {exc}") from exc
-    return parse_scenario(data, str(path))
+    return parse_scenario(read_yaml(path, ScenarioError), str(path))
 
 
 def loads_scenario(text: str) -> Scenario:

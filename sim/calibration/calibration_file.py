@@ -31,6 +31,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from sim.atomic_io import atomic_write_text
+from sim.yaml_files import problems, read_yaml
 
 ORTHONORMAL_TOLERANCE = 1e-6
 DISTORTION_LENGTHS = (4, 5, 8, 12, 14)  # what OpenCV's distortion model accepts
@@ -142,24 +143,13 @@ def parse_calibration(data: object, source: str = "<calibration>") -> Calibratio
     try:
         return CalibrationFile.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in err['loc']) or '(top level)'}: {err['msg']}" for err in exc.errors()
-        )
-        raise CalibrationFileError(f"{source}: {problems}") from exc
+        raise CalibrationFileError(f"{source}: {problems(exc)}") from exc
 
 
 def load_calibration(path: str | Path) -> CalibrationFile:
     """Read and check a calibration file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise CalibrationFileError(f"{path}: cannot read: {exc.strerror}") from exc
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise CalibrationFileError(f"{path}: not valid YAML: {exc}") from exc
-    return parse_calibration(data, str(path))
+    return parse_calibration(read_yaml(path, CalibrationFileError), str(path))
 
 
 def camera_poses(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
