@@ -98,6 +98,13 @@ class Settings(BaseSettings):
         description="What the viser app's teleop drives: the Drake simulation, or the real arm and gripper through "
         "Drake's LCM drivers on VMC_LCM_URL (`vmc robot sim-driver` stands in for them).",
     )
+    cameras: Literal["sim", "lcm", "realsense", "none"] | None = Field(
+        default=None,
+        description="Where the station's images come from: the simulation's cameras (sim), realsense2-lcm-driver's "
+        "channels on VMC_LCM_URL (lcm; `vmc robot sim-cameras` stands in for it), RealSense cameras on this "
+        "machine through pyrealsense2 (realsense: the `realsense` extra), or none. Unset: the robot's own (sim "
+        "for VMC_ROBOT=sim, lcm for lcm). A real rig's cameras are those of the calibration file, by serial.",
+    )
     device: DeviceSpec = Field(
         default="auto",
         description="Where training, evaluation and heatmaps run their networks: auto (CUDA when present, else the "
@@ -138,6 +145,12 @@ class Settings(BaseSettings):
                 f"(got {self.worker_heartbeat_seconds} >= {self.worker_lease_seconds}), "
                 "or leases expire between heartbeats"
             )
+        if self.robot == "sim" and self.cameras not in (None, "sim"):
+            raise ValueError(f"VMC_CAMERAS={self.cameras} needs VMC_ROBOT=lcm: the simulation renders its own cameras")
+        if self.robot == "lcm" and self.cameras == "sim":
+            raise ValueError(
+                "VMC_CAMERAS=sim draws a simulation, which VMC_ROBOT=lcm has none of: use lcm, realsense or none"
+            )
         if self.viser_port and self.viser_port == self.port:
             raise ValueError(f"VMC_VISER_PORT must differ from VMC_PORT (both {self.port})")
         if not all(16 <= n <= 4096 for n in self.teleop_resolution):
@@ -157,6 +170,16 @@ class Settings(BaseSettings):
             or host in self.allowed_hosts
             or (not is_wildcard(self.host) and host == self.host.strip("[]").lower())
         )
+
+    @property
+    def resolved_cameras(self) -> str:
+        """VMC_CAMERAS, or the robot's own cameras when unset."""
+        return self.cameras or ("sim" if self.robot == "sim" else "lcm")
+
+    @property
+    def resolved_calibration_file(self) -> Path:
+        """VMC_CALIBRATION_FILE, defaulting to calibration.yaml in the data folder."""
+        return self.calibration_file or self.data_dir / "calibration.yaml"
 
     @property
     def resolved_database_url(self) -> str:

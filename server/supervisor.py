@@ -76,6 +76,8 @@ def settings_env(settings: Settings) -> dict[str, str]:
     env["VMC_LCM_URL"] = settings.lcm_url
     env["VMC_LCM_CHANNEL_SUFFIX"] = settings.lcm_channel_suffix
     env["VMC_IIWA_SPEED_FRACTION"] = str(settings.iiwa_speed_fraction)
+    env["VMC_CAMERAS"] = settings.resolved_cameras
+    env["VMC_CALIBRATION_FILE"] = str(settings.resolved_calibration_file.resolve())
     if settings.worker_offers is not None:
         env["VMC_WORKER_OFFERS"] = ",".join(settings.worker_offers)
     return env

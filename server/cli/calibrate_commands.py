@@ -20,7 +20,7 @@ def calibration_path(args: argparse.Namespace, settings: Settings) -> Path:
     """Where the file goes: `--out`, else VMC_CALIBRATION_FILE, else calibration.yaml in the data folder."""
     if args.out is not None:
         return Path(args.out)
-    return settings.calibration_file or settings.data_dir / "calibration.yaml"
+    return settings.resolved_calibration_file
 
 
 def _scenario(args: argparse.Namespace) -> Any:

@@ -1,5 +1,5 @@
-"""`vmc robot sim-driver | jog`: the arm's and gripper's LCM link without a robot (simulated Drake iiwa and WSG
-drivers), and a first check of a real one."""
+"""`vmc robot sim-driver | sim-cameras | jog`: the arm's, gripper's and cameras' LCM link without a robot (simulated
+Drake iiwa and WSG drivers, RGB-D cameras rendering what they report), and a first check of a real one."""
 
 from __future__ import annotations
 
@@ -36,6 +36,50 @@ def cmd_robot_sim_driver(args: argparse.Namespace) -> int:
     driver.run(stop, gripper)
     print(json.dumps({"stopped_at_s": round(driver.time_s, 3), "aborted": driver.aborted}), flush=True)
     return 0 if driver.aborted is None else 1
+
+
+def cmd_robot_sim_cameras(args: argparse.Namespace) -> int:
+    """Publish the task's cameras, drawing the robot as the drivers' statuses report it, as realsense2-lcm-driver
+    publishes its images, until SIGINT / SIGTERM; prints one JSON line when it starts and one when it stops."""
+    from pydrake.lcm import DrakeLcm
+
+    from server.errors import InvalidInputError
+    from sim.lcm.sim_cameras import SimulatedRgbdCameras
+    from sim.scenario import scenario_for_task
+    from sim.task_runtime import ObjectConfig
+
+    settings = settings_from(args)
+    width, height = settings.teleop_resolution if args.resolution is None else _size(args.resolution)
+    if not 0 < args.rate <= 30:
+        raise InvalidInputError("--rate", f"frames per second in (0, 30], got {args.rate}")
+    try:
+        scenario = scenario_for_task(args.task, render=True, render_labels=False).with_resolution(width, height)
+    except ValueError as exc:
+        raise InvalidInputError("--task", str(exc)) from None
+    lcm = DrakeLcm(settings.lcm_url)
+    cameras = SimulatedRgbdCameras(lcm, scenario, ObjectConfig(args.x, args.y, args.yaw), settings.lcm_channel_suffix)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(json.dumps({"cameras": "sim", "lcm_url": settings.lcm_url, "channels": cameras.channels}), flush=True)
+    try:
+        cameras.run(stop, args.rate)
+    finally:
+        cameras.close()
+    print(json.dumps({"frames": cameras.published}), flush=True)
+    return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    from server.errors import InvalidInputError
+
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InvalidInputError("--resolution", f"WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
+    if not (16 <= width <= 4096 and 16 <= height <= 4096):
+        raise InvalidInputError("--resolution", f"sizes in 16..4096, got {text!r}")
+    return width, height
 
 
 def _pose(X: Any) -> dict[str, list[float]]:
@@ -98,6 +142,15 @@ def register(sub: Any) -> None:
     sim_help = "a simulated iiwa and WSG driver on VMC_LCM_URL (no robot needed)"
     p = add_verb(group, "sim-driver", cmd_robot_sim_driver, sim_help)
     p.add_argument("--lcm-url", help="LCM URL (VMC_LCM_URL, default Drake's udpm://239.255.76.67:7667?ttl=0)")
+    cameras_help = "simulated RGB-D cameras on VMC_LCM_URL, drawing the robot as the drivers report it"
+    p = add_verb(group, "sim-cameras", cmd_robot_sim_cameras, cameras_help)
+    p.add_argument("--lcm-url", help="LCM URL (VMC_LCM_URL)")
+    p.add_argument("--task", default="push_plate", help="whose scene and cameras to draw (default push_plate)")
+    p.add_argument("--resolution", metavar="WxH", help="image size (default VMC_TELEOP_RESOLUTION)")
+    p.add_argument("--rate", type=float, default=10.0, metavar="HZ", help="frames per second (default 10)")
+    p.add_argument("--x", type=float, default=0.0, metavar="M", help="the object's offset from its nominal x")
+    p.add_argument("--y", type=float, default=0.0, metavar="M", help="the object's offset from its nominal y")
+    p.add_argument("--yaw", type=float, default=0.0, metavar="DEG", help="the object's yaw")
     jog_help = (
         "move the hand by a small offset (at most 0.1 m per axis, 20 degrees) and print its pose before and after"
     )

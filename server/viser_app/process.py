@@ -27,9 +27,6 @@ from server.supervisor import redact_tokens_in_logs, settings_env
 if TYPE_CHECKING:
     from collections.abc import Callable
 
-    from sim.robot import Robot
-    from sim.scenario import Scenario
-
 log = logging.getLogger("vmc.viser")
 
 PARENT_ENV = "VMC_VISER_PARENT_PID"
@@ -79,24 +76,10 @@ def check_port_free(host: str, port: int) -> None:
             ) from exc
 
 
-def robot_factory(settings: Settings) -> Callable[[Scenario], Robot]:
-    """What teleop drives, as `VMC_ROBOT` says: the simulation, or the real station over LCM."""
-    from sim.simulation import StationSim
-
-    if settings.robot == "sim":
-        return StationSim
-
-    def over_lcm(scenario: Scenario) -> Robot:
-        from sim.lcm.station import connect
-
-        return connect(scenario, settings.lcm_url, settings.lcm_channel_suffix, settings.iiwa_speed_fraction)
-
-    return over_lcm
-
-
 def run_viser_app(settings: Settings) -> int:
     """Serve the viser app until SIGTERM/SIGINT, the parent `vmc serve` exits, or the teleop loop fails."""
     from server.db.engine import Database
+    from server.robot_station import robot_factory
     from server.startup import prepare
     from server.viser_app.app import ViserApp
     from server.viser_app.inspection import inspection_tools

@@ -340,6 +340,7 @@ class TeleopSession:
         if self.sim.fault is None:
             return "nothing to re-arm"
         self.sim.rearm()  # ArmFault, shown as the command's error, when the robot still cannot be commanded
+        self._obs = self.sim.observe(render=True)  # the next step records this, not what was seen while faulted
         X = self.sim.hand_pose()
         with self._lock:
             self._X_cmd, self._target, self._width_target = X, X, self.sim.width_cmd
@@ -384,8 +385,13 @@ class TeleopSession:
                 (self._X_hold, self._width_hold) if self._holding else (self._target, self._width_target)
             )
             command_times, self._command_times = self._command_times, []
+        faulted = self.sim.fault is not None
         clamped = self._command(X_goal, width_goal, messages)
         self._obs = self.sim.observe(render=True)
+        seen = any(m.startswith("robot fault") for m in messages)
+        if not faulted and not seen and self.sim.fault is not None:  # a camera stopped: seen when observing
+            log.error("%s%s", ROBOT_FAULT, self.sim.fault)
+            messages.append(f"robot fault: {self.sim.fault}: re-arm when it is safe")
         return self._snapshot(clamped, messages, command_times)
 
     def _command(self, X_goal: RigidTransform, width_goal: float, messages: list[str]) -> bool:

@@ -20,7 +20,8 @@ from pydrake.systems.analysis import Simulator
 
 from sim.commands import clamp_setpoint, ramp_point, robot_observation, setpoint_from_action
 from sim.lcm import driver_rules as rules
-from sim.lcm.iiwa_arm import IiwaArm
+from sim.lcm.iiwa_arm import ArmFault, IiwaArm
+from sim.lcm.lcm_cameras import CameraFault
 from sim.lcm.wsg_gripper import WsgGripper
 from sim.robot import SimulationOnlyError
 from sim.scenario import Scenario
@@ -34,11 +35,20 @@ OUT_OF_SIGHT_M = -100.0  # where the drawn station keeps the object, whose pose 
 CameraSource = Callable[[], dict[str, CameraFrame]]
 
 
-def connect(scenario: Scenario, lcm_url: str, suffix: str = "", speed_fraction: float = 0.5) -> LcmStation:
+def connect(
+    scenario: Scenario,
+    lcm_url: str,
+    suffix: str = "",
+    speed_fraction: float = 0.5,
+    cameras: Callable[[DrakeLcm], CameraSource] | None = None,
+    camera_specs: list[CameraSpec] | None = None,
+) -> LcmStation:
     """The station of the drivers on `lcm_url`: a bus, the arm and gripper clients, waiting for each status in real
-    time."""
+    time; `cameras` builds the camera source on the same bus (the LCM cameras subscribe to it)."""
     lcm = DrakeLcm(lcm_url)
-    return LcmStation(scenario, lcm, IiwaArm(lcm, speed_fraction, suffix), WsgGripper(lcm, suffix))
+    source = None if cameras is None else cameras(lcm)
+    arm, gripper = IiwaArm(lcm, speed_fraction, suffix), WsgGripper(lcm, suffix)
+    return LcmStation(scenario, lcm, arm, gripper, cameras=source, camera_specs=camera_specs)
 
 
 class LcmStation:
@@ -46,8 +56,10 @@ class LcmStation:
 
     `next_cycle` waits for the arm's next status (default: take in LCM messages until one arrives); a test passes
     one that steps the simulated drivers. `cameras` gives the newest images of each camera (none: no images), and
-    `camera_specs` their intrinsics and calibrated poses. `station` and `context` hold the measured arm and gripper
-    (for drawing the robot as it is; the object is kept out of sight).
+    `camera_specs` their intrinsics and calibrated poses; a camera that stops delivering (`CameraFault`) is a fault
+    of the station like a stale status, so that no step is commanded or recorded without its images. `station`
+    and `context` hold the measured arm and gripper (for drawing the robot as it is; the object is kept out of
+    sight).
     """
 
     simulated = False
@@ -90,6 +102,7 @@ class LcmStation:
         self._R_WE_start = RotationMatrix()
         self._t0 = 0.0
         self._q_target: np.ndarray | None = None
+        self._camera_fault: str | None = None
 
     # -- state -----------------------------------------------------------------------------------------------
     @property
@@ -113,13 +126,19 @@ class LcmStation:
     @property
     def fault(self) -> str | None:
         """Why the arm or the gripper is not being commanded (until `rearm`), or None."""
-        return self.arm.fault or self.gripper.fault
+        return self.arm.fault or self.gripper.fault or self._camera_fault
 
     def rearm(self) -> None:
         """Clear the faults once both statuses are fresh again; the setpoint and the IK start from where the robot
         is now. ArmFault when it cannot be re-armed yet."""
+        if self._cameras is not None:
+            try:
+                self._cameras()
+            except CameraFault as exc:
+                raise ArmFault(str(exc)) from None
         self.arm.rearm()
         self.gripper.rearm()
+        self._camera_fault = None
         q = self.arm.measured
         self._ik.SetPositions(self._ik_context, q)
         self._q_target = q
@@ -179,6 +198,8 @@ class LcmStation:
         command per driver status; the IK integrates at its own rate as in the simulation."""
         if self._q_target is None:
             raise RuntimeError("start() the station first")
+        if self._camera_fault is not None:
+            raise ArmFault(self._camera_fault)
         cycles = max(1, round((self.control_dt if duration_s is None else duration_s) / rules.STATUS_PERIOD_S))
         for _ in range(cycles):
             self._next_cycle()
@@ -197,7 +218,8 @@ class LcmStation:
 
     # -- observation -----------------------------------------------------------------------------------------
     def observe(self, render: bool = True) -> Observation:
-        """What the robot measures now, and the cameras' newest images when `render`; no ground truth."""
+        """What the robot measures now, and the cameras' newest images when `render` (none while a camera is at
+        fault); no ground truth."""
         X_WE = self.hand_pose()
         width = self.gripper.width_m
         q = self.arm.measured
@@ -212,8 +234,16 @@ class LcmStation:
             X_WE=X_WE,
             o_robot=robot_observation(X_WE, self._R_WE_start, width),
             X_WO=None,
-            cameras=self._cameras() if render and self._cameras is not None else {},
+            cameras=self._camera_frames() if render and self._cameras is not None else {},
         )
+
+    def _camera_frames(self) -> dict[str, CameraFrame]:
+        assert self._cameras is not None
+        try:
+            return self._cameras()
+        except CameraFault as exc:
+            self._camera_fault = str(exc)
+            return {}
 
     def _wait_for_status(self) -> None:
         """The next arm status (taking in whatever else arrives)."""

@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
+from server.robot_station import robot_factory
 from server.settings import Settings
-from server.viser_app.process import robot_factory
 from sim.lcm.station import LcmStation
 from sim.scenario import scenario_for_task
 from sim.simulation import StationSim
@@ -19,7 +19,8 @@ def test_the_simulation_is_the_default() -> None:
 
 
 def test_the_lcm_robot_without_drivers_says_what_is_missing() -> None:
-    robot = robot_factory(Settings(robot="lcm", lcm_url="memq://"))(scenario_for_task("reach_t", render=False))
+    settings = Settings(robot="lcm", lcm_url="memq://", cameras="none")
+    robot = robot_factory(settings)(scenario_for_task("reach_t", render=False))
     assert isinstance(robot, LcmStation) and not robot.simulated
     with pytest.raises(TimeoutError, match="no status on IIWA_STATUS"):
         robot.reset(ObjectConfig(0.0, 0.0, 0.0))
