@@ -113,6 +113,12 @@ def cmd_train_ensemble(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from server.cli_flags import EVAL_FLAGS
 
+    if args.robot == "lcm":  # the real arm: in this process, with an operator (server/cli/robot_eval.py)
+        from server.cli.robot_eval import cmd_robot_eval
+
+        return cmd_robot_eval(args)
+    if args.episodes is not None or args.lcm_url is not None:
+        raise SystemExit("--episodes and --lcm-url go with --robot lcm; the simulation takes --rollouts")
     settings = settings_from(args)
     config = config_from(args, EVAL_FLAGS)
     check_device(config.get("device"), settings)
@@ -132,6 +138,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def register(sub: Any) -> None:
     from ml.descriptors.config import DescriptorTrainingConfig
     from ml.policies.config import PolicyTrainingConfig
+    from server.cli.robot_eval import add_robot_flags
     from server.cli_flags import DESCRIPTOR_FLAGS, DEVICE_FLAGS, EVAL_FLAGS, POLICY_FLAGS, add_model_flags
     from server.schemas.job_configs import EvaluateConfig
 
@@ -158,3 +165,4 @@ def register(sub: Any) -> None:
 
     p = add_verb(sub, "eval", cmd_eval, "roll a trained policy out on the task's test configurations")
     add_model_flags(p, EvaluateConfig, EVAL_FLAGS)
+    add_robot_flags(p)

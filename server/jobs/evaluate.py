@@ -24,7 +24,6 @@ from server.queue.context import JobContext
 from server.queue.kinds import JobKind, JobResult, renders
 from server.schemas.common import DbId
 from server.schemas.job_configs import MAX_SHARDS, EvaluateConfig
-from server.services import artifacts as artifact_service
 from server.services import policy_evaluations as evals
 
 if TYPE_CHECKING:
@@ -56,18 +55,7 @@ class SummaryConfig(BaseModel):
 
 def _policy_artifact(config: EvaluateConfig, ctx: JobContext) -> tuple[int, Path, dict[str, Any]]:
     with ctx.db.read() as s:
-        if config.policy_artifact_id is not None:
-            artifact = artifact_service.get(s, config.policy_artifact_id)
-            if artifact.kind != "policy":
-                raise InvalidInputError("config.policy_artifact_id", f"artifact {artifact.id} is a {artifact.kind}")
-            path = artifact_service.resolve_file(ctx.data_dir, artifact.path)
-        elif config.policy_job_id is not None:
-            artifact, path = artifact_service.job_artifact(
-                s, ctx.data_dir, config.policy_job_id, "policy", "config.policy_job_id"
-            )
-        else:
-            raise InvalidInputError("config.policy_job_id", "name the policy: policy_job_id or policy_artifact_id")
-        return artifact.id, path, dict(artifact.meta)
+        return evals.policy_artifact(s, ctx.data_dir, config.policy_artifact_id, config.policy_job_id)
 
 
 def _check_precision(path: Path, precision: Literal["bfloat16", "int8"], device: torch.device) -> None:
@@ -106,9 +94,7 @@ def run_evaluate(config: EvaluateConfig, ctx: JobContext) -> EvaluateResult:
         preflight.before_evaluate(ctx, config.rollouts, task, meta)
     shards = min(config.shards or max(1, ctx.workers), config.rollouts)
     resolved = config.model_copy(update={"task": task, "shards": shards, "policy_artifact_id": artifact_id})
-    method = config.method or str(meta.get("method", "policy"))
-    if config.method is None and config.precision != "float32":
-        method += f"[{config.precision}]"
+    method = evals.method_name(meta, config.method, config.precision)
     own = _own_evaluation(ctx)
     if own is None:
         evaluation_id = evals.create_evaluation(ctx.db, ctx.job_id, task, method, artifact_id, resolved, meta)

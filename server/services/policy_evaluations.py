@@ -27,10 +27,41 @@ if TYPE_CHECKING:
     from sim.tasks import TaskConfig
 
 
+def policy_artifact(
+    session: Session, data_dir: Path, artifact_id: int | None, job_id: int | None
+) -> tuple[int, Path, dict[str, Any]]:
+    """The policy an evaluation names (its artifact, else the newest of its train_policy job): the artifact's id,
+    its file and its meta (the training config, the method, the lineage); errors name the config field."""
+    if artifact_id is not None:
+        artifact = artifact_service.get(session, artifact_id)
+        if artifact.kind != "policy":
+            raise InvalidInputError("config.policy_artifact_id", f"artifact {artifact.id} is a {artifact.kind}")
+        path = artifact_service.resolve_file(data_dir, artifact.path)
+    elif job_id is not None:
+        artifact, path = artifact_service.job_artifact(session, data_dir, job_id, "policy", "config.policy_job_id")
+    else:
+        raise InvalidInputError("config.policy_job_id", "name the policy: policy_job_id or policy_artifact_id")
+    return artifact.id, path, dict(artifact.meta)
+
+
+def method_name(meta: dict[str, Any], method: str | None, precision: str = "float32") -> str:
+    """What an evaluation is called in tables: the given name, else the policy's method (and its precision when
+    it is not float32)."""
+    name = method or str(meta.get("method", "policy"))
+    return name if method is not None or precision == "float32" else f"{name}[{precision}]"
+
+
 def create_evaluation(
-    db: Database, job_id: int, task: str, method: str, policy_artifact_id: int, config: BaseModel, meta: dict[str, Any]
+    db: Database,
+    job_id: int | None,
+    task: str,
+    method: str,
+    policy_artifact_id: int,
+    config: BaseModel,
+    meta: dict[str, Any],
 ) -> int:
-    """The evaluation row (no rollouts yet); its config holds the evaluation settings and the policy's lineage."""
+    """The evaluation row (no rollouts yet); its config holds the evaluation settings and the policy's lineage.
+    `job_id`: the evaluate job that runs it (None: run by a command, as on the real robot)."""
     with db.write() as s:
         try:
             task_id = task_service.get_by_name(s, task).id
@@ -110,36 +141,73 @@ def shard_plan(db: Database, data_dir: Path, evaluation_id: int, shard: int, sha
 def store_rollout(db: Database, data_dir: Path, plan: ShardPlan, record: RolloutRecord) -> int:
     """The rollout row (and the episode row of its recording); returns the rollout id."""
     with db.write() as s:
-        episode_id = None
-        if record.path is not None:
-            episode_id = episodes.add_row(
-                s,
-                task_id=plan.task_id,
-                source=EpisodeSource.policy,
-                split=EpisodeSplit.test,
-                store_path=store_paths.rollout_episode(plan.task, plan.evaluation_id, record.index),
-                status=EpisodeStatus.complete,
-                seed=record.seed,
-                success=record.success,
-                frame_count=record.steps,
-                duration_s=record.sim_time_s,
-                **episodes.placement(record.config),
-            ).id
-        rollout = Rollout(
-            evaluation_id=plan.evaluation_id,
+        return add_rollout(
+            s,
+            plan.evaluation_id,
+            plan.task,
+            plan.task_id,
             index=record.index,
-            object_x=record.config.x,
-            object_y=record.config.y,
-            object_yaw_deg=record.config.yaw_deg,
+            config=record.config,
+            seed=record.seed,
             success=record.success,
+            termination=record.termination,
+            steps=record.steps,
+            duration_s=record.sim_time_s,
+            recorded=record.path is not None,
             translation_error_m=record.translation_error_m,
             rotation_error_deg=record.rotation_error_deg,
-            termination=record.termination,
-            episode_id=episode_id,
-        )
-        s.add(rollout)
-        s.flush()
-        return rollout.id
+        ).id
+
+
+def add_rollout(
+    s: Session,
+    evaluation_id: int,
+    task: str,
+    task_id: int,
+    *,
+    index: int,
+    config: ObjectConfig,
+    seed: int,
+    success: bool,
+    termination: str,
+    steps: int,
+    duration_s: float,
+    recorded: bool,
+    translation_error_m: float | None = None,
+    rotation_error_deg: float | None = None,
+) -> Rollout:
+    """Rollout `index` of an evaluation and, when it was `recorded` (at `store_paths.rollout_episode`), the episode
+    row of its recording. Final errors are None where nobody measured them (the real robot)."""
+    episode_id = None
+    if recorded:
+        episode_id = episodes.add_row(
+            s,
+            task_id=task_id,
+            source=EpisodeSource.policy,
+            split=EpisodeSplit.test,
+            store_path=store_paths.rollout_episode(task, evaluation_id, index),
+            status=EpisodeStatus.complete,
+            seed=seed,
+            success=success,
+            frame_count=steps,
+            duration_s=duration_s,
+            **episodes.placement(config),
+        ).id
+    rollout = Rollout(
+        evaluation_id=evaluation_id,
+        index=index,
+        object_x=config.x,
+        object_y=config.y,
+        object_yaw_deg=config.yaw_deg,
+        success=success,
+        translation_error_m=translation_error_m,
+        rotation_error_deg=rotation_error_deg,
+        termination=termination,
+        episode_id=episode_id,
+    )
+    s.add(rollout)
+    s.flush()
+    return rollout
 
 
 def success_map_points(
