@@ -1,13 +1,21 @@
 """`vmc calibrate cameras`: eye-to-hand calibration of the cameras with a ChArUco board in the gripper.
 
-It runs on the simulated station with the board on the hand (the scenario's cameras and arm); a real rig plugs its
-arm and cameras into the same `sim.calibration.session.CalibrationRig` interface.
+It runs on the simulated station with the board on the hand (the scenario's cameras and arm), or, with `--robot lcm`
+(VMC_ROBOT), on the real arm and cameras behind their LCM drivers (`sim.calibration.lcm_rig`). A real rig's cameras
+are those of `--guess FILE`, a file in the calibration file's format with each camera's intrinsics and distortion
+as known and its X_WC roughly (a tape measure's), by serial (date, views and residuals may be left out); their
+images come raw (distorted) from their `DRAKE_RGBD_CAMERA_IMAGES_<serial>` channels. The hand moves on straight
+lines within the scenario's workspace and per-step limits, and every view waits for the arm to settle and for an
+image sent after it did; the gripper is not commanded. Bad input (no guess, a guess that does not load, a camera it
+lacks) is refused before anything connects; the summary has the residuals and how far each camera is from its
+guess, there being no truth on a real rig.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -53,12 +61,28 @@ def _summary(results: list[Any], rig: Any) -> dict[str, Any]:
     return cameras
 
 
+def _robot_summary(results: list[Any], rig: Any) -> dict[str, Any]:
+    """Per camera: views, residuals and how far the calibration moved the camera from its guess."""
+    from sim.calibration.session import pose_error
+
+    guesses = {c.name: c.X_WC_guess for c in rig.cameras()}
+    cameras: dict[str, Any] = {}
+    for r in results:
+        moved_mm, moved_deg = pose_error(r.fit.X_WC, guesses[r.name])
+        cameras[r.name] = {
+            "views": r.calibration.views.model_dump(),
+            "residuals": r.calibration.residuals.model_dump(),
+            "X_WC_from_guess_mm": round(moved_mm, 1),
+            "X_WC_from_guess_deg": round(moved_deg, 2),
+        }
+    return cameras
+
+
 def cmd_calibrate_cameras(args: argparse.Namespace) -> int:
     """Drive the hand through `--views` poses per camera, calibrate each, write the file, print a JSON summary."""
     from sim.calibration.calibration_file import write_calibration
     from sim.calibration.hand_eye import MIN_VIEWS, CalibrationError
     from sim.calibration.session import calibrate_cameras, calibration_file
-    from sim.calibration.sim_rig import SimCalibrationRig
 
     if args.views < MIN_VIEWS + 1:
         raise InvalidInputError("--views", f"needs at least {MIN_VIEWS + 1} (fit on {MIN_VIEWS}, hold one out)")
@@ -66,6 +90,12 @@ def cmd_calibrate_cameras(args: argparse.Namespace) -> int:
     out = calibration_path(args, settings)
     if out.exists() and not args.force:
         raise InvalidInputError("--out", f"{out} exists; pass --force to replace it (it holds a calibration)")
+    if settings.robot == "lcm":
+        return _calibrate_on_robot(args, settings, out)
+    if args.guess is not None:
+        raise InvalidInputError("--guess", "only with --robot lcm: the simulation knows its cameras")
+    from sim.calibration.sim_rig import SimCalibrationRig
+
     rig = SimCalibrationRig(_scenario(args))
     known = [c.name for c in rig.cameras()]
     unknown = [name for name in args.camera or [] if name not in known]
@@ -80,11 +110,79 @@ def cmd_calibrate_cameras(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate_on_robot(args: argparse.Namespace, settings: Settings, out: Path) -> int:
+    """The real arm and the guess file's cameras over LCM; an arm, driver or camera failure prints why, gives 1."""
+    from sim.calibration.calibration_file import CalibrationFileError, write_calibration
+    from sim.calibration.hand_eye import CalibrationError
+    from sim.calibration.lcm_rig import cameras_to_calibrate, load_guess
+    from sim.calibration.session import calibrate_cameras, calibration_file
+    from sim.lcm.iiwa_arm import ArmFault
+    from sim.lcm.lcm_cameras import CameraFault
+
+    if args.guess is None:
+        raise InvalidInputError(
+            "--guess",
+            "--robot lcm needs the cameras' intrinsics and rough poses: a file in the calibration file's format "
+            "(K, distortion, width, height and X_WC per camera serial)",
+        )
+    if settings.resolved_cameras != "lcm":
+        raise InvalidInputError(
+            "VMC_CAMERAS", f"calibrating on the robot reads the cameras' LCM channels, not {settings.resolved_cameras}"
+        )
+    try:
+        guess = load_guess(args.guess)
+        cameras = cameras_to_calibrate(guess, args.camera)
+    except CalibrationFileError as exc:
+        raise InvalidInputError("--guess", str(exc)) from None
+    except KeyError as exc:
+        raise InvalidInputError("--camera", str(exc.args[0])) from None
+    scenario = _scenario(args)
+    names = [c.name for c in cameras]
+
+    def say(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    say(
+        f"calibrating {', '.join(names)} with {args.views} views each on the arm at {settings.lcm_url}: the hand "
+        "moves through the workspace with the board; keep clear (Ctrl-C stops it where it is)"
+    )
+    try:
+        rig = _open_rig(settings, scenario.controller, cameras, say)
+        rig.start()
+        results = calibrate_cameras(rig, names, args.views, args.seed)
+    except CalibrationError as exc:
+        raise InvalidInputError("calibration", str(exc)) from None
+    except (TimeoutError, ArmFault, CameraFault) as exc:  # no driver on the bus, an arm fault, a silent camera
+        print(f"vmc: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("vmc: stopped: the arm holds where it is; no file written", file=sys.stderr)
+        return 130
+    write_calibration(out, calibration_file(results), overwrite=args.force)
+    print(json.dumps({"file": str(out), "robot": "lcm", "cameras": _robot_summary(results, rig)}))
+    return 0
+
+
+def _open_rig(settings: Settings, controller: Any, cameras: list[Any], say: Any) -> Any:
+    """The calibration rig of the arm and the cameras `cameras` on the settings' LCM bus, their images raw."""
+    from pydrake.lcm import DrakeLcm
+
+    from sim.calibration.lcm_rig import LcmCalibrationRig
+    from sim.lcm.iiwa_arm import IiwaArm
+    from sim.lcm.lcm_cameras import LcmCameras
+
+    lcm = DrakeLcm(settings.lcm_url)
+    arm = IiwaArm(lcm, settings.iiwa_speed_fraction, settings.lcm_channel_suffix)
+    images = LcmCameras(lcm, [c.name for c in cameras])
+    return LcmCalibrationRig(lcm, arm, images, cameras, controller, say=say)
+
+
 def register(sub: Any) -> None:
     group = add_group(sub, "calibrate", "camera calibration (eye-to-hand, a ChArUco board in the gripper)")
     help_ = (
-        "calibrate the cameras on the simulated station: drive the board through hand poses, write K, distortion "
-        "and X_WC per camera with held-out residuals, print a JSON summary with the errors against the truth"
+        "calibrate the cameras on the simulated station (or, with --robot lcm and --guess, the real rig's): drive "
+        "the board through hand poses, write K, distortion and X_WC per camera with held-out residuals, print a "
+        "JSON summary (in the simulation with the errors against the truth)"
     )
     p = add_verb(group, "cameras", cmd_calibrate_cameras, help_)
     p.add_argument(
@@ -93,5 +191,19 @@ def register(sub: Any) -> None:
     p.add_argument("--out", type=Path, help="calibration file (default VMC_CALIBRATION_FILE, else calibration.yaml)")
     p.add_argument("--force", action="store_true", help="replace an existing calibration file")
     p.add_argument("--camera", action="append", metavar="NAME", help="calibrate only this camera (repeatable)")
-    p.add_argument("--scenario", type=Path, help="scenario YAML of the cameras and arm (default: the reach_t task's)")
+    p.add_argument(
+        "--scenario",
+        type=Path,
+        help="scenario YAML of the cameras and arm (default: the reach_t task's); on the robot: its workspace, clamps",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the hand poses (default 0)")
+    robot_help = "the simulated station, or the real arm over LCM (VMC_ROBOT, default sim)"
+    p.add_argument("--robot", choices=["sim", "lcm"], help=robot_help)
+    p.add_argument(
+        "--guess",
+        type=Path,
+        metavar="FILE",
+        help="with --robot lcm: the cameras (by serial) with K, distortion, size and a rough X_WC, in the "
+        "calibration file's format",
+    )
+    p.add_argument("--lcm-url", help="with --robot lcm: the drivers' LCM URL (VMC_LCM_URL)")

@@ -7,4 +7,5 @@
 - `poses`: hand poses that show the board to a camera, within the arm's reach.
 - `session`: one calibration run: drive the poses, capture, detect, calibrate, hold views out for residuals.
 - `sim_rig`: the simulated station with the board on its hand as a pose source and image source.
+- `lcm_rig`: the real arm and cameras over LCM as one, their intrinsics and rough poses from a guess file.
 """

@@ -1,5 +1,7 @@
 """`vmc calibrate cameras` on the simulated station: writes a calibration file that loads, reports how close it
-came to the true camera poses, and never replaces a file it did not write without `--force`."""
+came to the true camera poses, and never replaces a file it did not write without `--force`; on the robot
+(`--robot lcm`) it refuses a missing or bad guess file, or a camera the guess lacks, before it connects to the arm
+(the calibration itself over LCM is tests/sim/test_calibration_lcm.py's)."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from server.settings import Settings
 from sim.calibration.calibration_file import load_calibration
@@ -68,4 +71,31 @@ def test_bad_requests_are_refused_before_anything_is_written(settings: Settings,
     assert ran.returncode == 2 and "unknown camera top" in ran.stderr and "left, right" in ran.stderr
     ran = vmc(settings, "calibrate", "cameras", "--views", "3", "--out", str(out))
     assert ran.returncode == 2 and "--views" in ran.stderr
+    assert not out.exists()
+
+
+def test_the_robot_is_not_moved_without_a_guess_that_loads_and_has_the_camera(
+    settings: Settings, tmp_path: Path
+) -> None:
+    out = tmp_path / "calibration.yaml"
+
+    def refused(*args: str) -> str:
+        """The message of a refused `vmc calibrate cameras --robot lcm ...` that never got as far as the arm."""
+        ran = vmc(settings, "calibrate", "cameras", "--lcm-url", "memq://", "--out", str(out), *args)
+        assert ran.returncode == 2 and "calibrating" not in ran.stderr, ran.stderr
+        return ran.stderr
+
+    assert "--guess: --robot lcm needs" in refused("--robot", "lcm")
+    missing = tmp_path / "missing.yaml"
+    assert f"--guess: {missing}: cannot read" in refused("--robot", "lcm", "--guess", str(missing))
+    K = [[615.0, 0.0, 319.5], [0.0, 615.0, 239.5], [0.0, 0.0, 1.0]]
+    camera = {"width": 640, "height": 480, "distortion": [0.0] * 5, "X_WC": np.eye(4).tolist()}
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"cameras": {"front": camera}}))
+    assert f"{bad}: cameras.front.K: Field required" in refused("--robot", "lcm", "--guess", str(bad))
+    guess = tmp_path / "guess.yaml"
+    guess.write_text(yaml.safe_dump({"cameras": {"front": {**camera, "K": K}}}))
+    message = refused("--robot", "lcm", "--guess", str(guess), "--camera", "top")
+    assert "--camera: unknown camera top; the guess file has front" in message
+    assert "--guess: only with --robot lcm" in refused("--guess", str(guess))  # the simulation knows its cameras
     assert not out.exists()
