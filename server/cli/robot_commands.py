@@ -6,12 +6,15 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import subprocess
+import sys
 import threading
 from typing import Any
 
 import numpy as np
 
 from server.cli.common import add_group, add_verb, settings_from
+from server.supervisor import settings_env
 
 
 def cmd_robot_sim_driver(args: argparse.Namespace) -> int:
@@ -32,10 +35,24 @@ def cmd_robot_sim_driver(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     channels = {"status_channel": driver.status_channel, "gripper_status_channel": gripper.status_channel}
-    print(json.dumps({"driver": "sim", "lcm_url": settings.lcm_url, **channels}), flush=True)
-    driver.run(stop, gripper)
+    cameras = _start_sim_cameras(args, settings) if args.cameras else None
+    print(json.dumps({"driver": "sim", "lcm_url": settings.lcm_url, "cameras": args.cameras, **channels}), flush=True)
+    try:
+        driver.run(stop, gripper)
+    finally:
+        if cameras is not None:
+            cameras.terminate()
+            cameras.wait(timeout=30)
     print(json.dumps({"stopped_at_s": round(driver.time_s, 3), "aborted": driver.aborted}), flush=True)
     return 0 if driver.aborted is None else 1
+
+
+def _start_sim_cameras(args: argparse.Namespace, settings: Any) -> subprocess.Popen[bytes]:
+    """`vmc robot sim-cameras` beside the driver, as the camera driver runs beside the arm's (rendering must not
+    hold up the 5 ms status)."""
+    command = [sys.executable, "-m", "server.cli", "robot", "sim-cameras", "--lcm-url", settings.lcm_url]
+    command += ["--task", args.task] + (["--resolution", args.resolution] if args.resolution else [])
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, env=settings_env(settings))
 
 
 def cmd_robot_sim_cameras(args: argparse.Namespace) -> int:
@@ -142,6 +159,9 @@ def register(sub: Any) -> None:
     sim_help = "a simulated iiwa and WSG driver on VMC_LCM_URL (no robot needed)"
     p = add_verb(group, "sim-driver", cmd_robot_sim_driver, sim_help)
     p.add_argument("--lcm-url", help="LCM URL (VMC_LCM_URL, default Drake's udpm://239.255.76.67:7667?ttl=0)")
+    p.add_argument("--cameras", action="store_true", help="also run `vmc robot sim-cameras` (its --task, --resolution)")
+    p.add_argument("--task", default="push_plate", help="with --cameras: whose scene and cameras to draw")
+    p.add_argument("--resolution", metavar="WxH", help="with --cameras: image size (default VMC_TELEOP_RESOLUTION)")
     cameras_help = "simulated RGB-D cameras on VMC_LCM_URL, drawing the robot as the drivers report it"
     p = add_verb(group, "sim-cameras", cmd_robot_sim_cameras, cameras_help)
     p.add_argument("--lcm-url", help="LCM URL (VMC_LCM_URL)")

@@ -131,6 +131,7 @@ class LcmStation:
     def rearm(self) -> None:
         """Clear the faults once both statuses are fresh again; the setpoint and the IK start from where the robot
         is now. ArmFault when it cannot be re-armed yet."""
+        self.lcm.HandleSubscriptions(0)  # what came while faulted (nothing took in messages)
         if self._cameras is not None:
             try:
                 self._cameras()
@@ -239,6 +240,7 @@ class LcmStation:
 
     def _camera_frames(self) -> dict[str, CameraFrame]:
         assert self._cameras is not None
+        self.lcm.HandleSubscriptions(0)  # the newest images, also where nothing advanced the station
         try:
             return self._cameras()
         except CameraFault as exc:

@@ -1,7 +1,8 @@
 """`vmc robot sim-driver` and the arm client as two processes over UDP multicast, in a private network namespace
 (`unshare -n`, loopback only): the client waits for the driver, commands it without a refusal, the simulated arm
 moves, `vmc robot jog` moves the hand by what it was asked (and refuses more than a jog may move) and closes and
-opens the gripper, and a driver that goes away faults the client."""
+opens the gripper, and a driver that goes away faults the client; an episode teleoperated and recorded on the real
+station, with the simulated cameras in their own process, has each camera's images and no ground truth."""
 
 from __future__ import annotations
 
@@ -12,6 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from server.db.engine import Database
+from server.settings import Settings
+from sim.episode_store import EpisodeReader
+from sim.recorder import GROUND_TRUTH
 
 
 def test_the_arm_moves_and_jogs_through_the_simulated_driver_over_udp_multicast() -> None:
@@ -40,3 +46,29 @@ def test_the_arm_moves_and_jogs_through_the_simulated_driver_over_udp_multicast(
     assert isinstance(bench, dict), bench  # `vmc bench robot --sim-driver` failed: its stderr
     assert bench["arm_status"]["hz"] > 0 and bench["gripper_status"]["hz"] > 0
     assert bench["command_to_status"]["commands"] > 0 and bench["control_loop"]["steps"] == 5
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # the database is not what is tested
+def test_an_episode_is_teleoperated_and_recorded_through_the_simulated_drivers_and_cameras_over_udp(
+    settings: Settings, db: Database
+) -> None:
+    script = Path(__file__).with_name("_lcm_recording_proc.py")
+    args = f"{settings.data_dir} {settings.resolved_database_url}"
+    inside = f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {sys.executable} {script} {args}"
+    ran = subprocess.run(["unshare", "-n", "bash", "-c", inside], capture_output=True, text=True, timeout=300)
+    assert ran.returncode == 0, ran.stderr[-3000:]
+    report = json.loads(ran.stdout.strip().splitlines()[-1])
+    assert report["driver_started"]["cameras"] is True and report["fault"] is None
+    assert report["driver_stopped"]["aborted"] is None  # nothing the driver would refuse
+    assert any(m.startswith("saved episode") for m in report["messages"]), report["messages"]
+    (store,) = (settings.data_dir / "episodes").rglob("*.zarr")
+    reader = EpisodeReader(store)
+    frames = len(reader)
+    x = reader.array("X_WE")[:, 0, 3]
+    assert frames >= 8 and x[-1] - x[0] > 0.05  # the hand went along x, measured through the driver
+    for name in ("left", "right"):
+        rgb, depth = reader.array(f"cameras/{name}/rgb"), reader.array(f"cameras/{name}/depth_mm")
+        assert rgb.shape == (frames, 60, 80, 3) and (depth > 0).mean() > 0.9
+        assert np.abs(np.diff(rgb.astype(np.int16), axis=0)).max() > 0  # the images follow the moving arm
+    keys = reader.keys()
+    assert keys and not any(k.startswith(GROUND_TRUTH) for k in keys)
