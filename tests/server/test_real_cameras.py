@@ -27,6 +27,8 @@ from sim.scenario import Scenario, scenario_for_task
 from tests.lcm_rig import PER_CAMERA_FRAME, Rig, calibration_of
 from tests.vmc_in_process import vmc
 
+SQLITE = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # the robot's path, not SQL
+
 ME = 3
 
 
@@ -50,6 +52,7 @@ def session(settings: Settings, db: Database, rigs: list[Rig]) -> Iterator[Teleo
     s.close()
 
 
+@SQLITE
 def test_an_episode_recorded_on_the_real_station_keeps_each_cameras_images_and_calibration(
     session: TeleopSession, settings: Settings, rigs: list[Rig]
 ) -> None:
@@ -76,6 +79,7 @@ def test_an_episode_recorded_on_the_real_station_keeps_each_cameras_images_and_c
     assert recorded and not any(key.startswith(GROUND_TRUTH) for key in recorded)
 
 
+@SQLITE
 def test_a_camera_that_stops_faults_the_session_and_nothing_is_recorded_until_rearmed(
     session: TeleopSession, settings: Settings, rigs: list[Rig]
 ) -> None:
@@ -110,6 +114,7 @@ def test_a_camera_that_stops_faults_the_session_and_nothing_is_recorded_until_re
     assert reader.array("cameras/left/rgb").shape[0] == len(reader)  # every recorded step has its images
 
 
+@SQLITE
 def test_cameras_that_cannot_work_are_refused_with_what_to_do(settings: Settings, tmp_path: Any) -> None:
     with pytest.raises(ValueError, match="VMC_CAMERAS=lcm needs VMC_ROBOT=lcm"):
         Settings(cameras="lcm")
@@ -204,6 +209,7 @@ def test_realsense_frames_are_colour_aligned_with_depth_in_millimetres_and_the_d
     assert rs.stopped == 1
 
 
+@SQLITE
 def test_vmc_robot_sim_cameras_refuses_a_bad_size(settings: Settings) -> None:
     ran = vmc(settings, "robot", "sim-cameras", "--resolution", "640by480")
     assert ran.returncode == 2 and "--resolution" in ran.stderr and "WIDTHxHEIGHT" in ran.stderr

@@ -39,6 +39,8 @@ from sim.simulation import CameraFrame
 from sim.station import CameraSpec, camera_spec
 from tests.vmc_in_process import vmc
 
+pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # the robot's path, not SQL
+
 TASK = "reach_tr"
 RESOLUTION = (64, 48)
 TIME_LIMIT_S = 0.5  # 5 policy steps at 10 Hz

@@ -25,6 +25,8 @@ from sim.lcm.wsg_gripper import WsgGripper
 from sim.recorder import GROUND_TRUTH
 from sim.scenario import Scenario
 
+pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # the robot's path, not SQL
+
 ME = 3
 PER_GRIPPER_CYCLE = round(rules.WSG_PERIOD_S / rules.STATUS_PERIOD_S)
 
