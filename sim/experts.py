@@ -53,6 +53,7 @@ BOX_RETREAT_STEPS = 5
 GOAL_TOL_M = 0.006  # plate centre this close to the goal and the hand still: done (the success threshold is 1 cm)
 HOLD_START_M, HOLD_FULL_M = 0.005, 0.002  # the hand lifts clear of the plate as its centre comes from this close to
 HOLD_LIFT_M, HOLD_CLEAR_M = 0.03, 0.01  # the goal to this close: this far up (tips 1.7 cm over the rim) and out
+HOLD_OVER_FROM = 0.8  # once lifted this fraction of HOLD_LIFT_M, the holding hand moves in over the plate's centre
 ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while going round the plate: rim + finger + 1.5 cm
 ORBIT_STEP_M = 0.012  # arc length per step going round (about the 4 degree per-step turn of the hand)
 RADIAL_STEP_M = 0.01  # the most the hand-to-centre distance changes per step
@@ -256,14 +257,18 @@ class PushPlateExpert:
         self._settled = self._settled + 1 if dist < GOAL_TOL_M and still else 0
         self.done = self._settled >= SETTLE_STEPS
         goal_xy, face = self._setpoint(plate, u, dist, hand)
-        yaw = _nearest_half_turn(float(np.arctan2(face[1], face[0])) - np.pi / 2.0, hand_yaw(obs.X_WE))
+        if face is None:  # over the plate's centre, where "facing the centre" has no direction: keep the yaw
+            yaw = hand_yaw(obs.X_WE)
+        else:
+            yaw = _nearest_half_turn(float(np.arctan2(face[1], face[0])) - np.pi / 2.0, hand_yaw(obs.X_WE))
         yaw = float(np.clip(yaw, -PLATE_YAW_LIMIT_RAD, PLATE_YAW_LIMIT_RAD))  # going round must not wind the wrist up
         return action_from_setpoint(obs.X_WE, down_pose(goal_xy, yaw), 0.0)
 
     def _setpoint(
         self, plate: np.ndarray, u: np.ndarray, dist: float, hand: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The hand's next position, and the direction its fingers face (towards the plate's centre)."""
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The hand's next position, and the direction its fingers face (towards the plate's centre; None over it:
+        keep the yaw)."""
         hold = float(np.clip((HOLD_START_M - dist) / (HOLD_START_M - HOLD_FULL_M), 0.0, 1.0))
         if hand[2] >= PUSH_HEIGHT_M + HOLD_LIFT_M * hold + LOW_TOL_M:
             ready_xy = plate - ORBIT_RADIUS_M * u
@@ -278,10 +283,17 @@ class PushPlateExpert:
         on_line = max(0.0, 1.0 - abs(bearing) / PUSH_CONE_RAD)
         push = min(PUSH_GAIN * dist, PUSH_STEP_MAX_M) * (1.0 - hold) - HOLD_CLEAR_M * hold
         r_goal = on_line * (self.contact - push) + (1.0 - on_line) * ORBIT_RADIUS_M
-        r_next = r + float(np.clip(r_goal - r, -RADIAL_STEP_M, RADIAL_STEP_M))
+        # Holding, the lifted hand moves in over the centre: a plate pushed off the goal then leaves it above the
+        # plate, and the way to the ready point behind it turns smoothly with the push's direction (from beside
+        # the plate it would flip to the far side with a millimetre across the goal).
+        lifted = float(np.clip((hand[2] - PUSH_HEIGHT_M) / HOLD_LIFT_M, 0.0, 1.0))
+        over = hold * float(np.clip((lifted - HOLD_OVER_FROM) / (1.0 - HOLD_OVER_FROM), 0.0, 1.0))
+        r_goal = (1.0 - over) * r_goal
+        r_next = max(0.0, r + float(np.clip(r_goal - r, -RADIAL_STEP_M, RADIAL_STEP_M)))
         c, s = np.cos(bearing_next), np.sin(bearing_next)
         out = np.array([-u[0] * c + u[1] * s, -u[0] * s - u[1] * c])  # -u turned by the new bearing
-        return np.array([*(plate + r_next * out), PUSH_HEIGHT_M + HOLD_LIFT_M * hold]), -out
+        face = None if r < self.radius else -out
+        return np.array([*(plate + r_next * out), PUSH_HEIGHT_M + HOLD_LIFT_M * hold]), face
 
 
 def hand_yaw(X_WE: RigidTransform) -> float:

@@ -169,9 +169,10 @@ def test_the_plate_experts_action_is_a_continuous_function_of_the_state() -> Non
     assert worst < 0.006, f"a 1 mm change of the hand moved the commanded step by {worst * 1000:.1f} mm"
 
 
-def test_the_plate_expert_holds_with_the_hand_lifted_clear_and_pushes_with_it_down() -> None:
-    """At the goal the hand lifts off the rim and backs away, a plate 2 cm off is pushed with the hand down: holding
-    and pushing lie apart in the hand's own state, so a cloned policy does not average them into a nudge."""
+def test_the_plate_expert_holds_with_the_hand_lifted_over_the_plate_and_pushes_with_it_down() -> None:
+    """At the goal the hand lifts off the rim, backs away and, once up, moves in over the plate; a plate 2 cm off is
+    pushed with the hand down: holding and pushing lie apart in the hand's own state, so a cloned policy does not
+    average them into a nudge."""
     from pydrake.math import RigidTransform
 
     from sim.experts import HOLD_CLEAR_M, HOLD_LIFT_M, PUSH_HEIGHT_M, down_pose
@@ -197,9 +198,9 @@ def test_the_plate_expert_holds_with_the_hand_lifted_clear_and_pushes_with_it_do
 
     held, held_r = step(0.0, PUSH_HEIGHT_M)
     assert held[2] == pytest.approx(PUSH_HEIGHT_M + HOLD_LIFT_M)
-    assert held_r == pytest.approx(expert.contact + HOLD_CLEAR_M)
-    lifted, lifted_r = step(0.0, PUSH_HEIGHT_M + HOLD_LIFT_M)  # already up: stays up, it does not fly off
-    assert lifted[2] == pytest.approx(PUSH_HEIGHT_M + HOLD_LIFT_M) and lifted_r == pytest.approx(held_r)
+    assert held_r == pytest.approx(expert.contact + HOLD_CLEAR_M)  # up first, off the rim
+    lifted, lifted_r = step(0.0, PUSH_HEIGHT_M + HOLD_LIFT_M)  # already up: stays up, moving in over the plate
+    assert lifted[2] == pytest.approx(PUSH_HEIGHT_M + HOLD_LIFT_M) and lifted_r < expert.contact - 0.005
     pushed, pushed_r = step(-0.02, PUSH_HEIGHT_M)  # the plate short of the goal, the hand behind it
     assert pushed[2] == pytest.approx(PUSH_HEIGHT_M)
     assert pushed_r < expert.contact, "the hand does not press into the rim"
