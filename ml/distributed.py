@@ -5,9 +5,11 @@ CPU tensors) and, on GPUs, one NCCL group for the gradients and BatchNorm statis
 too. Both are made with `PROCESS_GROUP_TIMEOUT_S`, so a collective whose peer is gone fails a rank instead of hanging
 it (torchrun's agent then stops the others). A step's global batch is split into equal, contiguous shares, one per
 rank in rank order (`Ranks.share`), and DistributedDataParallel averages the gradients: with a loss that is the mean
-over the step's pairs, W ranks with batch / W pairs each take the step one process with the whole batch takes.
-`BatchNormStatistics` gives the running statistics that one process would have after the whole batch, so a
-checkpoint does not depend on the world size at all.
+over the step's samples (each rank's loss its term of it, `weighted_mean`), W ranks with batch / W samples each take
+the step one process with the whole batch takes. Descriptor training forwards each pair on its own, and
+`BatchNormStatistics` gives the running statistics that one process would have after the whole batch; policy
+training forwards a rank's share as one batch, its BatchNorms normalising with the whole batch's statistics
+(`ml.split_batch`). A checkpoint does not depend on the world size at all.
 """
 
 from __future__ import annotations
@@ -52,9 +54,9 @@ class Ranks:
         return self.rank == 0
 
     def share(self, batch_size: int) -> range:
-        """This rank's pairs of a step's global batch, by their index in it: an equal, contiguous share."""
+        """This rank's samples of a step's global batch, by their index in it: an equal, contiguous share."""
         if batch_size % self.world_size:
-            raise RankError(f"a batch of {batch_size} pairs does not split over {self.world_size} processes")
+            raise RankError(f"a batch of {batch_size} does not split evenly over {self.world_size} processes")
         each = batch_size // self.world_size
         return range(self.rank * each, (self.rank + 1) * each)
 
@@ -153,6 +155,32 @@ def batch_mean(logs: Sequence[dict[str, float]], batch_size: int, group: RankGro
     if group is not None and group.ranks.world_size > 1:
         dist.all_reduce(sums)
     return {name: float(total) / batch_size for name, total in zip(names, sums.tolist(), strict=True)}
+
+
+def rank_mean(value: float, group: RankGroup | None) -> float:
+    """The mean of a value over the ranks (alone: the value itself): a step's loss when each rank's is its term
+    of it (see `weighted_mean`)."""
+    if group is None or group.ranks.world_size == 1:
+        return value
+    total = torch.tensor([value], dtype=torch.float64)
+    dist.all_reduce(total)
+    return float(total.item()) / group.ranks.world_size
+
+
+def weighted_mean(
+    numerator: torch.Tensor, denominator: torch.Tensor, group: RankGroup | None, minimum: float | None = None
+) -> torch.Tensor:
+    """This rank's term of a weighted mean over the step's global batch, sum(w l) / sum(w), where `numerator` and
+    `denominator` are the sums over this rank's share: W * numerator / (the denominators summed over the ranks, no
+    gradient through it), whose mean over the ranks (DDP averages the gradients) is the global mean. Alone, it is
+    numerator / denominator. `minimum`: a floor of the denominator."""
+    if group is None or group.ranks.world_size == 1:
+        return numerator / (denominator if minimum is None else denominator.clamp(min=minimum))
+    total = denominator.detach().clone()
+    dist.all_reduce(total, group=group.gradients)
+    if minimum is not None:  # a floor of the global sum
+        total = total.clamp(min=minimum)
+    return numerator * group.ranks.world_size / total
 
 
 class BatchNormStatistics:

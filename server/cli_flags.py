@@ -50,6 +50,11 @@ POLICY_FLAGS = {
     "descriptor_job_id": "--descriptor-job",
     "demos_job_id": "--demos-job",
     "device": None,
+    "batch_size": None,
+    "nproc_per_node": None,
+    "nnodes": None,
+    "master_addr": None,
+    "master_port": None,
 }
 DEVICE_FLAGS = {"device": None}  # the same field in every config of a kind that runs networks
 EVAL_FLAGS = {

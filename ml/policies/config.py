@@ -10,10 +10,11 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pydantic.fields import FieldInfo
 
-from ml.descriptors.config import MAX_EPISODES, MAX_SEED, MAX_STEPS, RowId
+from ml.descriptors.config import MAX_EPISODES, MAX_PROCESSES, MAX_SEED, MAX_STEPS, RowId
 from ml.device import DESCRIPTION as DEVICE_DESCRIPTION
 from ml.device import DeviceSpec
 from ml.policies.representation_configs import (
+    AE_PRETRAIN_BATCH,
     DEFAULT_KIND,
     FIELD_OWNERS,
     KINDS,
@@ -22,9 +23,12 @@ from ml.policies.representation_configs import (
     RepresentationKind,
     inert_value,
     nest_flat,
+    representation_of,
 )
 
 PolicyKind = Literal["mlp", "lstm"]
+# The representations whose encoder trains on camera images, the ones worth several processes (GPUs).
+IMAGE_TRAINED = tuple(kind for kind in KINDS if representation_of(kind).image_trained)
 
 PRESETS: dict[str, dict[str, dict[str, object]]] = {
     # A 2-core CPU: fewer steps with a larger learning rate than the paper's, about a minute per gt/dd MLP
@@ -121,6 +125,31 @@ class PolicyTrainingConfig(BaseModel):
     checkpoint_every: int = Field(default=500, ge=1, le=MAX_STEPS)
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
     device: DeviceSpec | None = Field(default=None, description=DEVICE_DESCRIPTION)
+    nproc_per_node: int = Field(
+        default=1,
+        ge=1,
+        le=MAX_PROCESSES,
+        description="Training processes on each machine (torchrun's --nproc-per-node), one per GPU. More than one "
+        "process in all trains data-parallel under torch.distributed, rank 0 writing, for the representations "
+        f"trained on images ({', '.join(IMAGE_TRAINED)}); each process takes batch_size / world size of every "
+        "step's frames (windows for the LSTM).",
+    )
+    nnodes: int = Field(
+        default=1,
+        ge=1,
+        le=MAX_PROCESSES,
+        description="Machines taking part (torchrun's --nnodes); the job runs on the first.",
+    )
+    master_addr: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=255,
+        pattern=r"^[A-Za-z0-9.:_-]+$",
+        description="Address of the job's machine that the other machines reach (needed with nnodes > 1).",
+    )
+    master_port: int = Field(
+        default=29500, ge=1, le=65535, description="Port of the rendezvous on master_addr (with nnodes > 1)."
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -141,7 +170,37 @@ class PolicyTrainingConfig(BaseModel):
             raise ValueError(f"second_camera {second!r} is the policy's camera; name another")
         for name, value in self._from_preset().items():  # resolved here, so a stored config says what ran
             setattr(self, name, value)
+        self._check_world()
         return self
+
+    def _check_world(self) -> None:
+        """Several processes: for a representation trained on images, each taking an equal share of the batch
+        (and of the autoencoder's pre-training batch); machines beyond the first need the first one's address."""
+        world, rep = self.world_size, self.representation
+        if world == 1:
+            return
+        where = f"nproc_per_node {self.nproc_per_node} x nnodes {self.nnodes}"
+        if not rep.image_trained:
+            raise ValueError(
+                f"{rep.kind} trains in one process: only the representations trained on images "
+                f"({', '.join(IMAGE_TRAINED)}) train over several ({world} asked: {where})"
+            )
+        assert self.batch_size is not None
+        if self.batch_size % world:
+            raise ValueError(
+                f"batch_size {self.batch_size} is not divisible by the world size {world} ({where}): each process "
+                f"takes batch_size / world size of a step's {'windows' if self.policy == 'lstm' else 'frames'}, so "
+                f"give a multiple of {world}"
+            )
+        if rep.kind == "ae" and AE_PRETRAIN_BATCH % world:
+            raise ValueError(
+                f"ae pre-trains its autoencoder on batches of {AE_PRETRAIN_BATCH} images, which do not split over "
+                f"the world size {world} ({where}): use a world size that divides {AE_PRETRAIN_BATCH}"
+            )
+        if self.nnodes > 1 and self.master_addr is None:
+            raise ValueError(
+                f"nnodes {self.nnodes} needs master_addr: the address of the job's machine the others reach"
+            )
 
     def _from_preset(self) -> dict[str, object]:
         """The values the preset gives the fields left None (the representation's as a new representation)."""
@@ -171,6 +230,11 @@ class PolicyTrainingConfig(BaseModel):
         for name, kinds in FIELD_OWNERS.items():
             fields.setdefault(name, KINDS[kinds[0]].model_fields[name])
         return fields
+
+    @property
+    def world_size(self) -> int:
+        """How many training processes take part: nproc_per_node on each of nnodes machines."""
+        return self.nproc_per_node * self.nnodes
 
     @property
     def descriptor_keypoints(self) -> DescriptorKeypoints | None:

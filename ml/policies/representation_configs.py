@@ -18,6 +18,7 @@ from sim.scenario import ImageSize
 
 DescriptorMode = Literal["fixed", "optimize", "dense", "pretrained_channels"]
 DEFAULT_KIND = "dd_2d"
+AE_PRETRAIN_BATCH = 16  # images per step of the autoencoder's pre-training
 
 Keypoints = Annotated[int, Field(ge=1, le=256, description="P, the number of descriptors / feature points.")]
 ResizedTo = Annotated[

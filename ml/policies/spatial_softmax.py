@@ -16,7 +16,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ml.device import autocast, full_precision, prepare_module, to_device
+from ml.distributed import RankGroup, rank_mean, weighted_mean
 from ml.policies.keypoints import channel_spatial_expectation_2d
+from ml.split_batch import split_over_ranks
 
 # ITU-R BT.601 luma weights for the grayscale reconstruction target.
 _LUMA = (0.299, 0.587, 0.114)
@@ -128,12 +130,17 @@ class SpatialAutoencoder(nn.Module):
 
 
 def autoencoder_loss(
-    reconstruction: Tensor, target: Tensor, mask: Tensor | None = None, mask_weight: float = 10.0
+    reconstruction: Tensor,
+    target: Tensor,
+    mask: Tensor | None = None,
+    mask_weight: float = 10.0,
+    group: RankGroup | None = None,
 ) -> Tensor:
     """Mean squared reconstruction error; with a mask (B, 1, h, w) in [0, 1], object pixels weigh mask_weight x more.
 
     The masked loss is a weighted mean, sum(w * e) / sum(w) with w = 1 + (mask_weight - 1) * mask, so it stays on the
     scale of the plain MSE (and equals it for an empty mask) whatever fraction of the image the object covers.
+    Over the ranks of `group` (each with an equal share of the batch) it is this rank's term of the batch's loss.
     """
     if reconstruction.shape != target.shape:
         raise ValueError(f"reconstruction {tuple(reconstruction.shape)} and target {tuple(target.shape)} differ")
@@ -143,7 +150,7 @@ def autoencoder_loss(
     if mask.shape != err.shape:
         raise ValueError(f"mask {tuple(mask.shape)} must match the reconstruction {tuple(err.shape)}")
     weight = 1 + (mask_weight - 1) * mask.to(err.dtype)
-    return (weight * err).sum() / weight.sum()
+    return weighted_mean((weight * err).sum(), weight.sum(), group)
 
 
 def pretrain_autoencoder(
@@ -158,6 +165,7 @@ def pretrain_autoencoder(
     on_step: Callable[[int, float], None] | None = None,
     channels: tuple[int, ...] = (64, 32),
     device: str | torch.device = "cpu",
+    group: RankGroup | None = None,
 ) -> SpatialAutoencoder:
     """Train a SpatialAutoencoder on images (N, H, W, 3) uint8 with Adam; returns it in eval mode.
 
@@ -165,7 +173,8 @@ def pretrain_autoencoder(
     Batches are drawn with replacement from a generator seeded with `seed`, which also seeds the initial weights (the
     global RNG is left untouched), so a fixed seed gives the same weights on CPU. The model trains on `device` (its
     forward pass under that device's autocast, the loss in float32); the images stay on the CPU and each batch is
-    copied there. on_step(step, loss) is called after every step, step counting from 0.
+    copied there. on_step(step, loss) is called after every step, step counting from 0. Over the ranks of `group`
+    every rank draws the whole batch and trains on its share of it under DDP (the same steps as one process).
     """
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ValueError(f"expected images (N, H, W, 3) uint8, got {images.shape} {images.dtype}")
@@ -184,21 +193,23 @@ def pretrain_autoencoder(
     generator = torch.Generator().manual_seed(seed)
     images_t = torch.from_numpy(np.ascontiguousarray(images))  # (N, H, W, 3) uint8, stays on the CPU
     masks_t = None if masks is None else torch.from_numpy(np.ascontiguousarray(masks, dtype=bool))
-    for step in range(steps):
-        idx = torch.randint(len(images_t), (batch_size,), generator=generator)
-        rgb = to_device(images_t[idx], device).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
-        target = SpatialAutoencoder.reconstruction_target(rgb, model.recon_size)
-        mask = (
-            None
-            if masks_t is None
-            else SpatialAutoencoder.downsample_mask(to_device(masks_t[idx], device), model.recon_size)
-        )
-        with autocast(device):
-            _, reconstruction = model(rgb)
-        loss = autoencoder_loss(reconstruction.float(), target, mask)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        if on_step is not None:
-            on_step(step, float(loss.detach()))
+    share = group.ranks.share(batch_size) if group is not None else range(batch_size)
+    with split_over_ranks(model, group) as stepper:
+        for step in range(steps):
+            idx = torch.randint(len(images_t), (batch_size,), generator=generator)[share.start : share.stop]
+            rgb = to_device(images_t[idx], device).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W)
+            target = SpatialAutoencoder.reconstruction_target(rgb, model.recon_size)
+            mask = (
+                None
+                if masks_t is None
+                else SpatialAutoencoder.downsample_mask(to_device(masks_t[idx], device), model.recon_size)
+            )
+            with autocast(device):
+                _, reconstruction = stepper(rgb)
+            loss = autoencoder_loss(reconstruction.float(), target, mask, group=group)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if on_step is not None:
+                on_step(step, rank_mean(float(loss.detach()), group))
     return model.eval()

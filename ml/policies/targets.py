@@ -77,6 +77,12 @@ def scaled(action: Tensor, scale: tuple[float, float, float] = PAPER_SCALE) -> T
     return action * torch.tensor([t, t, t, r, r, r, g], dtype=action.dtype, device=action.device)
 
 
+def bc_per_sample(predicted: Tensor, target: Tensor, scale: tuple[float, float, float] = PAPER_SCALE) -> Tensor:
+    """||s(a* - a)||^2 + 0.1 ||s(a* - a)||_1 of each sample (...,) (s: `scale`)."""
+    diff = scaled(predicted - target, scale)
+    return diff.pow(2).sum(-1) + L1_WEIGHT * diff.abs().sum(-1)
+
+
 def bc_loss(
     predicted: Tensor,
     target: Tensor,
@@ -84,8 +90,7 @@ def bc_loss(
     scale: tuple[float, float, float] = PAPER_SCALE,
 ) -> Tensor:
     """Mean over samples of ||s(a* - a)||^2 + 0.1 ||s(a* - a)||_1 (s: `scale`); `weights` masks samples."""
-    diff = scaled(predicted - target, scale)
-    per_sample = diff.pow(2).sum(-1) + L1_WEIGHT * diff.abs().sum(-1)
+    per_sample = bc_per_sample(predicted, target, scale)
     if weights is None:
         return per_sample.mean()
     return (per_sample * weights).sum() / weights.sum().clamp(min=1.0)

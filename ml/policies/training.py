@@ -3,6 +3,11 @@
 Independent of the job queue: callers pass hooks for metrics, checkpoints and stopping (`TrainingHooks`). Every
 network of the run (the descriptor network computing the cached descriptor images, the autoencoder, the
 representation, the policy) is on one device (`ml.device`); the data stays on the CPU and batches are copied there.
+
+`train_policy` runs in this process. Over several processes (`ml.policies.distributed`) the starter loads the data
+(`load_policy_data`) once for every rank, each rank fits (`fit_policy` with its group: its share of every batch,
+of the autoencoder's pre-training too) and rank 0 saves (`save_trained_policy`); a checkpoint holds nothing of the
+world size, so a run resumes from one with any number of processes.
 """
 
 from __future__ import annotations
@@ -19,13 +24,14 @@ from torch import nn
 from ml.descriptors.model import load_descriptor_model
 from ml.descriptors.network import DenseDescriptorNet
 from ml.device import prepare_module, resolve
+from ml.distributed import RankGroup, broadcast_object, rank_mean
 from ml.policies.builders import make_net, make_representation
 from ml.policies.config import PolicyTrainingConfig
 from ml.policies.data import PolicyDataset
 from ml.policies.descriptor_sets import choose_descriptor_sets
 from ml.policies.fitting import Fitter, Parts, fit_normalization
 from ml.policies.loading import load_dataset, write_int8
-from ml.policies.representation_configs import Autoencoder
+from ml.policies.representation_configs import AE_PRETRAIN_BATCH, Autoencoder
 from ml.policies.runtime import Normalization, PolicyModel, file_sha256, save_policy
 from ml.training_loop import Optimization, TrainingHooks, run_steps
 from sim.episode_store import EpisodeReader
@@ -56,7 +62,7 @@ class _Fitted:
 
 
 @dataclass
-class _Data:
+class PolicyData:
     """The loaded training and held-out frames, and the int8 descriptor copy written from them."""
 
     train: PolicyDataset
@@ -78,6 +84,22 @@ class _Built:
     encoder: Any
 
 
+@dataclass
+class TrainedPolicy:
+    """A fitted run: its modules and how the optimization went."""
+
+    built: _Built
+    fitted: _Fitted
+    descriptors: _Descriptors
+
+
+def seeded(cfg: PolicyTrainingConfig) -> np.random.Generator:
+    """Seed the run's random streams: torch's global one (network weights, dropout) and, returned, the numpy one
+    (batches, noise)."""
+    torch.manual_seed(cfg.seed)
+    return np.random.default_rng(cfg.seed)
+
+
 def train_policy(
     config: PolicyTrainingConfig,
     train_paths: list[Path],
@@ -90,8 +112,8 @@ def train_policy(
     cache_dir: Path | None = None,
     device: str | torch.device | None = None,
 ) -> dict[str, Any]:
-    """Train the policy `config` describes; writes `out_dir/policy.pt` (and, with a frozen descriptor network,
-    its int8 copy `out_dir/descriptor_int8.onnx`) and returns a summary.
+    """Train the policy `config` describes in this process; writes `out_dir/policy.pt` (and, with a frozen
+    descriptor network, its int8 copy `out_dir/descriptor_int8.onnx`) and returns a summary.
 
     Args:
         descriptor_model_path: the descriptor model (dd_2d, dd_3d).
@@ -101,17 +123,34 @@ def train_policy(
     """
     hooks = hooks or TrainingHooks()
     cfg = config.resolve()
-    assert cfg.steps and cfg.lr and cfg.lr_decay and cfg.lr_decay_every and cfg.batch_size
     if not train_paths:
         raise ValueError("no training episodes")
     run_on = resolve(device if device is not None else cfg.device)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    rng = seeded(cfg)
     descriptors = _descriptor_model(cfg, descriptor_model_path, run_on)
-    data = _load(cfg, train_paths, eval_paths, descriptors, cache_dir, out_dir, hooks)
+    data = load_policy_data(cfg, train_paths, eval_paths, out_dir, hooks, descriptors, cache_dir)
+    trained = fit_policy(cfg, data, rng, resume, hooks, run_on, descriptors=descriptors, descriptor_set=descriptor_set)
+    return save_trained_policy(cfg, trained, data, train_paths, out_dir)
+
+
+def fit_policy(
+    cfg: PolicyTrainingConfig,
+    data: PolicyData,
+    rng: np.random.Generator,
+    resume: dict[str, Any] | None,
+    hooks: TrainingHooks,
+    device: torch.device,
+    group: RankGroup | None = None,
+    descriptors: _Descriptors | None = None,
+    descriptor_set: np.ndarray | None = None,
+) -> TrainedPolicy:
+    """Build the representation and the network on `device` and fit them, from `resume` when given; alone, or as
+    one rank of `group` taking its share of every batch (`rng` and torch's stream `seeded` alike on every rank)."""
+    assert cfg.steps
+    descriptors = descriptors or _Descriptors()
     rep = cfg.representation
     pretrain_steps = rep.ae_pretrain_steps if isinstance(rep, Autoencoder) else 0  # counted in the progress
-    built = _build(cfg, data, descriptors, descriptor_set, resume, hooks, rng, pretrain_steps, run_on)
+    built = _build(cfg, data, descriptors, descriptor_set, resume, hooks, rng, pretrain_steps, device, group)
 
     def extra() -> dict[str, Any]:
         return {
@@ -122,8 +161,17 @@ def train_policy(
         }
 
     parts = Parts(built.representation, built.net)
+    fitted = _fit(cfg, parts, built.normalization, data, rng, resume, hooks, extra, pretrain_steps, group)
+    return TrainedPolicy(built, fitted, descriptors)
+
+
+def save_trained_policy(
+    cfg: PolicyTrainingConfig, trained: TrainedPolicy, data: PolicyData, train_paths: list[Path], out_dir: Path
+) -> dict[str, Any]:
+    """Write the fitted policy as `out_dir/policy.pt`; the run's summary."""
+    assert cfg.steps
+    built, fitted, descriptors = trained.built, trained.fitted, trained.descriptors
     train, held_out = data.train, data.held_out
-    fitted = _fit(cfg, parts, built.normalization, train, held_out, rng, resume, hooks, extra, pretrain_steps)
     model = PolicyModel(
         config=cfg,
         representation=built.representation,
@@ -153,16 +201,18 @@ def train_policy(
     }
 
 
-def _load(
+def load_policy_data(
     cfg: PolicyTrainingConfig,
     train_paths: list[Path],
     eval_paths: list[Path],
-    descriptors: _Descriptors,
-    cache_dir: Path | None,
     out_dir: Path,
     hooks: TrainingHooks,
-) -> _Data:
-    """The frames (at the LSTM's rate for an LSTM); with a frozen descriptor network, its int8 copy beside them."""
+    descriptors: _Descriptors | None = None,
+    cache_dir: Path | None = None,
+) -> PolicyData:
+    """The frames (at the LSTM's rate for an LSTM); with a frozen descriptor network (`descriptors`, dd_2d and
+    dd_3d), its cached descriptor images in place of the images and its int8 copy beside them."""
+    descriptors = descriptors or _Descriptors()
     control_rate = float(EpisodeReader(train_paths[0]).attrs.get("control_rate_hz", 10.0))
     stride = max(1, round(control_rate / cfg.lstm_rate_hz)) if cfg.policy == "lstm" else 1
     t_load = time.perf_counter()
@@ -173,7 +223,7 @@ def _load(
     train = load_dataset(train_paths, *load)
     held_out = load_dataset(eval_paths, *load) if eval_paths else None
     hooks.log(f"loaded {len(train)} frames of {len(train_paths)} episodes in {time.perf_counter() - t_load:.1f}s")
-    data = _Data(train, held_out, control_rate)
+    data = PolicyData(train, held_out, control_rate)
     if descriptors.frozen is not None and dd is not None and dd.int8_copy:
         out_dir.mkdir(parents=True, exist_ok=True)
         data.int8 = write_int8(descriptors.frozen, train, out_dir / INT8_FILE)
@@ -183,7 +233,7 @@ def _load(
 
 def _build(
     cfg: PolicyTrainingConfig,
-    data: _Data,
+    data: PolicyData,
     descriptors: _Descriptors,
     descriptor_set: np.ndarray | None,
     resume: dict[str, Any] | None,
@@ -191,9 +241,11 @@ def _build(
     rng: np.random.Generator,
     pretrain_steps: int,
     device: torch.device,
+    group: RankGroup | None = None,
 ) -> _Built:
     """The descriptor sets, the (pre-trained) encoder, the representation, its normalization and the network, on
-    `device`; z is computed once per frame when nothing of the representation trains."""
+    `device`; z is computed once per frame when nothing of the representation trains. Over the ranks of `group`
+    the autoencoder pre-trains data-parallel and every rank takes rank 0's normalization."""
     assert cfg.steps
     train, held_out = data.train, data.held_out
     d_set, second_set, tracking = choose_descriptor_sets(
@@ -202,7 +254,7 @@ def _build(
     encoder = None
     if isinstance(cfg.representation, Autoencoder):
         total_steps = pretrain_steps + cfg.steps
-        encoder = _pretrain_autoencoder(cfg.representation, cfg.seed, train, resume, hooks, total_steps, device)
+        encoder = _pretrain_autoencoder(cfg.representation, cfg.seed, train, resume, hooks, total_steps, device, group)
     representation = make_representation(
         cfg, train.camera, descriptors.net, d_set, encoder, train.second_camera, second_set
     )
@@ -211,7 +263,9 @@ def _build(
         representation.load_state_dict(resume["representation"])
         normalization = Normalization.from_json(resume["normalization"], Path("checkpoint"))
     else:
-        normalization = fit_normalization(train, representation, rng, device)
+        normalization = fit_normalization(train, representation, rng, device)  # every rank draws its sample
+        if group is not None and group.ranks.world_size > 1:
+            normalization = broadcast_object(normalization)  # rank 0's weights: the ones DDP gives every rank
     net = prepare_module(make_net(cfg, int(normalization.stats["z"][0].shape[0])), device)
     if not any(p.requires_grad for p in representation.parameters()):
         representation.eval()
@@ -237,15 +291,16 @@ def _fit(
     cfg: PolicyTrainingConfig,
     parts: Parts,
     normalization: Normalization,
-    train: PolicyDataset,
-    held_out: PolicyDataset | None,
+    data: PolicyData,
     rng: np.random.Generator,
     resume: dict[str, Any] | None,
     hooks: TrainingHooks,
     extra: Any,
     pretrain_steps: int,
+    group: RankGroup | None = None,
 ) -> _Fitted:
-    """RMSProp over the policy (and whatever of the representation trains), from `resume` when given."""
+    """RMSProp over the policy (and whatever of the representation trains), from `resume` when given; over the
+    ranks of `group`, each forwarding its share of every batch (and of the held-out frames)."""
     assert cfg.steps and cfg.lr and cfg.lr_decay and cfg.lr_decay_every and cfg.batch_size
     net, representation = parts.net, parts.representation
     params: list[nn.Parameter] = list(net.parameters()) + [p for p in representation.parameters() if p.requires_grad]
@@ -255,10 +310,11 @@ def _fit(
     fitted = _Fitted(start=optimization.restore(resume))
     if resume is not None:
         hooks.log(f"resumed policy training at step {fitted.start}")
-    fitter = Fitter(cfg, parts, normalization)  # on the policy network's device
+    fitter = Fitter(cfg, parts, normalization, group=group)  # on the policy network's device
     representation.train()
     net.train()
     steps, batch = cfg.steps, cfg.batch_size
+    train, held_out = data.train, data.held_out
 
     def step(i: int) -> dict[str, float]:
         if fitter.lstm:
@@ -272,7 +328,7 @@ def _fit(
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         optimizer.step()
         schedule.step()
-        fitted.losses.append(float(loss.detach()))
+        fitted.losses.append(rank_mean(float(loss.detach()), group))  # the batch's loss
         last = i + 1 == steps
         metrics: dict[str, float] = {"progress": (pretrain_steps + i + 1) / (pretrain_steps + steps)}
         if (i + 1) % LOG_EVERY == 0 or last:
@@ -284,7 +340,8 @@ def _fit(
         return metrics
 
     started = time.perf_counter()
-    run_steps(optimization, fitted.start, steps, step, hooks, cfg.checkpoint_every)
+    with fitter.over_ranks():
+        run_steps(optimization, fitted.start, steps, step, hooks, cfg.checkpoint_every)
     fitted.seconds = time.perf_counter() - started
     representation.eval()
     net.eval()
@@ -306,9 +363,11 @@ def _pretrain_autoencoder(
     hooks: TrainingHooks,
     total_steps: int,
     device: torch.device,
+    group: RankGroup | None = None,
 ) -> Any:
     """The AE baseline's encoder: pre-trained on `device` on the training images (masked reconstruction when
-    asked); `total_steps` (pre-training and policy) is what its progress counts against."""
+    asked), over the ranks of `group` when given; `total_steps` (pre-training and policy) is what its progress
+    counts against."""
     from ml.policies.spatial_softmax import SpatialSoftmaxEncoder, pretrain_autoencoder
 
     if resume is not None and resume.get("encoder") is not None:
@@ -327,9 +386,11 @@ def _pretrain_autoencoder(
         images,
         masks,
         rep.ae_pretrain_steps,
+        batch_size=AE_PRETRAIN_BATCH,
         seed=seed,
         feature_points=rep.keypoints,
         on_step=on_step,
         device=device,
+        group=group,
     )
     return auto.encoder

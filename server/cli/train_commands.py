@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,15 +31,19 @@ def cmd_train_descriptors(args: argparse.Namespace) -> int:
     settings = settings_from(args)
     config = config_from(args, DESCRIPTOR_FLAGS)
     if args.node_rank:
-        return join_descriptor_run(args, settings, config)
+        from ml.descriptors.distributed import join_descriptor_training
+
+        return join_run_here(args, settings, config, join_descriptor_training)
     check_device(config.get("device"), settings)
     return run_verb_jobs(settings, open_db(settings), "train_descriptors", [config])
 
 
-def join_descriptor_run(args: argparse.Namespace, settings: Any, config: dict[str, Any]) -> int:
-    """Run this machine's ranks of a descriptor training whose job runs on node 0 (at --master-addr): rank 0
-    sends the plan, so only the launch flags count here. Prints a JSON line when the run ends."""
-    from ml.descriptors.distributed import RankFailedError, join_descriptor_training
+def join_run_here(
+    args: argparse.Namespace, settings: Any, config: dict[str, Any], join: Callable[[Any, Path, Path], None]
+) -> int:
+    """Run this machine's ranks of a training whose job runs on node 0 (at --master-addr): rank 0 sends the plan,
+    so only the launch flags count here. Prints a JSON line when the run ends."""
+    from ml.distributed_run import RankFailedError
     from ml.launch import Launch
     from server.cli_flags import LAUNCH_FLAGS
 
@@ -61,7 +66,7 @@ def join_descriptor_run(args: argparse.Namespace, settings: Any, config: dict[st
     folder = Path(tempfile.mkdtemp(prefix=f"vmc-node-{launch.node_rank}-"))  # this machine's, not the shared folder
     outcome: dict[str, Any] = {"node_rank": launch.node_rank, "nnodes": launch.nnodes, "log": str(folder)}
     try:
-        join_descriptor_training(launch, settings.data_dir, folder)
+        join(launch, settings.data_dir, folder)
     except RankFailedError as exc:
         print(json.dumps({**outcome, "status": "failed", "error": str(exc)}))
         return 1
@@ -84,6 +89,10 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         raise SystemExit("--ensemble must be at least 1")
     settings = settings_from(args)
     config = policy_config(args)
+    if args.node_rank:
+        from ml.policies.distributed import join_policy_training
+
+        return join_run_here(args, settings, config, join_policy_training)
     check_device(config.get("device"), settings)
     db = open_db(settings)
     if args.ensemble == 1:
@@ -155,6 +164,7 @@ def register(sub: Any) -> None:
     p = add_verb(group, "policy", cmd_train_policy, "train a visuomotor policy on recorded demonstrations")
     add_model_flags(p, PolicyTrainingConfig, POLICY_FLAGS)
     p.add_argument("--no-noise", action="store_true", help="switch noise augmentation off")
+    p.add_argument("--node-rank", type=int, default=0, metavar="R", help=node_help)
     ensemble_help = "train K policies (seeds seed..seed+K-1) and their ensemble"
     p.add_argument("--ensemble", type=int, default=1, metavar="K", help=ensemble_help)
     add_config_flags(p)

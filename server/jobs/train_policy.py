@@ -11,6 +11,7 @@ from pydantic import Field
 from ml.policies.config import PolicyTrainingConfig
 from server.errors import InvalidInputError
 from server.jobs import preflight
+from server.jobs.distributed_training import train_policy_on_ranks
 from server.jobs.training_support import job_device, job_hooks, split_demonstrations
 from server.queue.context import JobContext
 from server.queue.kinds import JobKind, JobResult
@@ -89,7 +90,8 @@ class PolicyResult(JobResult):
 
 
 def run(config: PolicyTrainingConfig, ctx: JobContext) -> PolicyResult:
-    """Train on the selected demonstrations minus the held-out ones; register the policy with its lineage."""
+    """Train on the selected demonstrations minus the held-out ones (in this process, or over the config's
+    processes under torchrun); register the policy with its lineage."""
     import numpy as np
 
     from ml.policies.training import train_policy
@@ -103,18 +105,23 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> PolicyResult:
     picked = _descriptor_set(set_id, ctx, descriptor_artifact_id)
     ctx.log(f"training {cfg.method} on episodes {[i for i, _ in train]}, held out {[i for i, _ in held_out]}")
     hooks = job_hooks(ctx, cfg.steps or 0, 0.98)
-    result = train_policy(
-        cfg,
-        [p for _, p in train],
-        [p for _, p in held_out],
-        ctx.job_dir,
-        ctx.load_checkpoint(),
-        hooks,
-        descriptor_model_path=descriptor_path,
-        descriptor_set=None if picked is None else np.asarray(picked, np.float32),
-        cache_dir=ctx.data_dir / DESCRIPTOR_IMAGE_CACHE,
-        device=device,
-    )
+    train_paths, eval_paths = [p for _, p in train], [p for _, p in held_out]
+    if cfg.world_size > 1:  # a representation trained on images (the config refuses the others)
+        found = ctx.newest_checkpoint()  # the ranks read the file themselves
+        result = train_policy_on_ranks(ctx, cfg, device, train_paths, eval_paths, hooks, found[0] if found else None)
+    else:
+        result = train_policy(
+            cfg,
+            train_paths,
+            eval_paths,
+            ctx.job_dir,
+            ctx.load_checkpoint(),
+            hooks,
+            descriptor_model_path=descriptor_path,
+            descriptor_set=None if picked is None else np.asarray(picked, np.float32),
+            cache_dir=ctx.data_dir / DESCRIPTOR_IMAGE_CACHE,
+            device=device,
+        )
     lineage = {
         "train_episode_ids": [i for i, _ in train],
         "held_out_episode_ids": [i for i, _ in held_out],

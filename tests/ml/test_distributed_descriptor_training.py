@@ -16,10 +16,11 @@ import torch
 from pydantic import ValidationError
 
 from ml.descriptors.config import DescriptorTrainingConfig
-from ml.descriptors.distributed import read_checkpoint, train_descriptors_on_ranks
+from ml.descriptors.distributed import train_descriptors_on_ranks
 from ml.descriptors.model import load_descriptor_model
 from ml.descriptors.training import check_resume, train_descriptors
 from ml.distributed import Ranks
+from ml.distributed_run import read_checkpoint
 from ml.training_loop import TrainingHooks
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the runs compared sum in the same order

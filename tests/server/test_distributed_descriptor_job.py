@@ -24,13 +24,11 @@ from server.db.engine import Database
 from server.db.models import Artifact, Job, JobStatus, Metric
 from server.jobs.catalogue import BUILTIN
 from server.queue.worker import Worker
-from server.schemas.job_configs import GenerateDemosConfig
 from server.schemas.jobs import JobCreate
 from server.services import jobs
-from server.services.demos import generate_demos
 from server.settings import Settings
-from server.startup import prepare
 from tests.conftest import worker_env
+from tests.server.module_demos import settings_with_demos
 from tests.vmc_in_process import vmc
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the runs compared sum in the same order
@@ -53,20 +51,7 @@ NO_HANG_S = 120.0  # far more than torchrun needs to notice a dead rank and stop
 @pytest.fixture(scope="module")
 def settings(tmp_path_factory: pytest.TempPathFactory) -> Settings:
     """One SQLite database and data folder for the module's jobs, with three short demonstrations."""
-    root = tmp_path_factory.mktemp("distributed_jobs")
-    settings = Settings(
-        data_dir=root / "data",
-        database_url=f"sqlite:///{root / 'vmc.db'}",
-        worker_lease_seconds=10.0,
-        worker_heartbeat_seconds=0.3,
-        worker_poll_seconds=0.05,
-    )
-    db = Database.from_url(settings.resolved_database_url)
-    prepare(settings, db)
-    demos = GenerateDemosConfig(task="reach_tr", episodes=3, resolution=(64, 48), hold_after_done_s=0.5)
-    generate_demos(db, settings.data_dir, demos, "t")
-    db.engine.dispose()
-    return settings
+    return settings_with_demos(tmp_path_factory.mktemp("distributed_jobs"))
 
 
 @pytest.fixture
