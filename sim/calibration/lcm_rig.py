@@ -23,7 +23,6 @@ The rig never knows the truth; the residuals on held-out views say how good the 
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -46,7 +45,6 @@ from sim.scenario import ControllerConfig
 from sim.simulation import CameraFrame
 from sim.yaml_files import read_yaml
 
-STATUS_TIMEOUT_S = 1.0
 MAX_JOINT_STEP_DEG = 10.0  # between two steps of a planned line: more is the arm flipping its configuration
 ELBOW = 3  # joint 4, straight at 0: the arm stretched out
 ELBOW_BENT_DEG = 15.0
@@ -126,7 +124,7 @@ class LcmCalibrationRig:
         self._step_m, self._step_rad = control.max_step_translation_m, np.deg2rad(control.max_step_rotation_deg)
         self._cycles_per_step = max(1, round(1.0 / control.control_rate_hz / rules.STATUS_PERIOD_S))
         self._kinematics = kinematics or HandKinematics()
-        self._next_cycle = next_cycle or self._wait_for_status
+        self._next_cycle = next_cycle or self.arm.wait_for_next_status
         self.settling = settling
         self._say = say or (lambda _line: None)
         # Images counted as they arrive, beside `images`, to tell one sent after the arm settled from one before.
@@ -151,12 +149,12 @@ class LcmCalibrationRig:
         """Wait for the arm's driver until the arm may be commanded, then for an image of each camera, checked
         against the size the guess gives: all before anything moves. TimeoutError, CameraFault or CalibrationError
         when not ready."""
-        for _ in range(round(STATUS_TIMEOUT_S / rules.STATUS_PERIOD_S)):
+        for _ in range(round(rules.STATUS_TIMEOUT_S / rules.STATUS_PERIOD_S)):
             self._next_cycle()
             if self.arm.hold() is not None:  # holds where it is once the driver takes commands
                 break
         else:
-            raise TimeoutError(f"the arm's driver takes no commands after {STATUS_TIMEOUT_S:g} s of statuses")
+            raise TimeoutError(f"the arm's driver takes no commands after {rules.STATUS_TIMEOUT_S:g} s of statuses")
         self._settled_at = dict(self._arrived)
         for name in self._cameras:
             self._fresh_image(name)
@@ -217,15 +215,6 @@ class LcmCalibrationRig:
         for _ in range(cycles):
             self._next_cycle()
             self.arm.command(q)
-
-    def _wait_for_status(self) -> None:
-        """The arm's next status (taking in whatever else arrives, the cameras' images too)."""
-        before = self.arm.status_at
-        deadline = time.monotonic() + STATUS_TIMEOUT_S
-        while self.arm.status_at == before:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"no status on {self.arm.status_channel} in {STATUS_TIMEOUT_S:g} s")
-            self.lcm.HandleSubscriptions(10)
 
     # -- images ----------------------------------------------------------------------------------------------
     def capture(self, camera: str) -> np.ndarray:

@@ -20,6 +20,7 @@ DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"  # Drake's default, multicas
 STATUS_CHANNEL = "IIWA_STATUS"
 COMMAND_CHANNEL = "IIWA_COMMAND"
 STATUS_PERIOD_S = 0.005
+STATUS_TIMEOUT_S = 1.0  # a client waiting this long for a status takes the driver to be gone
 START_COMMAND_GUARD_S = 0.25
 JOINT_LIMIT_MARGIN_RAD = np.deg2rad(1.0)
 # Joint position limits (+/- from centre) and velocity limits of the LBR iiwa 14 (the project's model has the same).

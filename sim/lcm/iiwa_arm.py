@@ -121,6 +121,16 @@ class IiwaArm:
         """Send the held setpoint again (the measured position before anything was commanded)."""
         return self.command(self.setpoint if self.setpoint is not None else self.measured)
 
+    def wait_for_next_status(self, timeout_s: float = rules.STATUS_TIMEOUT_S) -> None:
+        """Take in LCM messages (whatever else arrives too: the gripper's status, the cameras' images) until the next
+        arm status; TimeoutError naming the channel when none comes in `timeout_s`."""
+        before = self.status_at
+        deadline = time.monotonic() + timeout_s
+        while self.status_at == before:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no status on {self.status_channel} in {timeout_s:g} s")
+            self.lcm.HandleSubscriptions(10)
+
     def rearm(self) -> None:
         """Clear a fault once the status is fresh and within limits again; the next command starts from the
         measured position."""

@@ -10,7 +10,6 @@ it holds the last one.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -29,7 +28,6 @@ from sim.simulation import CameraFrame, Observation
 from sim.station import CameraSpec, build_station, differential_ik
 from sim.task_runtime import ObjectConfig
 
-STATUS_TIMEOUT_S = 1.0
 OUT_OF_SIGHT_M = -100.0  # where the drawn station keeps the object, whose pose nobody knows on the real robot
 
 CameraSource = Callable[[], dict[str, CameraFrame]]
@@ -79,7 +77,7 @@ class LcmStation:
         controller = scenario.controller.model_copy(update={"joint_speed_fraction": fraction})
         self.scenario = scenario.model_copy(update={"render": False, "controller": controller})
         self.lcm, self.arm, self.gripper = lcm, arm, gripper
-        self._next_cycle = next_cycle or self._wait_for_status
+        self._next_cycle = next_cycle or self.arm.wait_for_next_status
         self._cameras = cameras
         self.cameras = list(camera_specs or [])
         self.station = build_station(self.scenario)  # the arm model and hand frame E the simulation controls with
@@ -155,13 +153,13 @@ class LcmStation:
         """Take the robot as it is: wait for both drivers, hold the measured hand pose and width; time starts at 0.
         The real robot is never reset by the app: putting the object (and the arm) where an episode starts is the
         operator's."""
-        for _ in range(round(STATUS_TIMEOUT_S / rules.STATUS_PERIOD_S)):
+        for _ in range(round(rules.STATUS_TIMEOUT_S / rules.STATUS_PERIOD_S)):
             if self.arm.status is not None and self.gripper.status is not None:
                 break
             self._next_cycle()
         else:
             missing = self.arm.status_channel if self.arm.status is None else self.gripper.status_channel
-            raise TimeoutError(f"no status on {missing} in {STATUS_TIMEOUT_S:g} s: are the drivers running?")
+            raise TimeoutError(f"no status on {missing} in {rules.STATUS_TIMEOUT_S:g} s: are the drivers running?")
         self._t0 = self.arm.clock()
         q = self.arm.measured
         self._ik.SetPositions(self._ik_context, q)
@@ -246,15 +244,6 @@ class LcmStation:
         except CameraFault as exc:
             self._camera_fault = str(exc)
             return {}
-
-    def _wait_for_status(self) -> None:
-        """The next arm status (taking in whatever else arrives)."""
-        before = self.arm.status_at
-        deadline = time.monotonic() + STATUS_TIMEOUT_S
-        while self.arm.status_at == before:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"no status on {self.arm.status_channel} in {STATUS_TIMEOUT_S:g} s")
-            self.lcm.HandleSubscriptions(10)
 
     def close(self) -> None:
         """Nothing to release: the drivers hold the last command (the arm's hold is the driver's own)."""
