@@ -40,4 +40,7 @@ schema.config.checks.positive_data_acceptance.expected_statuses.append("422")
 @schema.parametrize()
 @settings(max_examples=10, deadline=None, suppress_health_check=list(HealthCheck))
 def test_every_answer_conforms_to_the_schema(case: schemathesis.Case) -> None:
-    case.call_and_validate(headers=AUTH)
+    # Every route declares the token's header; a case made invalid by leaving it out goes without it (adding the
+    # token back would turn it into a valid request, which the negative-data check then reports as accepted).
+    headers = AUTH if case.headers and "Authorization" in case.headers else {}
+    case.call_and_validate(headers=headers)
