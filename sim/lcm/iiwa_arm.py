@@ -123,12 +123,16 @@ class IiwaArm:
 
     def wait_for_next_status(self, timeout_s: float = rules.STATUS_TIMEOUT_S) -> None:
         """Take in LCM messages (whatever else arrives too: the gripper's status, the cameras' images) until the next
-        arm status; TimeoutError naming the channel when none comes in `timeout_s`."""
+        arm status. None in `timeout_s`: TimeoutError naming the channel when the driver was never heard (it is not
+        running), and a fault (ArmFault, until re-armed) when it had been: a driver that stops talking mid-run."""
         before = self.status_at
         deadline = time.monotonic() + timeout_s
         while self.status_at == before:
             if time.monotonic() > deadline:
-                raise TimeoutError(f"no status on {self.status_channel} in {timeout_s:g} s")
+                if before is None:
+                    raise TimeoutError(f"no status on {self.status_channel} in {timeout_s:g} s")
+                self.fault = f"no status on {self.status_channel} for {timeout_s:g} s: stopped commanding"
+                raise ArmFault(self.fault)
             self.lcm.HandleSubscriptions(10)
 
     def rearm(self) -> None:

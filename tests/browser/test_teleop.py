@@ -28,8 +28,9 @@ def teleop_server(tmp_path: Path) -> Iterator[LiveServer]:
     stop_server(server)
 
 
-def viser_url(server: LiveServer, headers: dict[str, str] | None = None) -> str:
-    url = httpx.get(f"{server.base}/api/v1/health", headers=headers).json()["viser_url"]
+def viser_url(base: str, headers: dict[str, str] | None = None) -> str:
+    """The viser app's address, as `vmc serve` at `base` reports it."""
+    url = httpx.get(f"{base}/api/v1/health", headers=headers).json()["viser_url"]
     assert isinstance(url, str) and url.startswith("http://127.0.0.1:")
     return url
 
@@ -66,7 +67,7 @@ def button(page: Page, name: str) -> object:
 def test_teleoperate_record_save_and_find_the_episode_in_the_api(
     teleop_server: LiveServer, page: Page, browser: Browser, screenshot_dir: Path
 ) -> None:
-    url = viser_url(teleop_server)
+    url = viser_url(teleop_server.base)
     open_app(page, url)
     plus_x = page.get_by_role("button", name="+x", exact=True)
     plus_x.wait_for(timeout=120_000)
@@ -124,7 +125,7 @@ def test_teleoperate_record_save_and_find_the_episode_in_the_api(
 def test_with_a_token_the_app_shows_nothing_until_it_is_given(tmp_path: Path, page: Page, screenshot_dir: Path) -> None:
     server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(free_port()), "VMC_API_TOKEN": TOKEN})
     try:
-        url = viser_url(server, {"Authorization": f"Bearer {TOKEN}"})
+        url = viser_url(server.base, {"Authorization": f"Bearer {TOKEN}"})
         open_app(page, url)
         # viser's label is not tied to its input: take the input that follows it
         field = page.locator("label", has_text="access token").locator("xpath=following::input[1]")

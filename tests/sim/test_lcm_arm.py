@@ -133,3 +133,22 @@ def test_an_external_torque_past_half_the_drivers_limit_faults_the_arm(
     driver.step()
     arm.rearm()
     assert arm.command(Q0) is not None
+
+
+def test_a_driver_that_stops_talking_faults_the_arm_and_one_never_heard_is_not_running(
+    link: tuple[SimulatedIiwaDriver, IiwaArm],
+) -> None:
+    driver, arm = link
+    with pytest.raises(TimeoutError, match=r"no status on IIWA_STATUS in 0\.05 s"):
+        arm.wait_for_next_status(timeout_s=0.05)  # no driver has spoken: nothing to fault, it is not running
+    assert arm.fault is None
+    driver.step()
+    arm.wait_for_next_status(timeout_s=0.05)
+    with pytest.raises(ArmFault, match=r"no status on IIWA_STATUS for 0\.05 s"):
+        arm.wait_for_next_status(timeout_s=0.05)  # it spoke, then went silent (a crashed or paused driver)
+    with pytest.raises(ArmFault):
+        arm.hold()  # faulted until re-armed: nothing is sent
+    for _ in range(round(0.3 * CYCLES_PER_S)):  # talking again, past its first-command guard
+        driver.step()
+    arm.rearm()
+    assert arm.fault is None and arm.hold() is not None
