@@ -67,7 +67,9 @@ def test_an_episode_recorded_on_the_real_station_keeps_each_cameras_images_and_c
     reader = EpisodeReader(store)
     frames = len(reader)
     assert f"({frames} frames, success)" in saved and frames >= 5
-    calibration = calibration_of(rigs[-1].scenario)
+    scenario = rigs[-1].scenario
+    assert scenario is not None
+    calibration = calibration_of(scenario)
     for name, cam in calibration.cameras.items():
         assert reader.array(f"cameras/{name}/rgb").shape == (frames, 60, 80, 3)
         depth = reader.array(f"cameras/{name}/depth_mm")

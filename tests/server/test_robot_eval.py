@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pydrake.lcm import DrakeLcm
 from sqlalchemy import select
 
 from ml.evaluation.robot_rollouts import RobotRefusal
@@ -27,16 +26,12 @@ from server.services import artifacts as artifact_service
 from server.services.robot_evaluations import RobotEvaluateConfig, suggested_starts
 from server.settings import Settings
 from sim.episode_store import EpisodeReader
-from sim.lcm import driver_rules as rules
-from sim.lcm.iiwa_arm import IiwaArm
-from sim.lcm.sim_driver import SimulatedIiwaDriver
-from sim.lcm.sim_wsg import SimulatedWsgDriver
 from sim.lcm.station import LcmStation
-from sim.lcm.wsg_gripper import WsgGripper
 from sim.recorder import GROUND_TRUTH
 from sim.scenario import Scenario, scenario_for_task
 from sim.simulation import CameraFrame
 from sim.station import CameraSpec, camera_spec
+from tests.lcm_rig import Rig
 from tests.vmc_in_process import vmc
 
 pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # the robot's path, not SQL
@@ -44,8 +39,6 @@ pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True) 
 TASK = "reach_tr"
 RESOLUTION = (64, 48)
 TIME_LIMIT_S = 0.5  # 5 policy steps at 10 Hz
-PER_GRIPPER_CYCLE = round(rules.WSG_PERIOD_S / rules.STATUS_PERIOD_S)
-COMMAND_CHANNELS = (rules.COMMAND_CHANNEL, "SCHUNK_WSG_COMMAND")
 
 
 @dataclass(frozen=True)
@@ -94,58 +87,18 @@ def _short(scenario: Scenario, time_limit_s: float) -> Scenario:
     return scenario.model_copy(update={"task": scenario.task.model_copy(update={"time_limit_s": time_limit_s})})
 
 
-class Drivers:
-    """The simulated drivers on one in-process bus, and the cameras' newest images; `station` builds the LCM station
-    the evaluation drives (the task's time limit shortened). `later(cycles, f)` runs `f` that many driver cycles from
-    now (a stall, a Ctrl-C); `commands` counts what was sent to the drivers."""
+@dataclass
+class Robot:
+    """The simulated drivers (`rig`) as the evaluation opens them: the cameras show the recorded frames with
+    `specs`, the task's time limit shortened."""
 
-    def __init__(self, frames: dict[str, CameraFrame], cameras: list[CameraSpec]) -> None:
-        self.lcm = DrakeLcm("memq://")
-        self.arm_driver: SimulatedIiwaDriver | None = None
-        self.wsg_driver = SimulatedWsgDriver(self.lcm, width_mm=50.0)
-        self.frames, self.cameras = frames, cameras
-        self.cycle = 0
-        self.opened = 0
-        self.commands = 0
-        self._later: dict[int, list[Callable[[], None]]] = {}
-        for channel in COMMAND_CHANNELS:
-            self.lcm.Subscribe(channel, self._count)
+    rig: Rig
+    frames: dict[str, CameraFrame]
+    specs: list[CameraSpec]
 
-    def _count(self, data: bytes) -> None:
-        self.commands += 1
-
-    def later(self, cycles: int, f: Callable[[], None]) -> None:
-        self._later.setdefault(self.cycle + cycles, []).append(f)
-
-    def next_cycle(self) -> None:
-        assert self.arm_driver is not None
-        self.arm_driver.step()
-        self.cycle += 1
-        if self.cycle % PER_GRIPPER_CYCLE == 0:
-            self.wsg_driver.step()
-        self.lcm.HandleSubscriptions(0)
-        for f in self._later.pop(self.cycle, []):
-            f()
-
-    def run(self, seconds: float) -> None:
-        for _ in range(round(seconds / rules.STATUS_PERIOD_S)):
-            self.next_cycle()
-
-    def station(self, scenario: Scenario) -> LcmStation:
-        self.opened += 1
-        self.arm_driver = SimulatedIiwaDriver(self.lcm, np.deg2rad(scenario.q0_deg))
-        clock = lambda: self.arm_driver.time_s if self.arm_driver is not None else 0.0  # noqa: E731
-        arm, gripper = IiwaArm(self.lcm, clock=clock), WsgGripper(self.lcm, clock=clock)
-        self.run(0.4)  # the drivers' first statuses, past the start guard
-        return LcmStation(
-            _short(scenario, TIME_LIMIT_S),
-            self.lcm,
-            arm,
-            gripper,
-            self.next_cycle,
-            cameras=lambda: dict(self.frames),
-            camera_specs=self.cameras,
-        )
+    def open(self, scenario: Scenario) -> LcmStation:
+        short = _short(scenario, TIME_LIMIT_S)
+        return self.rig.station(short, cameras=lambda: dict(self.frames), camera_specs=self.specs)
 
 
 class Script:
@@ -184,9 +137,9 @@ def _policy_job(settings: Settings, db: Database, policy: Path) -> int:
         return job.id
 
 
-def _evaluate(settings: Settings, db: Database, drivers: Drivers, script: Script, job: int, episodes: int) -> dict:
+def _evaluate(settings: Settings, db: Database, drivers: Robot, script: Script, job: int, episodes: int) -> dict:
     config = RobotEvaluateConfig(policy_job_id=job, episodes=episodes)
-    return evaluate_on_robot(settings, db, config, script.operator, open_station=drivers.station)["summary"]
+    return evaluate_on_robot(settings, db, config, script.operator, open_station=drivers.open)["summary"]
 
 
 def _rollouts(db: Database) -> list[Rollout]:
@@ -197,12 +150,12 @@ def _rollouts(db: Database) -> list[Rollout]:
 
 
 @pytest.fixture
-def drivers(trained: Trained) -> Drivers:
-    return Drivers(trained.frames, trained.cameras)
+def drivers(trained: Trained) -> Robot:
+    return Robot(Rig(cameras=False), trained.frames, trained.cameras)
 
 
 def test_two_labelled_episodes_are_an_evaluation_with_their_rollouts_and_recordings(
-    settings: Settings, db: Database, trained: Trained, drivers: Drivers
+    settings: Settings, db: Database, trained: Trained, drivers: Robot
 ) -> None:
     job = _policy_job(settings, db, trained.e2e)
     counted: list[int] = []
@@ -210,7 +163,7 @@ def test_two_labelled_episodes_are_an_evaluation_with_their_rollouts_and_recordi
     def second_start() -> str:
         with db.read() as s:  # the first episode is stored before the second starts
             counted.extend(e.rollout_count for e in s.scalars(select(Evaluation)))
-        drivers.later(30, lambda: os.kill(os.getpid(), signal.SIGINT))  # the operator's Ctrl-C, mid-episode
+        drivers.rig.later(30, lambda: os.kill(os.getpid(), signal.SIGINT))  # the operator's Ctrl-C, mid-episode
         return ""
 
     script = Script("", "y", second_start, "n")
@@ -249,13 +202,13 @@ def test_two_labelled_episodes_are_an_evaluation_with_their_rollouts_and_recordi
 
 
 def test_q_at_the_second_start_stops_and_keeps_the_first_episode(
-    settings: Settings, db: Database, trained: Trained, drivers: Drivers, monkeypatch: pytest.MonkeyPatch
+    settings: Settings, db: Database, trained: Trained, drivers: Robot, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Through `vmc eval --robot lcm` at the terminal (its input scripted, the robot the simulated drivers)."""
     job = _policy_job(settings, db, trained.e2e)
     script = Script("", "maybe", "y", "q")
     monkeypatch.setattr("builtins.input", script._ask)
-    monkeypatch.setattr("server.robot_station.open_lcm_station", lambda settings, scenario: drivers.station(scenario))
+    monkeypatch.setattr("server.robot_station.open_lcm_station", lambda settings, scenario: drivers.open(scenario))
     ran = vmc(settings, "eval", "--robot", "lcm", "--policy-job", str(job), "--episodes", "3")
     assert ran.returncode == 0, ran.stderr[-2000:]
     printed = json.loads(ran.stdout.strip().splitlines()[-1])
@@ -271,16 +224,17 @@ def test_q_at_the_second_start_stops_and_keeps_the_first_episode(
 
 
 def test_a_stale_status_ends_the_episode_as_a_fault_and_rearming_goes_on(
-    settings: Settings, db: Database, trained: Trained, drivers: Drivers
+    settings: Settings, db: Database, trained: Trained, drivers: Robot
 ) -> None:
     job = _policy_job(settings, db, trained.e2e)
 
     def start_and_stall() -> str:
-        drivers.later(30, lambda: drivers.arm_driver.stall(0.2) if drivers.arm_driver else None)  # a cable pulled
+        arm = drivers.rig.arm_driver
+        drivers.rig.later(30, lambda: arm.stall(0.2) if arm is not None else None)  # a cable pulled mid-episode
         return ""
 
     def statuses_again() -> str:
-        drivers.run(0.3)
+        drivers.rig.run(0.3)
         return "y"
 
     script = Script(start_and_stall, "n", "y", statuses_again, "", "y")
@@ -295,17 +249,17 @@ def test_a_stale_status_ends_the_episode_as_a_fault_and_rearming_goes_on(
 
 
 def test_a_ground_truth_policy_is_refused_before_anything_is_commanded(
-    settings: Settings, db: Database, trained: Trained, drivers: Drivers, monkeypatch: pytest.MonkeyPatch
+    settings: Settings, db: Database, trained: Trained, drivers: Robot, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     job = _policy_job(settings, db, trained.gt_2d)
     with pytest.raises(RobotRefusal, match="a real robot has no ground truth") as refused:
         _evaluate(settings, db, drivers, Script(), job, episodes=2)
     assert "gt_2d" in str(refused.value) and "e2e" in str(refused.value) and "dd_2d" in str(refused.value)
     # The command line says the same, gives 2 and never opens the robot (here: the simulated drivers).
-    monkeypatch.setattr("server.robot_station.open_lcm_station", lambda settings, scenario: drivers.station(scenario))
+    monkeypatch.setattr("server.robot_station.open_lcm_station", lambda settings, scenario: drivers.open(scenario))
     ran = vmc(settings, "eval", "--robot", "lcm", "--policy-job", str(job), "--episodes", "2")
     assert ran.returncode == 2 and "no ground truth" in ran.stderr
-    assert drivers.opened == 0 and drivers.commands == 0
+    assert drivers.rig.opened == 0 and drivers.rig.commands == 0
     with db.read() as s:
         assert list(s.scalars(select(Evaluation))) == []
 
@@ -314,14 +268,14 @@ def test_a_policy_whose_camera_the_station_lacks_is_refused_naming_it(
     settings: Settings, db: Database, trained: Trained
 ) -> None:
     job = _policy_job(settings, db, trained.e2e)
-    right_only = Drivers(trained.frames, [c for c in trained.cameras if c.name == "right"])
+    right_only = Robot(Rig(cameras=False), trained.frames, [c for c in trained.cameras if c.name == "right"])
     with pytest.raises(RobotRefusal, match=r"camera 'left' \(64x48\): not among the station's cameras") as refused:
         _evaluate(settings, db, right_only, Script(), job, episodes=1)
     assert "the station's cameras: right (64x48)" in str(refused.value)
     small = [CameraSpec(c.name, c.K, c.X_WC, 32, 24) for c in trained.cameras]
     with pytest.raises(RobotRefusal, match="camera 'left' at 64x48: the station's is 32x24"):
-        _evaluate(settings, db, Drivers(trained.frames, small), Script(), job, episodes=1)
-    assert right_only.commands == 0
+        _evaluate(settings, db, Robot(Rig(cameras=False), trained.frames, small), Script(), job, episodes=1)
+    assert right_only.rig.commands == 0
     with db.read() as s:
         assert list(s.scalars(select(Evaluation))) == []
 

@@ -9,7 +9,6 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from pydrake.lcm import DrakeLcm
 
 from server.db.engine import Database
 from server.settings import Settings
@@ -17,53 +16,22 @@ from server.viser_app.recording import RecordingState, TeleopRecorder, load_task
 from server.viser_app.teleop import TeleopSession
 from sim.episode_store import EpisodeReader
 from sim.lcm import driver_rules as rules
-from sim.lcm.iiwa_arm import IiwaArm
-from sim.lcm.sim_driver import SimulatedIiwaDriver
-from sim.lcm.sim_wsg import SimulatedWsgDriver
 from sim.lcm.station import OUT_OF_SIGHT_M, LcmStation
-from sim.lcm.wsg_gripper import WsgGripper
 from sim.recorder import GROUND_TRUTH
-from sim.scenario import Scenario
+from tests.lcm_rig import Rig
 
 pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)  # the robot's path, not SQL
 
 ME = 3
-PER_GRIPPER_CYCLE = round(rules.WSG_PERIOD_S / rules.STATUS_PERIOD_S)
-
-
-class Drivers:
-    """The simulated drivers on one in-process bus; `station` builds the LCM station a teleop session drives."""
-
-    def __init__(self) -> None:
-        self.lcm = DrakeLcm("memq://")
-        self.arm_driver: SimulatedIiwaDriver | None = None
-        self.wsg_driver = SimulatedWsgDriver(self.lcm, width_mm=50.0)
-        self.cycle = 0
-
-    def next_cycle(self) -> None:
-        assert self.arm_driver is not None
-        self.arm_driver.step()
-        self.cycle += 1
-        if self.cycle % PER_GRIPPER_CYCLE == 0:
-            self.wsg_driver.step()
-        self.lcm.HandleSubscriptions(0)
-
-    def station(self, scenario: Scenario) -> LcmStation:
-        self.arm_driver = SimulatedIiwaDriver(self.lcm, np.deg2rad(scenario.q0_deg))
-        clock = lambda: self.arm_driver.time_s if self.arm_driver is not None else 0.0  # noqa: E731
-        arm, gripper = IiwaArm(self.lcm, clock=clock), WsgGripper(self.lcm, clock=clock)
-        for _ in range(round(0.4 / rules.STATUS_PERIOD_S)):  # the drivers' first statuses, past the start guard
-            self.next_cycle()
-        return LcmStation(scenario, self.lcm, arm, gripper, self.next_cycle)
 
 
 @pytest.fixture
-def drivers() -> Drivers:
-    return Drivers()
+def drivers() -> Rig:
+    return Rig(cameras=False)
 
 
 @pytest.fixture
-def session(settings: Settings, db: Database, drivers: Drivers) -> Iterator[TeleopSession]:
+def session(settings: Settings, db: Database, drivers: Rig) -> Iterator[TeleopSession]:
     recorder = TeleopRecorder(db, settings.data_dir)
     s = TeleopSession(load_tasks(db), "push_plate", recorder=recorder, hold_after_s=60.0, make_robot=drivers.station)
     s.take_control(ME)
@@ -107,7 +75,7 @@ def test_what_only_a_simulation_does_is_refused_with_a_message(session: TeleopSe
     assert before.x == 0.0 and before.y == 0.0  # the real object's placement is not measured
 
 
-def test_a_stale_status_faults_the_session_until_it_is_rearmed(session: TeleopSession, drivers: Drivers) -> None:
+def test_a_stale_status_faults_the_session_until_it_is_rearmed(session: TeleopSession, drivers: Rig) -> None:
     station = session.sim
     assert isinstance(station, LcmStation)
     session.tick()

@@ -20,6 +20,7 @@ from sim.calibration.calibration_file import CalibrationFileError
 from sim.calibration.detection import BoardDetector, project_points
 from sim.calibration.hand_eye import CalibrationError, inverse
 from sim.calibration.lcm_rig import LcmCalibrationRig, cameras_to_calibrate, load_guess
+from sim.calibration.operator_rig import OperatorPosedRig
 from sim.calibration.poses import board_in_hand_design, hand_pose_candidates
 from sim.calibration.session import CameraResult, CameraToCalibrate, calibrate_cameras, pose_error
 from sim.lcm import driver_rules as rules
@@ -38,6 +39,7 @@ cameras:
   - {name: front, eye_W: [1.25, 0.1, 0.55], target_W: [0.55, 0.0, 0.1], width: 640, height: 480}
 """
 VIEWS = 8
+OPERATOR_OFF = RigidTransform(RollPitchYaw(np.deg2rad([-2.0, 3.0, 1.0])), [0.012, -0.008, 0.01])  # in the hand frame
 GUESS_OFF = RigidTransform(RollPitchYaw(np.deg2rad([2.0, -1.5, 2.5])), [0.03, -0.02, 0.025])  # in the camera frame
 
 
@@ -49,10 +51,10 @@ def write_guess(path: Path, X_WC: np.ndarray, K: np.ndarray, size: tuple[int, in
 
 
 class Shutter:
-    """The calibration rig, with the simulated cameras publishing only while it waits for an image: renders are
+    """A calibration rig, with the simulated cameras publishing only while it waits for an image: renders are
     what the test pays for, and an image buffered from before a move is then one of the hand somewhere else."""
 
-    def __init__(self, rig: LcmCalibrationRig, drivers: Rig) -> None:
+    def __init__(self, rig: LcmCalibrationRig, drivers: Rig) -> None:  # or an OperatorPosedRig
         self.rig, self.drivers = rig, drivers
         self.workspace_W = rig.workspace_W
         drivers.cameras_on = False
@@ -147,7 +149,8 @@ def test_the_camera_is_found_within_2_mm_and_a_fifth_of_a_degree_from_a_guess_ce
     entry = calibrated.result.calibration
     assert entry.views.train + entry.views.heldout == VIEWS and entry.views.heldout == 2
     assert entry.residuals.heldout_px is not None and entry.residuals.heldout_px < 1.0
-    assert calibrated.drivers.arm_driver.aborted is None  # nothing the driver refused
+    driver = calibrated.drivers.arm_driver
+    assert driver is not None and driver.aborted is None  # nothing the driver refused
     assert sum(line.startswith("move ") for line in calibrated.said) >= VIEWS
 
 
@@ -194,3 +197,39 @@ def test_a_camera_sending_another_size_than_its_guess_is_refused_before_the_arm_
     finally:
         calibrated.drivers.cameras_on = False
     np.testing.assert_allclose(rig.arm.measured, q, atol=1e-6)  # held where it was
+
+
+def test_with_the_operator_moving_the_hand_the_rig_commands_nothing_and_finds_the_camera(
+    calibrated: Calibrated,
+) -> None:
+    """The operator's teleop here is the driven rig on its own arm client, putting the hand a centimetre and a few
+    degrees off each suggested pose; the second suggestion is skipped."""
+    teleop, drivers = calibrated.rig, calibrated.drivers
+    listener = IiwaArm(drivers.lcm, clock=drivers.clock)
+    prompts: list[str] = []
+    said: list[str] = []
+
+    def operator(prompt: str) -> str:
+        prompts.append(prompt)
+        assert posed.suggestion is not None
+        if len(prompts) == 2:
+            return "s"
+        reached = teleop.move_hand(posed.suggestion.GetAsMatrix4() @ OPERATOR_OFF.GetAsMatrix4())
+        return "" if reached is not None else "s"
+
+    posed = OperatorPosedRig(
+        drivers.lcm, listener, calibrated.images, teleop.cameras(), operator, None, calibrated.kinematics,
+        drivers.next_cycle, say=said.append,
+    )  # fmt: skip
+    shutter = Shutter(posed, drivers)
+    with shutter.open():
+        posed.start()
+    (result,) = calibrate_cameras(shutter, ["front"], n_views=VIEWS, seed=3)
+    mm, deg = pose_error(result.fit.X_WC, calibrated.X_WC_true)
+    assert mm <= 2.0 and deg <= 0.2, (mm, deg)
+    assert listener.setpoint is None  # it never sent the arm a command
+    assert prompts[0].startswith("view 1: move the hand to [") and "Enter when it is there, s to skip" in prompts[0]
+    assert any(line.startswith("skipped [") for line in said)
+    views = [line for line in said if line.startswith("view ")]
+    assert len(views) >= VIEWS and all("off the suggestion" in line for line in views)
+    assert result.calibration.views.train + result.calibration.views.heldout == VIEWS

@@ -160,8 +160,10 @@ def test_the_station_sees_through_the_simulated_cameras_what_the_simulation_rend
     reference.reset(ObjectConfig(0.0, 0.0, 0.0))
     plant = reference.station.plant
     context = plant.GetMyMutableContextFromRoot(reference.context)
-    plant.SetPositions(context, reference.station.iiwa, rig.camera_driver._q)
-    half = rig.camera_driver._width_m / 2.0
+    drawn = rig.camera_driver
+    assert drawn is not None
+    plant.SetPositions(context, reference.station.iiwa, drawn._q)
+    half = drawn._width_m / 2.0
     plant.SetPositions(context, reference.station.wsg, np.array([half, half]))
     rendered = reference.observe(render=True).cameras
     for name, frame in obs.cameras.items():
