@@ -6,7 +6,9 @@ are those of `--guess FILE`, a file in the calibration file's format with each c
 as known and its X_WC roughly (a tape measure's), by serial (date, views and residuals may be left out); their
 images come raw (distorted) from their `DRAKE_RGBD_CAMERA_IMAGES_<serial>` channels. The hand moves on straight
 lines within the scenario's workspace and per-step limits, and every view waits for the arm to settle and for an
-image sent after it did; the gripper is not commanded. Bad input (no guess, a guess that does not load, a camera it
+image sent after it did; the gripper is not commanded. With `--operator-poses` the operator moves the hand to each
+suggested pose (teleop, `vmc robot jog`, the robot's hand guiding) and presses Enter, and the command commands nothing
+(`sim.calibration.operator_rig`). Bad input (no guess, a guess that does not load, a camera it
 lacks) is refused before anything connects; the summary has the residuals and how far each camera is from its
 guess, there being no truth on a real rig.
 """
@@ -94,6 +96,8 @@ def cmd_calibrate_cameras(args: argparse.Namespace) -> int:
         return _calibrate_on_robot(args, settings, out)
     if args.guess is not None:
         raise InvalidInputError("--guess", "only with --robot lcm: the simulation knows its cameras")
+    if args.operator_poses:
+        raise InvalidInputError("--operator-poses", "only with --robot lcm: the simulation drives its own hand")
     from sim.calibration.sim_rig import SimCalibrationRig
 
     rig = SimCalibrationRig(_scenario(args))
@@ -142,12 +146,19 @@ def _calibrate_on_robot(args: argparse.Namespace, settings: Settings, out: Path)
     def say(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    say(
-        f"calibrating {', '.join(names)} with {args.views} views each on the arm at {settings.lcm_url}: the hand "
-        "moves through the workspace with the board; keep clear (Ctrl-C stops it where it is)"
-    )
+    if args.operator_poses:
+        say(
+            f"calibrating {', '.join(names)} with {args.views} views each on the arm at {settings.lcm_url}: move "
+            "the hand with the board to each pose asked for (teleop, `vmc robot jog`, hand guiding); this command "
+            "sends the arm nothing"
+        )
+    else:
+        say(
+            f"calibrating {', '.join(names)} with {args.views} views each on the arm at {settings.lcm_url}: the "
+            "hand moves through the workspace with the board; keep clear (Ctrl-C stops it where it is)"
+        )
     try:
-        rig = _open_rig(settings, scenario.controller, cameras, say)
+        rig = _open_rig(settings, scenario.controller, cameras, say, input if args.operator_poses else None)
         rig.start()
         results = calibrate_cameras(rig, names, args.views, args.seed)
     except CalibrationError as exc:
@@ -158,22 +169,29 @@ def _calibrate_on_robot(args: argparse.Namespace, settings: Settings, out: Path)
     except KeyboardInterrupt:
         print("vmc: stopped: the arm holds where it is; no file written", file=sys.stderr)
         return 130
+    except EOFError:  # --operator-poses with its input closed
+        print("vmc: stopped: no operator to answer (the input is closed); no file written", file=sys.stderr)
+        return 1
     write_calibration(out, calibration_file(results), overwrite=args.force)
     print(json.dumps({"file": str(out), "robot": "lcm", "cameras": _robot_summary(results, rig)}))
     return 0
 
 
-def _open_rig(settings: Settings, controller: Any, cameras: list[Any], say: Any) -> Any:
-    """The calibration rig of the arm and the cameras `cameras` on the settings' LCM bus, their images raw."""
+def _open_rig(settings: Settings, controller: Any, cameras: list[Any], say: Any, ask: Any = None) -> Any:
+    """The calibration rig of the arm and the cameras `cameras` on the settings' LCM bus, their images raw; with
+    `ask` (the operator's answers), one whose hand poses the operator makes."""
     from pydrake.lcm import DrakeLcm
 
     from sim.calibration.lcm_rig import LcmCalibrationRig
+    from sim.calibration.operator_rig import OperatorPosedRig
     from sim.lcm.iiwa_arm import IiwaArm
     from sim.lcm.lcm_cameras import LcmCameras
 
     lcm = DrakeLcm(settings.lcm_url)
     arm = IiwaArm(lcm, settings.iiwa_speed_fraction, settings.lcm_channel_suffix)
     images = LcmCameras(lcm, [c.name for c in cameras])
+    if ask is not None:
+        return OperatorPosedRig(lcm, arm, images, cameras, ask, controller, say=say)
     return LcmCalibrationRig(lcm, arm, images, cameras, controller, say=say)
 
 
@@ -207,3 +225,9 @@ def register(sub: Any) -> None:
         "calibration file's format",
     )
     p.add_argument("--lcm-url", help="with --robot lcm: the drivers' LCM URL (VMC_LCM_URL)")
+    p.add_argument(
+        "--operator-poses",
+        action="store_true",
+        help="with --robot lcm: the operator moves the hand to each suggested pose and presses Enter (s skips); "
+        "the command only listens and never commands the arm",
+    )

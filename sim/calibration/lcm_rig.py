@@ -158,7 +158,7 @@ class LcmCalibrationRig:
         self._settled_at = dict(self._arrived)
         for name in self._cameras:
             self._fresh_image(name)
-        self._say(f"arm and cameras ready: hand at {_where(self.hand_pose())}")
+        self._say(f"arm and cameras ready: hand at {position_text(self.hand_pose())}")
 
     # -- moving ----------------------------------------------------------------------------------------------
     def move_hand(self, X_WE: np.ndarray) -> np.ndarray | None:
@@ -168,7 +168,7 @@ class LcmCalibrationRig:
         target = RigidTransform(np.asarray(X_WE, float))
         path, why_not = self._plan(target)
         if path is None:
-            self._say(f"skipped {_where(target)}: {why_not}")
+            self._say(f"skipped {position_text(target)}: {why_not}")
             return None
         for q in path:
             self._command(q, self._cycles_per_step)
@@ -176,18 +176,19 @@ class LcmCalibrationRig:
         before, still, since = self.hand_pose(), 0, self.arm.clock()
         while still < settle.periods:
             if self.arm.clock() - since > settle.timeout_s:
-                raise TimeoutError(f"the arm did not settle at {_where(target)} in {settle.timeout_s:g} s")
+                raise TimeoutError(f"the arm did not settle at {position_text(target)} in {settle.timeout_s:g} s")
             self._command(q_last, self._cycles_per_step)
             now = self.hand_pose()
-            moved_mm, turned_deg = _apart(before, now)
+            moved_mm, turned_deg = pose_distance(before, now)
             arrived = self.arm.setpoint is not None and np.allclose(self.arm.setpoint, q_last, rtol=0.0, atol=1e-9)
             quiet = moved_mm < settle.translation_mm and turned_deg < settle.rotation_deg
             still = still + 1 if arrived and quiet else 0
             before = now
         self._settled_at = dict(self._arrived)
         self.moves += 1
-        off_mm, off_deg = _apart(now, target)
-        self._say(f"move {self.moves}: hand at {_where(now)} ({off_mm:.1f} mm, {off_deg:.2f} degrees off the target)")
+        off_mm, off_deg = pose_distance(now, target)
+        off = f"{off_mm:.1f} mm, {off_deg:.2f} degrees off the target"
+        self._say(f"move {self.moves}: hand at {position_text(now)} ({off})")
         return np.asarray(now.GetAsMatrix4())
 
     def _plan(self, target: RigidTransform) -> tuple[list[np.ndarray] | None, str]:
@@ -216,6 +217,10 @@ class LcmCalibrationRig:
             self._next_cycle()
             self.arm.command(q)
 
+    def _keep_still(self) -> None:
+        """While waiting for an image: hold the arm where it is."""
+        self.arm.hold()
+
     # -- images ----------------------------------------------------------------------------------------------
     def capture(self, camera: str) -> np.ndarray:
         """The first RGB image (H, W, 3) uint8 from `camera` that arrived after the hand settled, the arm held
@@ -233,7 +238,7 @@ class LcmCalibrationRig:
                     f"{camera_channel(name)}): is its driver running?"
                 )
             self._next_cycle()
-            self.arm.hold()
+            self._keep_still()
         rgb = self._images()[name].rgb
         height, width = rgb.shape[:2]
         expected = self._cameras[name].size_px
@@ -245,11 +250,11 @@ class LcmCalibrationRig:
         return np.ascontiguousarray(rgb, dtype=np.uint8)
 
 
-def _apart(X_a: RigidTransform, X_b: RigidTransform) -> tuple[float, float]:
+def pose_distance(X_a: RigidTransform, X_b: RigidTransform) -> tuple[float, float]:
     """How far apart two poses are: millimetres and degrees."""
     mm = 1000.0 * float(np.linalg.norm(X_b.translation() - X_a.translation()))
     return mm, float(np.rad2deg(X_a.rotation().InvertAndCompose(X_b.rotation()).ToAngleAxis().angle()))
 
 
-def _where(X: RigidTransform) -> str:
+def position_text(X: RigidTransform) -> str:
     return "[" + ", ".join(f"{v:.3f}" for v in X.translation()) + "] m"

@@ -98,4 +98,5 @@ def test_the_robot_is_not_moved_without_a_guess_that_loads_and_has_the_camera(
     message = refused("--robot", "lcm", "--guess", str(guess), "--camera", "top")
     assert "--camera: unknown camera top; the guess file has front" in message
     assert "--guess: only with --robot lcm" in refused("--guess", str(guess))  # the simulation knows its cameras
+    assert "--operator-poses: only with --robot lcm" in refused("--operator-poses")
     assert not out.exists()
