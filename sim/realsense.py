@@ -88,12 +88,30 @@ class RealSenseCameras:
     def __call__(self) -> dict[str, CameraFrame]:
         return {serial: self._frame(serial) for serial in self.names}
 
+    def poll(self, serial: str) -> tuple[CameraFrame, float] | None:
+        """The frame set `serial` has ready, with the time it was taken (seconds of the host's clock: the SDK's
+        global time), or None when none is ready (without waiting)."""
+        frames = self._pipes[serial][0].poll_for_frames()
+        if not frames:
+            return None
+        domain = frames.get_frame_timestamp_domain()
+        if domain not in (self._rs.timestamp_domain.global_time, self._rs.timestamp_domain.system_time):
+            raise CameraFault(
+                f"RealSense {serial}: its frame times are the device's ({domain}), not the host's: turn the "
+                "camera's global time on (RS2_OPTION_GLOBAL_TIME_ENABLED)"
+            )
+        return self._converted(serial, frames), float(frames.get_timestamp()) / 1000.0
+
     def _frame(self, serial: str) -> CameraFrame:
-        pipeline, align, scale = self._pipes[serial]
+        pipeline = self._pipes[serial][0]
         try:
             frames = pipeline.wait_for_frames(WAIT_MS)
         except RuntimeError as exc:
             raise CameraFault(f"RealSense {serial}: no frames in {WAIT_MS} ms ({exc})") from exc
+        return self._converted(serial, frames)
+
+    def _converted(self, serial: str, frames: Any) -> CameraFrame:
+        _, align, scale = self._pipes[serial]
         aligned = align.process(frames)
         color, depth = aligned.get_color_frame(), aligned.get_depth_frame()
         if not color or not depth:

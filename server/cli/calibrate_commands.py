@@ -4,7 +4,8 @@ It runs on the simulated station with the board on the hand (the scenario's came
 (VMC_ROBOT), on the real arm and cameras behind their LCM drivers (`sim.calibration.lcm_rig`). A real rig's cameras
 are those of `--guess FILE`, a file in the calibration file's format with each camera's intrinsics and distortion
 as known and its X_WC roughly (a tape measure's), by serial (date, views and residuals may be left out); their
-images come raw (distorted) from their `DRAKE_RGBD_CAMERA_IMAGES_<serial>` channels. The hand moves on straight
+images come raw (distorted) from their `DRAKE_RGBD_CAMERA_IMAGES_<serial>` channels, or with `VMC_CAMERAS=realsense`
+through pyrealsense2. The hand moves on straight
 lines within the scenario's workspace and per-step limits, and every view waits for the arm to settle and for an
 image sent after it did; the gripper is not commanded. With `--operator-poses` the operator moves the hand to each
 suggested pose (teleop, `vmc robot jog`, the robot's hand guiding) and presses Enter, and the command commands nothing
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -116,12 +118,15 @@ def cmd_calibrate_cameras(args: argparse.Namespace) -> int:
 
 def _calibrate_on_robot(args: argparse.Namespace, settings: Settings, out: Path) -> int:
     """The real arm and the guess file's cameras over LCM; an arm, driver or camera failure prints why, gives 1."""
+    from pydrake.lcm import DrakeLcm
+
     from sim.calibration.calibration_file import CalibrationFileError, write_calibration
     from sim.calibration.hand_eye import CalibrationError
     from sim.calibration.lcm_rig import cameras_to_calibrate, load_guess
     from sim.calibration.session import calibrate_cameras, calibration_file
     from sim.lcm.iiwa_arm import ArmFault
     from sim.lcm.lcm_cameras import CameraFault
+    from sim.realsense import RealSenseMissingError
 
     if args.guess is None:
         raise InvalidInputError(
@@ -129,9 +134,10 @@ def _calibrate_on_robot(args: argparse.Namespace, settings: Settings, out: Path)
             "--robot lcm needs the cameras' intrinsics and rough poses: a file in the calibration file's format "
             "(K, distortion, width, height and X_WC per camera serial)",
         )
-    if settings.resolved_cameras != "lcm":
+    if settings.resolved_cameras not in ("lcm", "realsense"):
         raise InvalidInputError(
-            "VMC_CAMERAS", f"calibrating on the robot reads the cameras' LCM channels, not {settings.resolved_cameras}"
+            "VMC_CAMERAS",
+            f"calibrating on the robot reads the cameras (lcm or realsense), not {settings.resolved_cameras}",
         )
     try:
         guess = load_guess(args.guess)
@@ -157,13 +163,17 @@ def _calibrate_on_robot(args: argparse.Namespace, settings: Settings, out: Path)
             f"calibrating {', '.join(names)} with {args.views} views each on the arm at {settings.lcm_url}: the "
             "hand moves through the workspace with the board; keep clear (Ctrl-C stops it where it is)"
         )
+    closing = ExitStack()
     try:
-        rig = _open_rig(settings, scenario.controller, cameras, say, input if args.operator_poses else None)
+        lcm = DrakeLcm(settings.lcm_url)
+        feed = _image_feed(settings, lcm, cameras, closing)
+        ask = input if args.operator_poses else None
+        rig = _open_rig(settings, lcm, scenario.controller, cameras, feed, say, ask)
         rig.start()
         results = calibrate_cameras(rig, names, args.views, args.seed)
     except CalibrationError as exc:
         raise InvalidInputError("calibration", str(exc)) from None
-    except (TimeoutError, ArmFault, CameraFault) as exc:  # no driver on the bus, an arm fault, a silent camera
+    except (TimeoutError, ArmFault, CameraFault, RealSenseMissingError) as exc:  # no driver, a fault, no SDK
         print(f"vmc: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
@@ -172,27 +182,45 @@ def _calibrate_on_robot(args: argparse.Namespace, settings: Settings, out: Path)
     except EOFError:  # --operator-poses with its input closed
         print("vmc: stopped: no operator to answer (the input is closed); no file written", file=sys.stderr)
         return 1
+    finally:
+        closing.close()
     write_calibration(out, calibration_file(results), overwrite=args.force)
     print(json.dumps({"file": str(out), "robot": "lcm", "cameras": _robot_summary(results, rig)}))
     return 0
 
 
-def _open_rig(settings: Settings, controller: Any, cameras: list[Any], say: Any, ask: Any = None) -> Any:
-    """The calibration rig of the arm and the cameras `cameras` on the settings' LCM bus, their images raw; with
-    `ask` (the operator's answers), one whose hand poses the operator makes."""
-    from pydrake.lcm import DrakeLcm
+def _image_feed(settings: Settings, lcm: Any, cameras: list[Any], closing: ExitStack) -> Any:
+    """The cameras' raw images as the settings read them: their channels on `lcm`, or pyrealsense2 (one stream per
+    camera at its guess's size, closed by `closing`)."""
+    from sim.calibration.image_feeds import LcmImageFeed, RealSenseImageFeed
+    from sim.lcm.lcm_cameras import LcmCameras
 
+    names = [c.name for c in cameras]
+    if settings.resolved_cameras == "lcm":
+        return LcmImageFeed(lcm, LcmCameras(lcm, names), names)
+    from sim.realsense import RealSenseCameras
+
+    streams = {}
+    for camera in cameras:
+        width, height = camera.size_px
+        streams[camera.name] = RealSenseCameras([camera.name], width, height)
+        closing.callback(streams[camera.name].close)
+    return RealSenseImageFeed(streams)
+
+
+def _open_rig(
+    settings: Settings, lcm: Any, controller: Any, cameras: list[Any], feed: Any, say: Any, ask: Any = None
+) -> Any:
+    """The calibration rig of the arm on `lcm` and the cameras `cameras` (raw images from `feed`); with `ask` (the
+    operator's answers), one whose hand poses the operator makes."""
     from sim.calibration.lcm_rig import LcmCalibrationRig
     from sim.calibration.operator_rig import OperatorPosedRig
     from sim.lcm.iiwa_arm import IiwaArm
-    from sim.lcm.lcm_cameras import LcmCameras
 
-    lcm = DrakeLcm(settings.lcm_url)
     arm = IiwaArm(lcm, settings.iiwa_speed_fraction, settings.lcm_channel_suffix)
-    images = LcmCameras(lcm, [c.name for c in cameras])
     if ask is not None:
-        return OperatorPosedRig(lcm, arm, images, cameras, ask, controller, say=say)
-    return LcmCalibrationRig(lcm, arm, images, cameras, controller, say=say)
+        return OperatorPosedRig(lcm, arm, feed, cameras, ask, controller, say=say)
+    return LcmCalibrationRig(lcm, arm, feed, cameras, controller, say=say)
 
 
 def register(sub: Any) -> None:

@@ -1,5 +1,5 @@
 """The real arm and cameras as a calibration rig: the hand driven through the iiwa's LCM client, images from the
-cameras' LCM channels, intrinsics and rough camera poses from a guess file.
+cameras' LCM channels or pyrealsense2 (`image_feeds`), intrinsics and rough camera poses from a guess file.
 
 `move_hand` plans before anything moves: the straight line from the measured hand pose to the target, in steps of at
 most the controller's per-step translation and rotation, each step's joints an IK solve (within the joint limits)
@@ -23,9 +23,8 @@ The rig never knows the truth; the residuals on held-out views say how good the 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -34,15 +33,14 @@ from pydrake.math import RigidTransform
 
 from sim.calibration.calibration_file import CalibrationFile, CalibrationFileError, parse_calibration
 from sim.calibration.hand_eye import CalibrationError
+from sim.calibration.image_feeds import ImageFeed
 from sim.calibration.session import CameraToCalibrate
 from sim.commands import ramp_point
 from sim.lcm import driver_rules as rules
 from sim.lcm.hand_kinematics import HandKinematics
 from sim.lcm.iiwa_arm import IiwaArm
-from sim.lcm.image_messages import camera_channel
 from sim.lcm.lcm_cameras import CameraFault
 from sim.scenario import ControllerConfig
-from sim.simulation import CameraFrame
 from sim.yaml_files import read_yaml
 
 MAX_JOINT_STEP_DEG = 10.0  # between two steps of a planned line: more is the arm flipping its configuration
@@ -97,8 +95,8 @@ class Settling:
 
 
 class LcmCalibrationRig:
-    """A `CalibrationRig` of the arm behind `arm` and the guess file's `cameras`, whose images `images` gives (the
-    newest of each, raw: `LcmCameras` without undistortion) on the same bus.
+    """A `CalibrationRig` of the arm behind `arm` and the guess file's `cameras`, whose raw images `images` gives
+    (`LcmImageFeed` on the same bus, or `RealSenseImageFeed`).
 
     `controller` gives the workspace box and the per-step limits of the planned lines; `next_cycle` waits for the
     arm's next status (default: take in LCM messages until one arrives; a test passes one that steps the simulated
@@ -109,7 +107,7 @@ class LcmCalibrationRig:
         self,
         lcm: DrakeLcm,
         arm: IiwaArm,
-        images: Callable[[], Mapping[str, CameraFrame]],
+        images: ImageFeed,
         cameras: Sequence[CameraToCalibrate],
         controller: ControllerConfig | None = None,
         kinematics: HandKinematics | None = None,
@@ -127,15 +125,7 @@ class LcmCalibrationRig:
         self._next_cycle = next_cycle or self.arm.wait_for_next_status
         self.settling = settling
         self._say = say or (lambda _line: None)
-        # Images counted as they arrive, beside `images`, to tell one sent after the arm settled from one before.
-        self._arrived = dict.fromkeys(self._cameras, 0)
-        self._settled_at = dict(self._arrived)
-        for name in self._cameras:
-            lcm.Subscribe(camera_channel(name), partial(self._count, name))
         self.moves = 0
-
-    def _count(self, name: str, _data: bytes) -> None:
-        self._arrived[name] += 1
 
     def cameras(self) -> list[CameraToCalibrate]:
         """The guess file's cameras: intrinsics as known, X_WC as guessed."""
@@ -155,7 +145,7 @@ class LcmCalibrationRig:
                 break
         else:
             raise TimeoutError(f"the arm's driver takes no commands after {rules.STATUS_TIMEOUT_S:g} s of statuses")
-        self._settled_at = dict(self._arrived)
+        self._images.settled()
         for name in self._cameras:
             self._fresh_image(name)
         self._say(f"arm and cameras ready: hand at {position_text(self.hand_pose())}")
@@ -184,7 +174,7 @@ class LcmCalibrationRig:
             quiet = moved_mm < settle.translation_mm and turned_deg < settle.rotation_deg
             still = still + 1 if arrived and quiet else 0
             before = now
-        self._settled_at = dict(self._arrived)
+        self._images.settled()
         self.moves += 1
         off_mm, off_deg = pose_distance(now, target)
         off = f"{off_mm:.1f} mm, {off_deg:.2f} degrees off the target"
@@ -231,15 +221,14 @@ class LcmCalibrationRig:
 
     def _fresh_image(self, name: str) -> np.ndarray:
         since = self.arm.clock()
-        while self._arrived[name] <= self._settled_at[name]:
+        while (rgb := self._images.fresh(name)) is None:
             if self.arm.clock() - since > self.settling.frame_timeout_s:
                 raise CameraFault(
-                    f"no image from camera {name} in {self.settling.frame_timeout_s:g} s (channel "
-                    f"{camera_channel(name)}): is its driver running?"
+                    f"no image from camera {name} in {self.settling.frame_timeout_s:g} s "
+                    f"({self._images.source(name)}): is its driver running?"
                 )
             self._next_cycle()
             self._keep_still()
-        rgb = self._images()[name].rgb
         height, width = rgb.shape[:2]
         expected = self._cameras[name].size_px
         if (width, height) != expected:

@@ -10,18 +10,18 @@ see well is rejected as on the driven rig, and `s` skips a suggested pose.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from pydrake.lcm import DrakeLcm
 from pydrake.math import RigidTransform, RollPitchYaw
 
+from sim.calibration.image_feeds import ImageFeed
 from sim.calibration.lcm_rig import LcmCalibrationRig, Settling, pose_distance, position_text
 from sim.calibration.session import CameraToCalibrate
 from sim.lcm.hand_kinematics import HandKinematics
 from sim.lcm.iiwa_arm import IiwaArm
 from sim.scenario import ControllerConfig
-from sim.simulation import CameraFrame
 
 
 class OperatorPosedRig(LcmCalibrationRig):
@@ -33,7 +33,7 @@ class OperatorPosedRig(LcmCalibrationRig):
         self,
         lcm: DrakeLcm,
         arm: IiwaArm,
-        images: Callable[[], Mapping[str, CameraFrame]],
+        images: ImageFeed,
         cameras: Sequence[CameraToCalibrate],
         ask: Callable[[str], str],
         controller: ControllerConfig | None = None,
@@ -51,7 +51,7 @@ class OperatorPosedRig(LcmCalibrationRig):
         commanded. TimeoutError, CameraFault or CalibrationError when not ready."""
         while self.arm.status is None:
             self._next_cycle()  # TimeoutError when no driver is heard
-        self._settled_at = dict(self._arrived)
+        self._images.settled()
         for name in self._cameras:
             self._fresh_image(name)
         self._say(f"arm and cameras ready: hand at {position_text(self.hand_pose())}; the rig commands nothing")
@@ -74,7 +74,7 @@ class OperatorPosedRig(LcmCalibrationRig):
             if now is not None:
                 break
             prompt = "the hand is still moving: Enter once it is still, s to skip: "
-        self._settled_at = dict(self._arrived)
+        self._images.settled()
         self.moves += 1
         off_mm, off_deg = pose_distance(now, target)
         off = f"{off_mm:.0f} mm, {off_deg:.1f} degrees off the suggestion"

@@ -6,6 +6,7 @@ came to the true camera poses, and never replaces a file it did not write withou
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -99,4 +100,20 @@ def test_the_robot_is_not_moved_without_a_guess_that_loads_and_has_the_camera(
     assert "--camera: unknown camera top; the guess file has front" in message
     assert "--guess: only with --robot lcm" in refused("--guess", str(guess))  # the simulation knows its cameras
     assert "--operator-poses: only with --robot lcm" in refused("--operator-poses")
+    assert not out.exists()
+
+
+def test_realsense_cameras_without_pyrealsense2_stop_before_the_arm_is_touched(
+    settings: Settings, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # not installed
+    monkeypatch.setenv("VMC_CAMERAS", "realsense")
+    guess = tmp_path / "guess.yaml"
+    K = [[615.0, 0.0, 319.5], [0.0, 615.0, 239.5], [0.0, 0.0, 1.0]]
+    camera = {"width": 640, "height": 480, "K": K, "distortion": [0.0] * 5, "X_WC": np.eye(4).tolist()}
+    guess.write_text(yaml.safe_dump({"cameras": {"123": camera}}))
+    out = tmp_path / "calibration.yaml"
+    ran = vmc(settings, "calibrate", "cameras", "--robot", "lcm", "--lcm-url", "memq://", "--guess", str(guess),
+              "--out", str(out))  # fmt: skip
+    assert ran.returncode == 1 and "pip install 'visuomotor-correspondence[realsense]'" in ran.stderr, ran.stderr
     assert not out.exists()

@@ -19,8 +19,9 @@ from server.settings import Settings
 from server.viser_app.recording import TeleopRecorder, load_tasks
 from server.viser_app.teleop import TeleopSession
 from sim.calibration.calibration_file import write_calibration
+from sim.calibration.image_feeds import RealSenseImageFeed
 from sim.episode_store import EpisodeReader
-from sim.lcm.lcm_cameras import LcmCameras
+from sim.lcm.lcm_cameras import CameraFault, LcmCameras
 from sim.realsense import RealSenseCameras, RealSenseMissingError
 from sim.recorder import GROUND_TRUTH
 from sim.scenario import Scenario, scenario_for_task
@@ -147,11 +148,13 @@ class _FakeRealSense:
 
     stream = SimpleNamespace(color="color", depth="depth")
     format = SimpleNamespace(rgb8="rgb8", z16="z16")
+    timestamp_domain = SimpleNamespace(global_time="global_time", system_time="system_time", hardware_clock="hw")
 
     def __init__(self) -> None:
         self.enabled: list[tuple[Any, ...]] = []
         self.stopped = 0
         self.aligned_to: list[str] = []
+        self.ready: list[tuple[float, str]] = []  # frame sets poll_for_frames will give: timestamp (ms), domain
         fake = self
 
         class Config:
@@ -182,6 +185,12 @@ class _FakeRealSense:
             def wait_for_frames(self, timeout_ms: int) -> str:
                 return "frameset"
 
+            def poll_for_frames(self) -> Any:
+                if not fake.ready:
+                    return None
+                at, domain = fake.ready.pop(0)
+                return SimpleNamespace(get_timestamp=lambda: at, get_frame_timestamp_domain=lambda: domain)
+
             def stop(self) -> None:
                 fake.stopped += 1
 
@@ -196,6 +205,23 @@ class _FakeRealSense:
                 return SimpleNamespace(get_color_frame=lambda: Frame(rgb), get_depth_frame=lambda: Frame(depth))
 
         self.config, self.pipeline, self.align = Config, Pipeline, Align
+
+
+def test_a_realsense_frame_counts_for_calibration_only_when_taken_after_the_hand_settled() -> None:
+    rs = _FakeRealSense()
+    cameras = RealSenseCameras(["123"], 640, 480, rs=rs)
+    now = [1000.0]
+    feed = RealSenseImageFeed({"123": cameras}, clock=lambda: now[0])
+    feed.settled()
+    assert feed.fresh("123") is None  # nothing ready
+    rs.ready = [(999_990.0, "global_time"), (1_000_020.0, "global_time")]  # ms: 10 ms before, 20 ms after
+    assert feed.fresh("123") is None  # taken before the hand settled
+    rgb = feed.fresh("123")
+    assert rgb is not None and rgb.shape == (480, 640, 3)
+    rs.ready = [(5.0, "hw")]
+    with pytest.raises(CameraFault, match="turn the camera's global time on"):
+        feed.fresh("123")  # the device's own clock cannot be compared with the host's
+    cameras.close()
 
 
 def test_realsense_frames_are_colour_aligned_with_depth_in_millimetres_and_the_devices_intrinsics() -> None:

@@ -19,6 +19,7 @@ from sim.calibration.board import BOARD
 from sim.calibration.calibration_file import CalibrationFileError
 from sim.calibration.detection import BoardDetector, project_points
 from sim.calibration.hand_eye import CalibrationError, inverse
+from sim.calibration.image_feeds import LcmImageFeed, RealSenseImageFeed
 from sim.calibration.lcm_rig import LcmCalibrationRig, cameras_to_calibrate, load_guess
 from sim.calibration.operator_rig import OperatorPosedRig
 from sim.calibration.poses import board_in_hand_design, hand_pose_candidates
@@ -26,8 +27,10 @@ from sim.calibration.session import CameraResult, CameraToCalibrate, calibrate_c
 from sim.lcm import driver_rules as rules
 from sim.lcm.hand_kinematics import HandKinematics
 from sim.lcm.iiwa_arm import IiwaArm
+from sim.lcm.image_messages import camera_channel
 from sim.lcm.lcm_cameras import LcmCameras
 from sim.scenario import loads_scenario
+from sim.simulation import CameraFrame
 from tests.lcm_rig import Rig, calibration_of
 
 # The rendered calibration's camera (tests/sim/test_calibration.py), the board on the hand. 640 x 480 and 8 views:
@@ -82,7 +85,7 @@ class Shutter:
 class Calibrated:
     drivers: Rig
     rig: LcmCalibrationRig
-    images: LcmCameras
+    images: LcmImageFeed
     shutter: Shutter
     kinematics: HandKinematics
     X_WC_true: np.ndarray
@@ -103,7 +106,9 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
     X_WC_guess = X_WC_true @ GUESS_OFF.GetAsMatrix4()
     guess = load_guess(write_guess(tmp_path_factory.mktemp("rig") / "guess.yaml", X_WC_guess, K))
     # Images never go stale by age here: an image buffered from before a move must be refused by the rig itself.
-    images = LcmCameras(drivers.lcm, ["front"], max_age_s=60.0, clock=drivers.clock)
+    images = LcmImageFeed(
+        drivers.lcm, LcmCameras(drivers.lcm, ["front"], max_age_s=60.0, clock=drivers.clock), ["front"]
+    )
     arm = IiwaArm(drivers.lcm, clock=drivers.clock)
     said: list[str] = []
     kinematics = HandKinematics()
@@ -233,3 +238,43 @@ def test_with_the_operator_moving_the_hand_the_rig_commands_nothing_and_finds_th
     views = [line for line in said if line.startswith("view ")]
     assert len(views) >= VIEWS and all("off the suggestion" in line for line in views)
     assert result.calibration.views.train + result.calibration.views.heldout == VIEWS
+
+
+class TimedFrames:
+    """pyrealsense2's side of `RealSenseImageFeed` played by the simulated camera: each image once, with the time it
+    was taken (here: when it arrived, on the rig's clock)."""
+
+    def __init__(self, drivers: Rig, name: str) -> None:
+        self._images = LcmCameras(drivers.lcm, [name], max_age_s=60.0, clock=drivers.clock)
+        self._clock = drivers.clock
+        self._arrived = self._taken = 0
+        self._at = 0.0
+        drivers.lcm.Subscribe(camera_channel(name), self._stamp)
+
+    def _stamp(self, _data: bytes) -> None:
+        self._arrived += 1
+        self._at = self._clock()
+
+    def poll(self, serial: str) -> tuple[CameraFrame, float] | None:
+        if self._taken == self._arrived:
+            return None
+        self._taken = self._arrived
+        return self._images()[serial], self._at
+
+
+def test_cameras_read_through_pyrealsense2_are_calibrated_from_frames_taken_after_the_hand_settled(
+    calibrated: Calibrated,
+) -> None:
+    drivers = calibrated.drivers
+    feed = RealSenseImageFeed({"front": TimedFrames(drivers, "front")}, clock=drivers.clock)
+    rig = LcmCalibrationRig(
+        drivers.lcm, IiwaArm(drivers.lcm, clock=drivers.clock), feed, calibrated.rig.cameras(), None,
+        calibrated.kinematics, drivers.next_cycle,
+    )  # fmt: skip
+    shutter = Shutter(rig, drivers)
+    with shutter.open():
+        rig.start()
+    (result,) = calibrate_cameras(shutter, ["front"], n_views=VIEWS, seed=5)
+    mm, deg = pose_error(result.fit.X_WC, calibrated.X_WC_true)
+    assert mm <= 2.0 and deg <= 0.2, (mm, deg)
+    assert result.calibration.residuals.heldout_px is not None and result.calibration.residuals.heldout_px < 1.0
