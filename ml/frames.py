@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 
 
 @dataclass

@@ -12,8 +12,8 @@ from server.db.migrate import upgrade
 from server.db.models import Episode, EpisodeStatus
 from server.services.tasks import seed_paper_tasks
 from server.settings import Settings
+from sim.episode_format import EpisodeBusyError
 from sim.episode_recovery import find_partials, recover_partial
-from sim.episode_store import EpisodeBusyError
 
 log = logging.getLogger("vmc.startup")
 

@@ -15,7 +15,7 @@ from typing import Literal
 import zarr
 
 from sim.atomic_io import TMP_SUFFIX, fsync_dir
-from sim.episode_store import (
+from sim.episode_format import (
     CORRUPT_SUFFIX,
     LOCK_NAME,
     PARTIAL_SUFFIX,

@@ -19,7 +19,7 @@ from typing import Any
 from pydrake.math import RigidTransform
 
 from sim.commands import action_from_setpoint
-from sim.episode_store import EpisodeWriter
+from sim.episode_writer import EpisodeWriter
 from sim.object_points import object_points_O, project
 from sim.robot import Robot
 from sim.simulation import Observation

@@ -17,10 +17,7 @@ MAX_FUNCTION_LINES = 80
 LONG_FUNCTIONS_ALLOWED_UNDER = ("server/migrations/",)
 
 # Modules already longer than MAX_LINES, with their length when the ceiling was set: they may shrink, not grow.
-LONG_MODULES = {
-    "sim/episode_store.py": 520,
-    "server/viser_app/explorer_tool.py": 501,
-}
+LONG_MODULES: dict[str, int] = {}
 
 # Imports between ml's folders that point against evaluation -> policies -> descriptors -> correspondence.
 # (importer, imported): one-line reason.

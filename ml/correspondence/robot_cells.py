@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from ml.correspondence.masks import robot_pixels
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 
 # A cell is the robot's when at least this fraction of its pixels see the robot.
 ROBOT_CELL_FRACTION = 0.5

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ml.policies.runtime import Policy, Precision, load_policy
-from sim.episode_store import remove_leftovers
+from sim.episode_writer import remove_leftovers
 from sim.episodes import run_episode
 from sim.scenario import Scenario, scenario_for_task
 from sim.simulation import StationSim

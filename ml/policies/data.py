@@ -21,7 +21,7 @@ from ml.device import to_device
 from ml.frames import scale_intrinsics
 from ml.policies.config import NoiseConfig
 from ml.policies.targets import actions_from_setpoints, perturb_hand, robot_observations
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.station import CameraSpec
 
 # Batch fields a representation may ask for.

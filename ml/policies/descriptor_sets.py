@@ -16,7 +16,7 @@ from ml.policies.data import PolicyDataset, PolicyEpisode
 from ml.policies.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
 from ml.policies.representation_configs import DescriptorKeypoints
 from ml.training_loop import TrainingHooks
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 
 
 def reference_descriptor_set(

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from ml.policies.keypoints import spatial_expectation_2d
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.object_points import project
 
 

@@ -34,7 +34,7 @@ from ml.policies.loading import load_dataset, write_int8
 from ml.policies.representation_configs import AE_PRETRAIN_BATCH, Autoencoder
 from ml.policies.runtime import Normalization, PolicyModel, file_sha256, save_policy
 from ml.training_loop import Optimization, TrainingHooks, run_steps
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 
 LOG_EVERY = 25
 INT8_FILE = "descriptor_int8.onnx"  # beside policy.pt

@@ -30,7 +30,9 @@ from server.bench.browser import CHROMIUM, CHROMIUM_ARGS
 from server.db.engine import Database
 from server.settings import Settings
 from server.viser_app.app import ViserApp
-from server.viser_app.explorer_tool import SOURCE_TILE, ExplorerTool, ExplorerView
+from server.viser_app.explorer_scene import SOURCE_TILE
+from server.viser_app.explorer_tool import ExplorerTool
+from server.viser_app.explorer_view import ExplorerView
 from server.viser_app.image_board import pixel_point_W, screen_fraction
 
 WATCH = """() => {

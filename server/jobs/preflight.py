@@ -158,7 +158,7 @@ def frame_counts(ctx: JobContext, episode_ids: Sequence[int]) -> int:
 
 def recorded_cameras(path: Path) -> dict[str, tuple[int, int]]:
     """(width, height) of each camera an episode recorded, by name, in the episode's order."""
-    from sim.episode_store import EpisodeReader
+    from sim.episode_reader import EpisodeReader
 
     cameras = EpisodeReader(path).attrs.get("cameras") or {}
     return {str(name): (int(c["width"]), int(c["height"])) for name, c in cameras.items()}

@@ -104,7 +104,7 @@ def _record_all(
     should_stop: Callable[[], bool],
 ) -> DemosResult:
     from sim.commands import ExecutionNoise
-    from sim.episode_store import remove_leftovers
+    from sim.episode_writer import remove_leftovers
     from sim.episodes import run_episode
     from sim.experts import expert_for
     from sim.task_runtime import configurations

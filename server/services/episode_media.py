@@ -20,7 +20,8 @@ from sqlalchemy.orm import Session
 from server.db.models import Evaluation, Rollout
 from server.errors import InvalidInputError, NotFoundError
 from server.services.jobs import hide_server_paths, server_roots
-from sim.episode_store import EpisodeFormatError, EpisodeReader, partial_path_for
+from sim.episode_format import EpisodeFormatError, partial_path_for
+from sim.episode_reader import EpisodeReader
 
 KEYPOINTS_KEY = "policy/keypoints"  # as written by ml.evaluation.rollouts (not imported: it pulls in torch)
 KEYPOINT_CAMERAS_ATTR = "keypoint_cameras"  # as written by ml.evaluation.rollouts: the 2D keypoints' cameras, in order

@@ -86,7 +86,7 @@ class HeatmapService:
             return self.data_dir / episode.store_path
 
     def _frame(self, ref: ImageRef, field: str) -> _Frame:
-        from sim.episode_store import EpisodeReader
+        from sim.episode_reader import EpisodeReader
 
         path = self._episode_path(ref.episode_id, field)
         key = (path, ref.frame, ref.camera)

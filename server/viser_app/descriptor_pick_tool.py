@@ -18,7 +18,8 @@ from server.errors import ServiceError
 from server.services.descriptor_sets import PickedPoint, save_descriptor_set
 
 if TYPE_CHECKING:
-    from server.viser_app.explorer_tool import ClickResult, ExplorerView
+    from server.viser_app.explorer_state import ClickResult
+    from server.viser_app.explorer_view import ExplorerView
 
 
 @dataclass(frozen=True)

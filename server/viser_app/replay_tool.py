@@ -22,10 +22,10 @@ from server.db.engine import Database
 from server.services.episode_media import KEYPOINTS_KEY, keypoints_px, keypoints_unit
 from server.services.inspection_catalog import EpisodeChoice, recorded_episodes, task_config
 from server.viser_app.drake_geometry import BodyGeometry, body_poses, station_geometry
-from server.viser_app.explorer_tool import set_value
+from server.viser_app.gui_input import set_value
 from server.viser_app.image_board import ImageBoard, pixel_to_W
 from server.viser_app.scene import wxyz_xyz
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 
 log = logging.getLogger("vmc.viser.replay")
 

@@ -9,6 +9,9 @@ lock or queue work for the loop; the loop thread alone touches the simulation (`
   the setpoint, so a burst of key presses cannot store up a long move;
 - one client controls at a time (`take_control`); commands from others are refused;
 - when the controller disconnects, or sends nothing for `hold_after_s`, the arm holds still where it is.
+
+The episode being made (its recording, pushes and outcome) is `TeleopEpisode` (teleop_episode.py); what each step
+publishes is `Snapshot` (teleop_snapshot.py).
 """
 
 from __future__ import annotations
@@ -17,8 +20,6 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
@@ -26,46 +27,17 @@ from pydrake.math import RigidTransform, RotationMatrix
 from server.viser_app.drake_geometry import body_poses
 from server.viser_app.process import ROBOT_FAULT, ROBOT_REARMED
 from server.viser_app.recording import RecordingState, TaskChoice, TeleopRecorder
-from sim.disturbances import Push
+from server.viser_app.teleop_episode import TeleopEpisode
+from server.viser_app.teleop_snapshot import Snapshot
 from sim.lcm.iiwa_arm import ArmFault
-from sim.objects import object_dimensions
 from sim.robot import Robot
 from sim.scenario import CPU_RESOLUTION, Scenario
 from sim.simulation import Observation, StationSim
-from sim.task_runtime import ObjectConfig, configurations, judge
+from sim.task_runtime import ObjectConfig, configurations
 
 log = logging.getLogger("vmc.teleop")
 
 MAX_LEAD_M = 0.10  # the target never runs further than this ahead of the setpoint
-DEFAULT_PUSH_N = 3.0  # push strength for tasks without disturbances of their own
-PUSH_DURATION_S = 0.1
-
-
-@dataclass
-class Snapshot:
-    """What the loop publishes after each step: enough to draw the scene and the readouts."""
-
-    task: str
-    time_s: float
-    X_WE: np.ndarray  # (4, 4) measured hand pose
-    X_WE_target: np.ndarray  # (4, 4) operator's target
-    target_version: int  # bumped when the target moves for another reason than the source's own gizmo
-    target_source: int | None  # client whose gizmo set the target last (its gizmo is not moved back)
-    gripper_width_m: float
-    gripper_target_m: float
-    body_poses: dict[str, np.ndarray]
-    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8
-    holding: bool
-    clamped: bool
-    controller_id: int | None
-    object_config: ObjectConfig
-    recording: RecordingState
-    recording_episode_id: int | None
-    recorded_frames: int
-    messages: list[str] = field(default_factory=list)
-    command_times: list[float] = field(default_factory=list)  # perf_counter of commands this step applied
-    geometry_version: int = 0  # bumped when the task (and so the drawn station) changes
-    fault: str | None = None  # why the real robot is not being commanded, until re-armed
 
 
 def teleop_scenario(task: TaskChoice, resolution: tuple[int, int] = CPU_RESOLUTION) -> Scenario:
@@ -92,7 +64,6 @@ class TeleopSession:
         if task not in tasks:
             raise ValueError(f"unknown task {task!r}; known: {', '.join(tasks)}")
         self.tasks = tasks
-        self.recorder = recorder
         self.hold_after_s = hold_after_s
         self.resolution = resolution
         self._clock = clock
@@ -106,15 +77,18 @@ class TeleopSession:
         self._target_version = 0
         self._target_source: int | None = None
         self._geometry_version = 0
-        self._pushes: list[Push] = []
-        self._push_next: Push | None = None
-        self._recording_config_seed: tuple[ObjectConfig, int | None] | None = None
+        self._episode = TeleopEpisode(recorder, self._rng)
         self.task = tasks[task]
         self._make_robot = make_robot
         self.sim: Robot = make_robot(teleop_scenario(self.task, resolution))
         self.object_config = ObjectConfig(0.0, 0.0, 0.0)
         self.config_seed: int | None = None
         self._obs = self._reset_sim(self._sample_config())
+
+    @property
+    def recorder(self) -> TeleopRecorder | None:
+        """What records the operator's episodes (None: recording is not available here)."""
+        return self._episode.recorder
 
     # -- commands (any thread) -------------------------------------------------------------------------------
     def take_control(self, client_id: int) -> None:
@@ -222,14 +196,14 @@ class TeleopSession:
         return self._queue(client_id, self._do_rerecord)
 
     def stop_recording(self, client_id: int) -> bool:
-        return self._queue(client_id, self._do_stop)
+        return self._queue(client_id, self._episode.stop)
 
     def save_recording(self, client_id: int, success: bool) -> bool:
         """Save the recording with the operator's success label (it appears in the API at once)."""
-        return self._queue(client_id, lambda: self._do_save(success))
+        return self._queue(client_id, lambda: self._episode.save(success, self.sim, self.task.config, self._obs))
 
     def discard_recording(self, client_id: int) -> bool:
-        return self._queue(client_id, self._do_discard)
+        return self._queue(client_id, self._episode.discard)
 
     def rearm(self, client_id: int) -> bool:
         """Clear the real robot's fault (its statuses fresh again); the arm holds where it is."""
@@ -254,12 +228,12 @@ class TeleopSession:
             self._target_source = None
             self._target_version += 1
             self._holding = True
-        self._pushes = []
+        self._episode.reset()
         self._X_hold, self._width_hold = X, self.sim.width_cmd
         return self.sim.observe(render=True)
 
     def _do_reset(self, config: ObjectConfig | None) -> str:
-        self._discard_unsaved()
+        self._episode.discard_unsaved()
         if config is None:
             config = self._sample_config()
         else:
@@ -268,7 +242,7 @@ class TeleopSession:
         return f"reset to x {config.x:+.3f} m, y {config.y:+.3f} m, yaw {config.yaw_deg:+.1f} deg"
 
     def _do_select_task(self, name: str) -> str:
-        self._discard_unsaved()
+        self._episode.discard_unsaved()
         self.sim.close()
         self.task = self.tasks[name]
         self.sim = self._make_robot(teleop_scenario(self.task, self.resolution))
@@ -277,64 +251,18 @@ class TeleopSession:
         return f"task {name}"
 
     def _do_push(self) -> str:
-        if not self.sim.simulated:
-            return "pushes exist only in the simulation: push the real object by hand"
-        disturbances = self.task.config.disturbances
-        force = disturbances.max_force_n if disturbances.max_force_n > 0 else DEFAULT_PUSH_N
-        angle = float(self._rng.uniform(0.0, 2.0 * np.pi))
-        self._push_next = Push(
-            float(self._obs.time_s),
-            min(PUSH_DURATION_S, self.sim.control_dt),
-            force * np.array([np.cos(angle), np.sin(angle), 0.0]),
-        )
-        return f"push {force:.1f} N towards {np.rad2deg(angle):.0f} deg"
-
-    def _discard_unsaved(self) -> None:
-        if self.recorder is not None and self.recorder.state is not RecordingState.idle:
-            self.recorder.discard()
+        return self._episode.push(self.sim, self.task.config, self._obs.time_s)
 
     def _do_start_recording(self) -> str:
-        if self.recorder is None:
-            return "recording is not available here"
-        if self.recorder.state is not RecordingState.idle:
-            return "save or discard the current recording first"
+        refusal = self._episode.cannot_start()
+        if refusal is not None:
+            return refusal
         self._obs = self._reset_sim(self.object_config)
-        episode_id = self.recorder.start(self.task, self.sim, self.object_config, self.config_seed)
-        return f"recording episode {episode_id}"
+        return self._episode.start(self.task, self.sim, self.object_config, self.config_seed)
 
     def _do_rerecord(self) -> str:
-        self._discard_unsaved()
+        self._episode.discard_unsaved()
         return self._do_start_recording()
-
-    def _do_stop(self) -> str | None:
-        if self.recorder is None or self.recorder.state is not RecordingState.recording:
-            return None
-        self.recorder.stop()
-        return f"stopped after {self.recorder.frame_count} frames: save or discard"
-
-    def _do_save(self, success: bool) -> str:
-        if self.recorder is None or self.recorder.state is RecordingState.idle:
-            return "nothing to save"
-        if self.recorder.frame_count == 0:
-            return "no frames yet"
-        saved = self.recorder.save(success, self._outcome_attrs())
-        label = "success" if success else "failure"
-        return f"saved episode {saved.episode_id} ({saved.frame_count} frames, {label})"
-
-    def _outcome_attrs(self) -> dict[str, Any]:
-        """What the simulation knows of the outcome (the task's own judgement, the pushes); the real robot: none."""
-        if not self.sim.simulated:
-            return {}
-        obs = self._obs
-        task = self.task.config
-        height = object_dimensions(task.object)[2]
-        outcome = judge(task, self.sim.scenario.object_nominal_W, obs.X_WE, obs.object_pose(), height)
-        return {
-            "task_success": outcome.success,
-            "translation_error_m": outcome.translation_error_m,
-            "rotation_error_deg": outcome.rotation_error_deg,
-            "pushes": [{"start_s": p.start_s, "force_W": p.force_W.tolist()} for p in self._pushes],
-        }
 
     def _do_rearm(self) -> str:
         if self.sim.fault is None:
@@ -350,13 +278,6 @@ class TeleopSession:
         self._X_hold, self._width_hold = X, self.sim.width_cmd
         log.info(ROBOT_REARMED)
         return "re-armed"
-
-    def _do_discard(self) -> str:
-        if self.recorder is None or self.recorder.state is RecordingState.idle:
-            return "nothing to discard"
-        episode_id = self.recorder.episode_id
-        self.recorder.discard()
-        return f"discarded episode {episode_id}"
 
     def tick(self) -> Snapshot:
         """One control step: apply queued work, command the (clamped) setpoint, simulate, render, record."""
@@ -403,27 +324,12 @@ class TeleopSession:
             clamped = self.sim.command_setpoint(X_goal, width_goal)
             with self._lock:
                 self._X_cmd = self.sim.X_WE_cmd
-            if self.recorder is not None and self.recorder.state is RecordingState.recording:
-                self.recorder.append(self._obs, self.sim.X_WE_cmd, self.sim.width_cmd)
-            self._advance()
+            self._episode.step(self.sim, self._obs)
         except ArmFault as fault:
             log.error("%s%s", ROBOT_FAULT, fault)  # `vmc serve` follows this line for /api/v1/health
             messages.append(f"robot fault: {fault}: re-arm when it is safe")
             return False
         return clamped
-
-    def _advance(self) -> None:
-        push, self._push_next = self._push_next, None
-        if push is None:
-            self.sim.advance()
-            return
-        self._pushes.append(push)
-        self.sim.set_object_wrench(push.wrench_W())
-        self.sim.advance(push.duration_s)
-        self.sim.set_object_wrench(np.zeros(6))
-        rest = self.sim.control_dt - push.duration_s
-        if rest > 1e-9:
-            self.sim.advance(rest)
 
     def _snapshot(self, clamped: bool, messages: list[str], command_times: list[float]) -> Snapshot:
         obs = self._obs

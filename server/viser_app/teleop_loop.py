@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from server.viser_app.teleop import Snapshot, TeleopSession
+from server.viser_app.teleop import TeleopSession
+from server.viser_app.teleop_snapshot import Snapshot
 
 log = logging.getLogger("vmc.teleop")
 

@@ -9,8 +9,10 @@ import numpy as np
 import viser
 from viser._messages import HotkeyKey
 
+from server.viser_app.gui_input import set_value
 from server.viser_app.recording import RecordingState
-from server.viser_app.teleop import Snapshot, TeleopSession
+from server.viser_app.teleop import TeleopSession
+from server.viser_app.teleop_snapshot import Snapshot
 from sim.task_runtime import ObjectConfig
 
 # (label, key, dx, dy, dz, dyaw sign). WASD, QE and the arrows move viser's camera, so the jog keys avoid them.
@@ -43,10 +45,6 @@ def _always(action: Callable[[], object]) -> Callable[[Any], None]:
         action()
 
     return callback
-
-
-def _set_value(handle: Any, value: object) -> None:
-    handle.value = value
 
 
 class TeleopPanel:
@@ -155,7 +153,7 @@ class TeleopPanel:
             self.take.disabled = controller
         if s.task != self._task:
             self._task = s.task
-            _set_value(self.task, s.task)
+            set_value(self.task, s.task)
         who = "you" if controller else ("nobody" if s.controller_id is None else f"client {s.controller_id}")
         p = s.X_WE[:3, 3]
         yaw = np.rad2deg(np.arctan2(s.X_WE[1, 0], s.X_WE[0, 0]))
@@ -170,10 +168,10 @@ class TeleopPanel:
         c = s.object_config
         for handle, value in ((self.x, c.x), (self.y, c.y), (self.yaw, c.yaw_deg)):
             if abs(handle.value - value) > 1e-9:
-                _set_value(handle, round(value, 4))
+                set_value(handle, round(value, 4))
         width_mm = round(s.gripper_target_m * 1000.0)
         if not controller and abs(self.gripper.value - width_mm) >= 1:
-            _set_value(self.gripper, width_mm)
+            set_value(self.gripper, width_mm)
         if s.recording is RecordingState.idle:
             self.recording.content = "not recording"
         else:

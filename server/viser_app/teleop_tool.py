@@ -13,9 +13,10 @@ import viser
 from server.viser_app.drake_geometry import BodyGeometry, station_geometry
 from server.viser_app.recording import RecordingState
 from server.viser_app.scene import StationScene, rigid_transform
-from server.viser_app.teleop import Snapshot, TeleopSession
+from server.viser_app.teleop import TeleopSession
 from server.viser_app.teleop_loop import TeleopLoop
 from server.viser_app.teleop_panel import TeleopPanel
+from server.viser_app.teleop_snapshot import Snapshot
 from sim.station import CameraSpec
 
 log = logging.getLogger("vmc.teleop")

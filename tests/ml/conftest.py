@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 
 # Reach T+R at the CPU preset's resolution. 1.5 s (15 frames at 10 Hz) is enough: the hand comes down from
 # high above the box (frames 0-6) and hovers about 1 cm above it (frames 7-14).

@@ -18,7 +18,7 @@ from ml.correspondence.augment import (
     warp_points,
 )
 from ml.correspondence.matches import Matches, all_pixels, find_correspondences
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from tests.ml.conftest import CLOSE_FRAMES
 
 H, W = 48, 64

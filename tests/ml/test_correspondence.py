@@ -20,7 +20,7 @@ from ml.correspondence.matches import (
     sample_pixels,
     transform_points,
 )
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from tests.ml.conftest import CLOSE_FRAMES, HIGH_FRAMES
 
 

@@ -15,7 +15,7 @@ from ml.policies.config import PolicyTrainingConfig
 from ml.policies.representation_configs import DescriptorKeypoints
 from ml.policies.runtime import PolicyFileError, load_policy
 from ml.policies.training import INT8_FILE, train_policy
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.scenario import scenario_for_task
 from sim.simulation import StationSim
 from sim.task_runtime import ObjectConfig

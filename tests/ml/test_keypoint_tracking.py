@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from ml.policies.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 
 CAMERA = "left"
 

@@ -15,7 +15,7 @@ from ml.correspondence.masks import (
     opening,
 )
 from ml.correspondence.matches import backproject_image
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from tests.ml.conftest import CLOSE_FRAMES, HIGH_FRAMES
 
 FRAMES = (*HIGH_FRAMES, 5, 6, *CLOSE_FRAMES)

@@ -24,7 +24,7 @@ from ml.policies.targets import actions_from_setpoints, bc_loss, keypoint_noise,
 from ml.policies.training import train_policy
 from ml.training_loop import TrainingHooks
 from sim.commands import setpoint_from_action
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.scenario import scenario_for_task
 from sim.simulation import StationSim
 from sim.task_runtime import ObjectConfig

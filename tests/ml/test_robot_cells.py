@@ -9,7 +9,7 @@ import pytest
 
 from ml.correspondence.masks import robot_pixels
 from ml.correspondence.robot_cells import episode_robot_cells, pixels_to_cells
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from tests.ml.conftest import CLOSE_FRAMES, HIGH_FRAMES, record_blind_episode
 from tests.ml.test_masks import frame_views
 

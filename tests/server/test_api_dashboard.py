@@ -19,7 +19,7 @@ from server.jobs.catalogue import BUILTIN
 from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.settings import Settings
-from sim.episode_store import EpisodeWriter
+from sim.episode_writer import EpisodeWriter
 
 pytestmark = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
 

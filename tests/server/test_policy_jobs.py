@@ -18,7 +18,7 @@ from server.jobs.catalogue import BUILTIN
 from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.settings import Settings
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from tests.conftest import worker_env
 from tests.vmc_in_process import Ran, vmc
 

@@ -20,7 +20,7 @@ from server.viser_app.recording import TeleopRecorder, load_tasks
 from server.viser_app.teleop import TeleopSession
 from sim.calibration.calibration_file import write_calibration
 from sim.calibration.image_feeds import RealSenseImageFeed
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.lcm.lcm_cameras import CameraFault, LcmCameras
 from sim.realsense import RealSenseCameras, RealSenseMissingError
 from sim.recorder import GROUND_TRUTH

@@ -25,7 +25,7 @@ from server.db.models import Episode, EpisodeSource, Evaluation, Job, JobStatus,
 from server.services import artifacts as artifact_service
 from server.services.robot_evaluations import RobotEvaluateConfig, suggested_starts
 from server.settings import Settings
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.lcm.station import LcmStation
 from sim.recorder import GROUND_TRUTH
 from sim.scenario import Scenario, scenario_for_task

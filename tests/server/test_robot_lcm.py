@@ -16,7 +16,7 @@ import pytest
 
 from server.db.engine import Database
 from server.settings import Settings
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.recorder import GROUND_TRUTH
 
 

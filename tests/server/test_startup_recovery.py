@@ -12,7 +12,7 @@ from server.db.engine import Database
 from server.db.models import Episode, EpisodeSource, EpisodeStatus, Task
 from server.settings import Settings
 from server.startup import prepare
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 
 WRITER = Path(__file__).resolve().parents[1] / "sim" / "_episode_writer_proc.py"
 

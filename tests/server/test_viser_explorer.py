@@ -25,7 +25,9 @@ from server.schemas.jobs import JobCreate
 from server.services import jobs
 from server.services.descriptor_sets import load_descriptor_set
 from server.viser_app.app import ViserApp
-from server.viser_app.explorer_tool import SOURCE_TILE, ExplorerTool, ExplorerView
+from server.viser_app.explorer_scene import SOURCE_TILE
+from server.viser_app.explorer_tool import ExplorerTool
+from server.viser_app.explorer_view import ExplorerView
 from server.viser_app.image_board import pixel_point_W
 from server.viser_app.inspection import inspection_tools
 from tests.conftest import worker_env

@@ -17,8 +17,9 @@ from server.db.engine import Database
 from server.settings import Settings
 from server.startup import recover_episodes
 from server.viser_app.recording import RecordingState, TeleopRecorder, load_tasks
-from server.viser_app.teleop import Snapshot, TeleopSession
-from sim.episode_store import EpisodeReader
+from server.viser_app.teleop import TeleopSession
+from server.viser_app.teleop_snapshot import Snapshot
+from sim.episode_reader import EpisodeReader
 from sim.task_runtime import ObjectConfig
 
 ME = 7

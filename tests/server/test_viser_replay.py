@@ -12,7 +12,7 @@ from server.bench.heatmap_click import ExplorerWorld, explorer_world
 from server.viser_app.app import ViserApp
 from server.viser_app.inspection import inspection_tools
 from server.viser_app.replay_tool import ORIGIN_W, ReplayTool, ReplayView
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from tests.server.test_serve import free_port
 from tests.server.test_viser_explorer import SocketClient, wait_for
 

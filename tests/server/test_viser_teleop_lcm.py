@@ -14,7 +14,7 @@ from server.db.engine import Database
 from server.settings import Settings
 from server.viser_app.recording import RecordingState, TeleopRecorder, load_tasks
 from server.viser_app.teleop import TeleopSession
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.lcm import driver_rules as rules
 from sim.lcm.station import OUT_OF_SIGHT_M, LcmStation
 from sim.recorder import GROUND_TRUTH

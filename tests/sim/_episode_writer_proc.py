@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from sim.episode_store import EpisodeWriter
+from sim.episode_writer import EpisodeWriter
 
 HEIGHT, WIDTH = 96, 128
 

@@ -22,16 +22,10 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from sim.atomic_io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
+from sim.episode_format import SCHEMA_VERSION, EpisodeBusyError, EpisodeFormatError, partial_path_for
+from sim.episode_reader import EpisodeReader
 from sim.episode_recovery import find_partials, recover_partial, recover_partials
-from sim.episode_store import (
-    SCHEMA_VERSION,
-    EpisodeBusyError,
-    EpisodeFormatError,
-    EpisodeReader,
-    EpisodeWriter,
-    partial_path_for,
-    write_episode,
-)
+from sim.episode_writer import EpisodeWriter, write_episode
 from tests.sim._episode_writer_proc import make_frame
 
 WRITER_PROC = Path(__file__).with_name("_episode_writer_proc.py")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.episode_store import EpisodeReader
+from sim.episode_reader import EpisodeReader
 from sim.episodes import run_episode
 from sim.experts import expert_for
 from sim.scenario import Scenario, scenario_for_task
