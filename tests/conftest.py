@@ -8,6 +8,11 @@ from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import quote
 
+# OpenMP threads that wait for work sleep instead of spinning: on a loaded machine (CI's, or workers beside the
+# suite) spinning threads of two torch processes starve each other; the descriptor training test took 565 s spinning
+# and 129 s sleeping, beside the same load. Set before torch loads (libgomp reads it then); subprocesses inherit it.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import pytest
 from sqlalchemy import create_engine, text
 
