@@ -11,7 +11,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("server", "ml", "sim")
-MAX_LINES = 500
+MAX_LINES = 400
 MAX_FUNCTION_LINES = 80
 # A migration spells out the schema as it was at its revision, table by table: one long function by design.
 LONG_FUNCTIONS_ALLOWED_UNDER = ("server/migrations/",)
