@@ -1,8 +1,8 @@
 """Policy training over two processes (torchrun, gloo on the CPU), for the representations trained on images: two
 ranks with half the batch each take the steps one process with the whole batch takes (dropout, noise and keypoint
-noise included; ResNet-34's BatchNorms normalise with the whole batch's statistics), a two-rank checkpoint resumes
-in one process at its step, a killed rank fails the run naming it instead of hanging, and a world size the
-representation or the batch cannot take is refused before anything runs."""
+noise included, the LSTM's windows too; ResNet-34's BatchNorms normalise with the whole batch's statistics), a
+two-rank checkpoint resumes in one process at its step, a killed rank fails the run naming it instead of hanging,
+and a world size the representation or the batch cannot take is refused before anything runs."""
 
 from __future__ import annotations
 
@@ -190,6 +190,18 @@ def test_a_two_rank_checkpoint_resumes_in_one_process_at_its_step(
     assert "resumed policy training at step 10" in resumed.logs
     assert_same_steps(resumed, two_ranks, range(CHECKPOINT_AT, STEPS))
     assert_same_policy(resumed, two_ranks, reach_episodes[1])
+
+
+def test_an_lstm_over_two_ranks_takes_the_steps_of_one_process(reach_episodes: list[Path], tmp_path: Path) -> None:
+    """The recurrent policy on e2e features: each rank unrolls half the step's windows, the losses masked over the
+    windows' padding are averaged as one process averages them."""
+    config = tiny(policy="lstm", steps=8, checkpoint_every=100, sequence_length=4)
+    two = on_two_ranks(config, reach_episodes, tmp_path / "two")
+    one = in_one_process(config, reach_episodes, tmp_path / "one")
+    assert_same_steps(two, one, range(8))
+    losses = list(held_out_losses(one, range(8)).values())
+    assert len(set(losses)) == len(losses)  # it learned at every step compared
+    assert two.summary["method"] == one.summary["method"] and "lstm" in one.summary["method"]
 
 
 def test_the_autoencoder_pre_trains_and_fine_tunes_over_two_ranks_as_in_one_process(
