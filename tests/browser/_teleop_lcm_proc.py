@@ -25,7 +25,7 @@ import httpx
 from playwright.sync_api import Page, sync_playwright
 
 from server.bench.browser import CHROMIUM, CHROMIUM_ARGS
-from tests.browser.conftest import ACTION_TIMEOUT_MS, screenshot, start_server, stop_server
+from tests.browser.conftest import ACTION_TIMEOUT_MS, VISER_VIEWPORT, screenshot, start_server, stop_server
 from tests.browser.test_teleop import hand, open_app, status, viser_url
 from tests.waiting import wait_for
 
@@ -43,7 +43,7 @@ def main() -> None:
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-            context = browser.new_context(viewport={"width": 1280, "height": 900})
+            context = browser.new_context(viewport=VISER_VIEWPORT)  # type: ignore[arg-type]
             context.set_default_timeout(ACTION_TIMEOUT_MS)
             page = context.new_page()
             errors: list[str] = []

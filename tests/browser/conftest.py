@@ -36,14 +36,19 @@ def browser() -> Iterator[Browser]:
         instance.close()
 
 
-@pytest.fixture
-def page(browser: Browser) -> Iterator[Page]:
+VIEWPORT = {"width": 1280, "height": 900}
+# The viser app's 3D view renders in software here, on the page's main thread: a smaller canvas leaves that thread
+# free for the clicks a test makes (the teleop test took 196 s at 1280 x 900 and 113 s at this size, loaded).
+VISER_VIEWPORT = {"width": 900, "height": 640}
+
+
+def _open_page(browser: Browser, viewport: dict[str, int]) -> Iterator[Page]:
     """A fresh browser context and page; console errors fail the test.
 
     Actions wait up to ACTION_TIMEOUT_MS (Playwright's default is 30 s): on a loaded 2-core machine the software-
     rendered 3D view can hold the page's main thread for tens of seconds while a scene loads, and a click waits.
     """
-    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    context = browser.new_context(viewport=viewport)  # type: ignore[arg-type]
     context.set_default_timeout(ACTION_TIMEOUT_MS)
     tab = context.new_page()
     errors: list[str] = []
@@ -51,6 +56,18 @@ def page(browser: Browser) -> Iterator[Page]:
     yield tab
     context.close()
     assert not errors, f"the page raised: {errors}"
+
+
+@pytest.fixture
+def page(browser: Browser) -> Iterator[Page]:
+    """A page for the dashboard and the explorer."""
+    yield from _open_page(browser, VIEWPORT)
+
+
+@pytest.fixture
+def viser_page(browser: Browser) -> Iterator[Page]:
+    """A page for the teleop app, its 3D view smaller."""
+    yield from _open_page(browser, VISER_VIEWPORT)
 
 
 @pytest.fixture(scope="session")

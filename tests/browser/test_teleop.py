@@ -11,7 +11,14 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, Page
 
-from tests.browser.conftest import ACTION_TIMEOUT_MS, LiveServer, screenshot, start_server, stop_server
+from tests.browser.conftest import (
+    ACTION_TIMEOUT_MS,
+    VISER_VIEWPORT,
+    LiveServer,
+    screenshot,
+    start_server,
+    stop_server,
+)
 from tests.server.test_serve import free_port
 from tests.waiting import wait_for
 
@@ -65,8 +72,9 @@ def button(page: Page, name: str) -> object:
 
 
 def test_teleoperate_record_save_and_find_the_episode_in_the_api(
-    teleop_server: LiveServer, page: Page, browser: Browser, screenshot_dir: Path
+    teleop_server: LiveServer, viser_page: Page, browser: Browser, screenshot_dir: Path
 ) -> None:
+    page = viser_page
     url = viser_url(teleop_server.base)
     open_app(page, url)
     plus_x = page.get_by_role("button", name="+x", exact=True)
@@ -90,7 +98,7 @@ def test_teleoperate_record_save_and_find_the_episode_in_the_api(
     wait_for(lambda: hand(page)[1] > y1 + 0.02, "the J key to move the hand in +y", shown=lambda: status(page))
 
     # A second browser watches: it sees the same arm, its controls are off until it takes control.
-    watcher_context = browser.new_context(viewport={"width": 1280, "height": 900})
+    watcher_context = browser.new_context(viewport=VISER_VIEWPORT)  # type: ignore[arg-type]
     watcher_context.set_default_timeout(ACTION_TIMEOUT_MS)
     watcher = watcher_context.new_page()
     open_app(watcher, url)
@@ -122,7 +130,10 @@ def test_teleoperate_record_save_and_find_the_episode_in_the_api(
     assert (teleop_server.data_dir / episode["store_path"] / "zarr.json").is_file()
 
 
-def test_with_a_token_the_app_shows_nothing_until_it_is_given(tmp_path: Path, page: Page, screenshot_dir: Path) -> None:
+def test_with_a_token_the_app_shows_nothing_until_it_is_given(
+    tmp_path: Path, viser_page: Page, screenshot_dir: Path
+) -> None:
+    page = viser_page
     server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(free_port()), "VMC_API_TOKEN": TOKEN})
     try:
         url = viser_url(server.base, {"Authorization": f"Bearer {TOKEN}"})
