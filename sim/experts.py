@@ -51,10 +51,19 @@ BOX_RETREAT_STEPS = 5
 
 # Push plate
 GOAL_TOL_M = 0.006  # plate centre this close to the goal and the hand still: done (the success threshold is 1 cm)
-HOLD_START_M, HOLD_FULL_M = 0.005, 0.002  # the hand lifts clear of the plate as its centre comes from this close to
-HOLD_LIFT_M, HOLD_CLEAR_M = 0.03, 0.01  # the goal to this close: this far up (tips 1.7 cm over the rim) and out
+HOLD_START_M, HOLD_FULL_M = 0.004, 0.0015  # the hand lifts clear of the plate as its centre comes from this close
+HOLD_LIFT_M, HOLD_CLEAR_M = 0.03, 0.01  # to the goal to this close: this far up (tips 1.7 cm over the rim) and out
+HOLD_LATCH_M = (0.003, 0.01)  # a hand lifted past the first of these goes on up, fully from the sum: the lift
+# completes once begun (fingers in contact stop the plate, and a half-lifted hand would rest on the rim) ...
+HOLD_KEEP_M = (0.007, 0.005)  # ... and holds while the plate is this close to the goal (fully within the second)
+PUSH_MIN_M = 0.003  # the least push depth: the plate moves (its sliding friction holds it against less)
 HOLD_OVER_FROM = 0.8  # once lifted this fraction of HOLD_LIFT_M, the holding hand moves in over the plate's centre
 ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while going round the plate: rim + finger + 1.5 cm
+ORBIT_LIFT_M = 0.025  # going round, the hand is this far up (tips 1.2 cm over the rim): a radius short by a
+# centimetre passes over the plate instead of dragging it round
+ORBIT_DOWN_RAD, ORBIT_UP_RAD = np.deg2rad(15.0), np.deg2rad(30.0)  # the lift fades in between these bearings
+OVER_RIM_M = (0.005, 0.01, 0.005)  # a hand up past the rim (the second two: lifted this far, fully from the sum)
+# within the first of the rim's outside stays up and moves out beyond it before it comes down
 ORBIT_STEP_M = 0.012  # arc length per step going round (about the 4 degree per-step turn of the hand)
 RADIAL_STEP_M = 0.01  # the most the hand-to-centre distance changes per step
 PUSH_CONE_RAD = np.deg2rad(30.0)  # pushing fades out this far off the push line, going round takes over
@@ -219,12 +228,17 @@ class PushPlateExpert:
       onto it (the height asked for falls with the distance still to go);
     - hand low: the bearing goes towards 0 by up to `ORBIT_STEP_M` of arc per step, and r towards a blend of
       contact minus the push depth (on the push line) and `ORBIT_RADIUS_M` (off it), by how far off the line the
-      hand is (`PUSH_CONE_RAD`). Near the goal (`BEARING_FADE_M`), where the push line turns with every millimetre,
-      the hand stops going round and pushes where it is; the push depth falls with d, and from `HOLD_START_M` to
-      `HOLD_FULL_M` the hand lifts `HOLD_LIFT_M` and backs `HOLD_CLEAR_M` off the rim: holding (hand up, clear of
-      the plate) and pushing (hand down, against the rim) lie far apart in the hand's own state, so a cloned policy
-      does not average them into a hand that nudges the plate off the goal. A plate pushed off the goal leaves a
-      lifted hand high: it flies round to the ready point and comes down again, as at the start.
+      hand is (`PUSH_CONE_RAD`). Going round, the hand is lifted `ORBIT_LIFT_M` over the rim (it comes down
+      between `ORBIT_UP_RAD` and `ORBIT_DOWN_RAD` off the line, still outside the rim): a radius a centimetre short
+      passes over the plate instead of dragging it; a hand up over the rim stays up until it is out past it (a
+      plate pushed under it). Near the goal (`BEARING_FADE_M`), where the push line turns with every millimetre,
+      the hand stops going round and pushes where it is; the push depth falls with d (never below `PUSH_MIN_M`),
+      and from `HOLD_START_M` to `HOLD_FULL_M` the hand lifts `HOLD_LIFT_M` and backs `HOLD_CLEAR_M` off the rim;
+      a lift once begun completes (`HOLD_LATCH_M`: the lifted hand's own height holds it up while the plate is
+      within `HOLD_KEEP_M`), so the hand comes to rest over the plate, never low against its rim. Holding (hand up,
+      clear of the plate) and pushing (hand down, against the rim) lie far apart in the hand's own state, so a
+      cloned policy does not average them into a hand that nudges the plate off the goal. A plate pushed off the
+      goal leaves a lifted hand high: it flies round to the ready point and comes down again, as at the start.
     No region switches beyond high/low (where "low" rises with the lift): a cloned policy has no decision boundary
     to average across.
     `done` once the plate is within `GOAL_TOL_M` of the goal and the hand still for `SETTLE_STEPS` steps.
@@ -270,19 +284,32 @@ class PushPlateExpert:
         """The hand's next position, and the direction its fingers face (towards the plate's centre; None over it:
         keep the yaw)."""
         hold = float(np.clip((HOLD_START_M - dist) / (HOLD_START_M - HOLD_FULL_M), 0.0, 1.0))
-        if hand[2] >= PUSH_HEIGHT_M + HOLD_LIFT_M * hold + LOW_TOL_M:
+        keep = float(np.clip((HOLD_KEEP_M[0] - dist) / (HOLD_KEEP_M[0] - HOLD_KEEP_M[1]), 0.0, 1.0))
+        latch = float(np.clip((hand[2] - PUSH_HEIGHT_M - HOLD_LATCH_M[0]) / HOLD_LATCH_M[1], 0.0, 1.0))
+        hold = max(hold, keep * latch)
+        rel = hand[:2] - plate
+        r = max(float(np.linalg.norm(rel)), 1e-6)
+        bearing = float(np.arctan2(_cross(-u, rel), float(np.dot(-u, rel))))
+        # Off the push line (and not near the goal, where the line turns with every millimetre) the hand is lifted
+        # over the rim; a hand up over the rim (a plate pushed under it) stays up until it is out past the rim.
+        off_line = float(np.clip((abs(bearing) - ORBIT_DOWN_RAD) / (ORBIT_UP_RAD - ORBIT_DOWN_RAD), 0.0, 1.0))
+        fade = min(1.0, dist / BEARING_FADE_M)
+        over_rim = float(np.clip((self.contact + OVER_RIM_M[0] - r) / OVER_RIM_M[0], 0.0, 1.0))
+        over_rim *= float(np.clip((hand[2] - PUSH_HEIGHT_M - OVER_RIM_M[1]) / OVER_RIM_M[2], 0.0, 1.0))
+        lift = max(HOLD_LIFT_M * hold, ORBIT_LIFT_M * max(off_line * fade, over_rim))
+        # A hand coming down onto the line from going round still counts as low: it goes on down where it is.
+        coming_down = float(np.clip(abs(bearing) / ORBIT_DOWN_RAD, 0.0, 1.0))
+        if hand[2] >= PUSH_HEIGHT_M + max(lift, ORBIT_LIFT_M * coming_down * fade) + LOW_TOL_M:
             ready_xy = plate - ORBIT_RADIUS_M * u
             d = float(np.linalg.norm(hand[:2] - ready_xy))
             glide = PUSH_HEIGHT_M + GLIDE_SLOPE * max(0.0, d - DESCEND_TOL_M)
             return np.array([*ready_xy, min(glide, max(SAFE_HEIGHT_M, hand[2]))]), u
-        rel = hand[:2] - plate
-        r = max(float(np.linalg.norm(rel)), 1e-6)
-        bearing = float(np.arctan2(_cross(-u, rel), float(np.dot(-u, rel))))
-        turn = float(np.clip(bearing, -ORBIT_STEP_M / r, ORBIT_STEP_M / r)) * min(1.0, dist / BEARING_FADE_M)
+        turn = float(np.clip(bearing, -ORBIT_STEP_M / r, ORBIT_STEP_M / r)) * fade
         bearing_next = bearing - turn
         on_line = max(0.0, 1.0 - abs(bearing) / PUSH_CONE_RAD)
-        push = min(PUSH_GAIN * dist, PUSH_STEP_MAX_M) * (1.0 - hold) - HOLD_CLEAR_M * hold
+        push = max(min(PUSH_GAIN * dist, PUSH_STEP_MAX_M), PUSH_MIN_M) * (1.0 - hold) - HOLD_CLEAR_M * hold
         r_goal = on_line * (self.contact - push) + (1.0 - on_line) * ORBIT_RADIUS_M
+        r_goal += over_rim * max(0.0, self.contact + OVER_RIM_M[0] - r_goal)  # out past the rim first
         # Holding, the lifted hand moves in over the centre: a plate pushed off the goal then leaves it above the
         # plate, and the way to the ready point behind it turns smoothly with the push's direction (from beside
         # the plate it would flip to the far side with a millimetre across the goal).
@@ -293,7 +320,7 @@ class PushPlateExpert:
         c, s = np.cos(bearing_next), np.sin(bearing_next)
         out = np.array([-u[0] * c + u[1] * s, -u[0] * s - u[1] * c])  # -u turned by the new bearing
         face = None if r < self.radius else -out
-        return np.array([*(plate + r_next * out), PUSH_HEIGHT_M + HOLD_LIFT_M * hold]), face
+        return np.array([*(plate + r_next * out), PUSH_HEIGHT_M + lift]), face
 
 
 def hand_yaw(X_WE: RigidTransform) -> float:

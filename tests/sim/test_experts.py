@@ -204,3 +204,61 @@ def test_the_plate_expert_holds_with_the_hand_lifted_over_the_plate_and_pushes_w
     pushed, pushed_r = step(-0.02, PUSH_HEIGHT_M)  # the plate short of the goal, the hand behind it
     assert pushed[2] == pytest.approx(PUSH_HEIGHT_M)
     assert pushed_r < expert.contact, "the hand does not press into the rim"
+
+
+def test_the_plate_expert_comes_to_rest_lifted_over_the_plate_not_at_its_rim() -> None:
+    """Run as a policy is evaluated, without pushes: the hand ends lifted over the plate, clear of it, with the plate
+    within the success radius. A hand that rests low against the rim is what a cloned policy reproduces, and from
+    there a blurred action pushes the plate off the goal or drags it round."""
+    from sim.experts import HOLD_LIFT_M, PUSH_HEIGHT_M
+
+    base = scenario_for_task("push_plate", render=False)
+    task = base.task.model_copy(
+        update={"disturbances": base.task.disturbances.model_copy(update={"enabled": False}), "time_limit_s": 12.0}
+    )
+    scenario = base.model_copy(update={"task": task})
+    expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
+    recorder = Recorder(expert)
+    config = configurations(scenario.task, "train", seed=0, count=1)[0]
+    result = run_episode(StationSim(scenario), config, recorder, seed=0, stop_when_done=False)
+    assert result.outcome.success and result.termination == "time_limit"
+    for obs, _ in recorder.seen[-10:]:
+        hand = obs.X_WE.translation()
+        plate = obs.object_pose().translation()
+        assert hand[2] > PUSH_HEIGHT_M + 0.9 * HOLD_LIFT_M, "the hand rests low"
+        assert np.linalg.norm(hand[:2] - plate[:2]) < expert.radius - 0.02, "the hand rests at the rim"
+
+
+def test_the_plate_expert_goes_round_the_plate_lifted_over_its_rim() -> None:
+    """Off the push line the hand is lifted over the rim (a radius a centimetre short passes over the plate
+    instead of dragging it), and it comes down before it reaches the line, still outside the rim."""
+    from pydrake.math import RigidTransform
+
+    from sim.experts import ORBIT_LIFT_M, ORBIT_RADIUS_M, PUSH_HEIGHT_M, down_pose
+
+    scenario = scenario_for_task("push_plate", render=False)
+    expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
+    plate = expert.goal + np.array([-0.08, 0.0])  # 8 cm short of the goal: the push line is +x
+
+    def target(bearing_deg: float, height_m: float) -> np.ndarray:
+        angle = np.pi + np.deg2rad(bearing_deg)  # bearing 0: right behind the plate
+        hand = np.array([*(plate + ORBIT_RADIUS_M * np.array([np.cos(angle), np.sin(angle)])), height_m])
+        obs = Observation(
+            time_s=0.0,
+            q=np.zeros(7),
+            gripper_width_m=0.0,
+            X_WE=down_pose(hand, 0.0),
+            o_robot=np.zeros(13),
+            X_WO=RigidTransform([*plate, 0.01]),
+        )
+        expert.reset()
+        return hand + expert.select_action(obs)[:3]
+
+    beside = target(90.0, PUSH_HEIGHT_M)  # low beside the plate: up
+    assert beside[2] == pytest.approx(PUSH_HEIGHT_M + ORBIT_LIFT_M)
+    going_round = target(60.0, PUSH_HEIGHT_M + ORBIT_LIFT_M)  # lifted beside it: stays up, going round
+    assert going_round[2] == pytest.approx(PUSH_HEIGHT_M + ORBIT_LIFT_M)
+    assert np.linalg.norm(going_round[:2] - plate) > expert.contact
+    behind = target(10.0, PUSH_HEIGHT_M + ORBIT_LIFT_M)  # nearly behind it: down, outside the rim
+    assert behind[2] == pytest.approx(PUSH_HEIGHT_M)
+    assert np.linalg.norm(behind[:2] - plate) > expert.contact
