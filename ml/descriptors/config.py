@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ml.device import DESCRIPTION as DEVICE_DESCRIPTION
 from ml.device import DeviceSpec
+from ml.launch_fields import Machines, MasterAddr, MasterPort, ProcessesPerMachine, check_batch_split, check_machines
 from sim.scenario import ImageSize
 
 if TYPE_CHECKING:  # the network module imports torch; job registration must not
@@ -57,25 +58,11 @@ MAX_STEPS = 10_000_000  # optimizer steps (and intervals counted in steps)
 MAX_EPISODES = 100_000
 MAX_SEED = 2**63 - 1
 MAX_BATCH = 4096  # image pairs per step
-MAX_PROCESSES = 1024  # per machine, and machines
 # Fields that say how a run is carried out (where, over how many processes, how often it checkpoints), not what it
 # trains: a run may go on with other values (`resume_job_id`).
 EXECUTION_FIELDS = frozenset(
     {"device", "nproc_per_node", "nnodes", "master_addr", "master_port", "checkpoint_every", "resume_job_id"}
 )
-
-
-def check_world(batch_size: int, nproc_per_node: int, nnodes: int, master_addr: str | None) -> None:
-    """Each process takes an equal share of the batch; machines beyond the first need the first one's address."""
-    world_size = nproc_per_node * nnodes
-    if batch_size % world_size:
-        raise ValueError(
-            f"batch_size {batch_size} is not divisible by the world size {world_size} (nproc_per_node "
-            f"{nproc_per_node} x nnodes {nnodes}): each process takes batch_size / world size pairs, so give a "
-            f"multiple of {world_size}"
-        )
-    if nnodes > 1 and master_addr is None:
-        raise ValueError(f"nnodes {nnodes} needs master_addr: the address of the job's machine the others reach")
 
 
 def check_stride(output_stride: int | None, stride8: str | None) -> None:
@@ -140,30 +127,10 @@ class DescriptorTrainingConfig(BaseModel):
         description="Image pairs per optimization step, all processes together (each of the world size's "
         "processes takes batch_size / world size of them); the step's loss is the mean of the pairs' losses.",
     )
-    nproc_per_node: int = Field(
-        default=1,
-        ge=1,
-        le=MAX_PROCESSES,
-        description="Training processes on each machine (torchrun's --nproc-per-node), one per GPU; more than "
-        "one process in all trains data-parallel under torch.distributed, rank 0 writing.",
-    )
-    nnodes: int = Field(
-        default=1,
-        ge=1,
-        le=MAX_PROCESSES,
-        description="Machines taking part (torchrun's --nnodes); the job runs on the first (node rank 0) and the "
-        "others join with `vmc train descriptors --node-rank R`.",
-    )
-    master_addr: str | None = Field(
-        default=None,
-        min_length=1,
-        max_length=255,
-        pattern=r"^[A-Za-z0-9.:_-]+$",
-        description="Address of the job's machine that the other machines reach (needed with nnodes > 1).",
-    )
-    master_port: int = Field(
-        default=29500, ge=1, le=65535, description="Port of the rendezvous on master_addr (with nnodes > 1)."
-    )
+    nproc_per_node: ProcessesPerMachine = 1
+    nnodes: Machines = 1
+    master_addr: MasterAddr = None
+    master_port: MasterPort = 29500
     resume_job_id: RowId | None = Field(
         default=None,
         description="Go on from the newest checkpoint of this train_descriptors job: the same run (config) trained "
@@ -175,7 +142,8 @@ class DescriptorTrainingConfig(BaseModel):
         for name, value in self._from_preset().items():  # resolved here, so a stored config says what ran
             setattr(self, name, value)
         check_stride(self.output_stride, self.stride8)
-        check_world(self.batch_size, self.nproc_per_node, self.nnodes, self.master_addr)
+        check_batch_split(self.batch_size, self.nproc_per_node, self.nnodes, "pairs")
+        check_machines(self.nnodes, self.master_addr)
         # A crop larger than the images is refused where pairs are built (ml/correspondence/pairs), not here:
         # configs stored beside trained models must keep loading.
         return self

@@ -10,9 +10,10 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pydantic.fields import FieldInfo
 
-from ml.descriptors.config import MAX_EPISODES, MAX_PROCESSES, MAX_SEED, MAX_STEPS, RowId
+from ml.descriptors.config import MAX_EPISODES, MAX_SEED, MAX_STEPS, RowId
 from ml.device import DESCRIPTION as DEVICE_DESCRIPTION
 from ml.device import DeviceSpec
+from ml.launch_fields import Machines, MasterAddr, MasterPort, ProcessesPerMachine, check_batch_split, check_machines
 from ml.policies.representation_configs import (
     AE_PRETRAIN_BATCH,
     DEFAULT_KIND,
@@ -125,31 +126,16 @@ class PolicyTrainingConfig(BaseModel):
     checkpoint_every: int = Field(default=500, ge=1, le=MAX_STEPS)
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
     device: DeviceSpec | None = Field(default=None, description=DEVICE_DESCRIPTION)
-    nproc_per_node: int = Field(
+    nproc_per_node: ProcessesPerMachine = Field(
         default=1,
-        ge=1,
-        le=MAX_PROCESSES,
         description="Training processes on each machine (torchrun's --nproc-per-node), one per GPU. More than one "
         "process in all trains data-parallel under torch.distributed, rank 0 writing, for the representations "
         f"trained on images ({', '.join(IMAGE_TRAINED)}); each process takes batch_size / world size of every "
         "step's frames (windows for the LSTM).",
     )
-    nnodes: int = Field(
-        default=1,
-        ge=1,
-        le=MAX_PROCESSES,
-        description="Machines taking part (torchrun's --nnodes); the job runs on the first.",
-    )
-    master_addr: str | None = Field(
-        default=None,
-        min_length=1,
-        max_length=255,
-        pattern=r"^[A-Za-z0-9.:_-]+$",
-        description="Address of the job's machine that the other machines reach (needed with nnodes > 1).",
-    )
-    master_port: int = Field(
-        default=29500, ge=1, le=65535, description="Port of the rendezvous on master_addr (with nnodes > 1)."
-    )
+    nnodes: Machines = 1
+    master_addr: MasterAddr = None
+    master_port: MasterPort = 29500
 
     @model_validator(mode="before")
     @classmethod
@@ -186,21 +172,15 @@ class PolicyTrainingConfig(BaseModel):
                 f"({', '.join(IMAGE_TRAINED)}) train over several ({world} asked: {where})"
             )
         assert self.batch_size is not None
-        if self.batch_size % world:
-            raise ValueError(
-                f"batch_size {self.batch_size} is not divisible by the world size {world} ({where}): each process "
-                f"takes batch_size / world size of a step's {'windows' if self.policy == 'lstm' else 'frames'}, so "
-                f"give a multiple of {world}"
-            )
+        check_batch_split(
+            self.batch_size, self.nproc_per_node, self.nnodes, "windows" if self.policy == "lstm" else "frames"
+        )
         if rep.kind == "ae" and AE_PRETRAIN_BATCH % world:
             raise ValueError(
                 f"ae pre-trains its autoencoder on batches of {AE_PRETRAIN_BATCH} images, which do not split over "
                 f"the world size {world} ({where}): use a world size that divides {AE_PRETRAIN_BATCH}"
             )
-        if self.nnodes > 1 and self.master_addr is None:
-            raise ValueError(
-                f"nnodes {self.nnodes} needs master_addr: the address of the job's machine the others reach"
-            )
+        check_machines(self.nnodes, self.master_addr)
 
     def _from_preset(self) -> dict[str, object]:
         """The values the preset gives the fields left None (the representation's as a new representation)."""
