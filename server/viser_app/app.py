@@ -3,13 +3,15 @@
 Every scene node and GUI element is client-scoped, so that a client that has not passed the gate sees nothing.
 Before the gate, the websocket handshake itself is checked like an API request (server/api/auth.py): a `Host` the
 server does not answer to gets 400, an `Origin` of another site 403, so a page elsewhere cannot drive the arm.
-Wrong tokens at the gate are counted per client address, as on the API.
+Wrong tokens at the gate are counted per client address, as on the API. A browser that opened a session on the
+dashboard (its cookie, sent to this port as to any other of the host) passes the gate without typing the token.
 A tool (teleop today; the correspondence explorer, rollout replay and job launcher later) implements `Tool`:
 `attach` builds its tab for a client that passed the gate, `detach` forgets a client that left.
 """
 
 from __future__ import annotations
 
+import http.cookies
 import logging
 import threading
 from collections.abc import Callable, Iterator
@@ -21,7 +23,7 @@ import websockets.asyncio.server
 from websockets.asyncio.server import ServerConnection
 from websockets.http11 import Request, Response
 
-from server.api.auth import FailureLimiter, check_token, client_address, refusal
+from server.api.auth import COOKIE_NAME, FailureLimiter, check_token, client_address, refusal
 from server.settings import Settings
 
 log = logging.getLogger("vmc.viser")
@@ -81,8 +83,16 @@ def handshake_check(check: Handshake) -> Iterator[list[bool]]:
 class ViserApp:
     """The ViserServer and the tools it shows to clients that passed the token gate."""
 
-    def __init__(self, settings: Settings, tools: list[Tool], port: int | None = None) -> None:
+    def __init__(
+        self,
+        settings: Settings,
+        tools: list[Tool],
+        port: int | None = None,
+        session_valid: Callable[[str], bool] | None = None,
+    ) -> None:
+        """`session_valid`: whether a dashboard session cookie is live (without it, only the token opens the gate)."""
         self.settings = settings
+        self._session_valid = session_valid
         self.tools = tools
         self._token = settings.api_token
         self._lock = threading.Lock()
@@ -114,16 +124,35 @@ class ViserApp:
         log.warning("viser refused a %s: %s", "websocket" if upgrade else "request", refused[1])
         return connection.respond(refused[0], refused[1] + "\n")
 
+    def _connection(self, client: viser.ClientHandle) -> ServerConnection | None:
+        """`client`'s websocket (viser keeps the connections privately, by client id)."""
+        connection: ServerConnection | None = self.server._websock_server._live_connections.get(client.client_id)
+        return connection
+
     def _client_address(self, client: viser.ClientHandle) -> str:
-        """The address of `client`'s websocket peer (viser keeps the connections privately, by client id)."""
-        connection = self.server._websock_server._live_connections.get(client.client_id)
+        """The address of `client`'s websocket peer."""
+        connection = self._connection(client)
         if connection is None:
             return "unknown"  # shared by every client it happens to: stricter, never looser
         peer = connection.remote_address[0] if connection.remote_address else None
         return client_address(peer, connection.request.headers if connection.request else {}, self.settings.trust_proxy)
 
+    def _has_session(self, client: viser.ClientHandle) -> bool:
+        """Whether `client`'s handshake carried a live dashboard session cookie."""
+        connection = self._connection(client)
+        if self._session_valid is None or connection is None or connection.request is None:
+            return False
+        jar = http.cookies.SimpleCookie()
+        try:
+            jar.load(connection.request.headers.get("Cookie", ""))
+        except http.cookies.CookieError:
+            return False
+        morsel = jar.get(COOKIE_NAME)
+        # A cookie is 256 random bits: a stale one (revoked, old token) is not a guess, so it is not counted.
+        return morsel is not None and self._session_valid(morsel.value)
+
     def _connect(self, client: viser.ClientHandle) -> None:
-        if self._token is None:
+        if self._token is None or self._has_session(client):
             self._admit(client)
         else:
             self._gate(client)

@@ -80,6 +80,7 @@ def run_viser_app(settings: Settings) -> int:
     """Serve the viser app until SIGTERM/SIGINT, the parent `vmc serve` exits, or the teleop loop fails."""
     from server.db.engine import Database
     from server.robot_station import robot_factory
+    from server.services.sessions import session_valid
     from server.startup import prepare
     from server.viser_app.app import ViserApp
     from server.viser_app.inspection import inspection_tools
@@ -106,7 +107,9 @@ def run_viser_app(settings: Settings) -> int:
             make_robot=robot_factory(settings),
         )
     )
-    app = ViserApp(settings, [tool, *inspection_tools(settings, db)], port=port)
+    token = settings.api_token
+    sessions = None if token is None else (lambda cookie: session_valid(db, cookie, token))
+    app = ViserApp(settings, [tool, *inspection_tools(settings, db)], port=port, session_valid=sessions)
     if app.port != port:
         app.close()
         raise ViserPortBusyError(f"viser bound port {app.port} instead of {port}")

@@ -26,6 +26,7 @@ from websockets.exceptions import InvalidStatus
 
 from server.api.app import create_app
 from server.api.auth import COOKIE_NAME, FailureLimiter
+from server.db.engine import Database
 from server.settings import Settings
 from server.viser_app.app import ViserApp
 from tests.server.test_serve import free_port
@@ -124,13 +125,17 @@ def viser_app(request: pytest.FixtureRequest, settings: Settings) -> Iterator[tu
     app.close()
 
 
-def viser_connect(port: int, *, origin: str | None, host: str | None = None) -> websockets.sync.client.ClientConnection:
-    """Open the viser websocket as a browser on page `origin` would; `host`: the name the browser resolved."""
+def viser_connect(
+    port: int, *, origin: str | None, host: str | None = None, cookie: str | None = None
+) -> websockets.sync.client.ClientConnection:
+    """Open the viser websocket as a browser on page `origin` would; `host`: the name the browser resolved;
+    `cookie`: the dashboard's session cookie the browser sends with it."""
     return websockets.sync.client.connect(
         f"ws://{host or '127.0.0.1'}:{port}/",
         sock=socket.create_connection(("127.0.0.1", port)),
         origin=websockets.Origin(origin) if origin else None,
         subprotocols=[websockets.Subprotocol(f"viser-v{viser.__version__}")],
+        additional_headers={"Cookie": f"{COOKIE_NAME}={cookie}"} if cookie is not None else None,
     )
 
 
@@ -202,6 +207,39 @@ def test_the_viser_gate_locks_out_an_address_that_guesses_tokens(
         assert tool.clients == []
     finally:
         browser.close()
+
+
+def test_a_dashboard_session_opens_the_viser_gate_and_a_stale_cookie_does_not(settings: Settings, db: Database) -> None:
+    """The browser that gave the token to the dashboard sends its session cookie to the viser port too: the app
+    admits it without asking again. A cookie of no live session (revoked, made up) gets the gate."""
+    from server.services.sessions import open_session as open_browser_session
+    from server.services.sessions import revoke_all, session_valid
+
+    with db.write() as s:
+        revoked = open_browser_session(s, TOKEN)
+    with db.write() as s:
+        revoke_all(s)
+    with db.write() as s:
+        live = open_browser_session(s, TOKEN)
+    tool = Attached()
+    app = ViserApp(
+        secured(settings), [tool], port=free_port(), session_valid=lambda cookie: session_valid(db, cookie, TOKEN)
+    )
+    origin = f"http://127.0.0.1:{app.port}"
+    try:
+        for stale in (revoked, "made-up"):
+            with viser_connect(app.port, origin=origin, cookie=stale) as ws:
+                report_camera(ws)
+                wait_for(lambda: len(app.server.get_clients()) == 1, "the client to connect")
+                handles = next(iter(app.server.get_clients().values())).gui._gui_input_handle_from_uuid.values()
+                wait_for(lambda: any(h.label == "access token" for h in handles), "the gate")  # noqa: B023
+                assert tool.clients == []
+            wait_for(lambda: not app.server.get_clients(), "the client to leave")
+        with viser_connect(app.port, origin=origin, cookie=live) as ws:
+            report_camera(ws)
+            wait_for(lambda: len(tool.clients) == 1, "the session's browser to be admitted without the token")
+    finally:
+        app.close()
 
 
 # --- the token in the address, the redirect, the session cookie ----------------------------------------------
