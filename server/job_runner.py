@@ -57,6 +57,7 @@ def run_tree(
 ) -> dict[int, Job]:
     """Run `roots` and their descendants to the end; returns every job of the tree by id (detached rows)."""
     from server.jobs.catalogue import BUILTIN
+    from server.queue import leases
     from server.queue.worker import Worker
     from server.supervisor import WorkerPool
 
@@ -90,7 +91,7 @@ def run_tree(
                     if worker.run_one(job.id):
                         ran = True
                         break
-            if not ran:
+            if not ran and not set(leases.reclaim_expired(db)) & set(jobs):  # a worker holding one died: here next
                 time.sleep(POLL_S)  # the rest is running in a helper, or waits for a parent there
     finally:
         worker.close()

@@ -90,6 +90,12 @@ def requeue_expired(db: Database, session: Session, now: datetime) -> list[int]:
     return [job.id for job in expired]
 
 
+def reclaim_expired(db: Database) -> list[int]:
+    """`requeue_expired` on its own: for a process that waits on jobs and would otherwise claim nothing."""
+    with db.write() as session:
+        return requeue_expired(db, session, utcnow())
+
+
 def claim_next(
     db: Database,
     worker_id: str,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 
@@ -106,3 +107,24 @@ def test_stop_releases_the_job_with_a_checkpoint(db: Database, settings: Setting
     thread.join(timeout=30)
     log = (settings.data_dir / "jobs" / str(job_id) / "log.txt").read_text()
     assert "resuming from checkpoint at step" in log
+
+
+def test_a_command_line_run_takes_over_a_job_of_its_tree_whose_worker_died(db: Database, settings: Settings) -> None:
+    """`vmc train ...` runs a tree of jobs in its own process; one of them claimed by a worker that died (its lease
+    runs out, nobody else is polling the queue) is queued again and run here instead of waited on forever."""
+    from server.job_runner import run_tree
+
+    job = submit(db, config={"steps": 2})
+    assert leases.claim_next(db, "died", 0.2, job_id=job) is not None  # then the worker is gone
+
+    def waited_forever(_signum: int, _frame: object) -> None:
+        raise AssertionError("the run waited on the dead worker's job")
+
+    previous = signal.signal(signal.SIGALRM, waited_forever)  # run_tree runs in the main thread (signal handlers)
+    signal.alarm(30)
+    try:
+        done = run_tree(settings, db, [job])
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    assert done[job].status is JobStatus.succeeded and done[job].attempts == 2
