@@ -8,6 +8,11 @@ from typing import Annotated
 from pydantic import Field
 
 MAX_PROCESSES = 1024  # per machine, and machines
+# Fields that say how a run is carried out (where, over how many processes, how often it checkpoints), not what it
+# trains: a run may go on with other values (`resume_job_id`).
+EXECUTION_FIELDS = frozenset(
+    {"device", "nproc_per_node", "nnodes", "master_addr", "master_port", "checkpoint_every", "resume_job_id"}
+)
 
 ProcessesPerMachine = Annotated[
     int,

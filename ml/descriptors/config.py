@@ -58,11 +58,6 @@ MAX_STEPS = 10_000_000  # optimizer steps (and intervals counted in steps)
 MAX_EPISODES = 100_000
 MAX_SEED = 2**63 - 1
 MAX_BATCH = 4096  # image pairs per step
-# Fields that say how a run is carried out (where, over how many processes, how often it checkpoints), not what it
-# trains: a run may go on with other values (`resume_job_id`).
-EXECUTION_FIELDS = frozenset(
-    {"device", "nproc_per_node", "nnodes", "master_addr", "master_port", "checkpoint_every", "resume_job_id"}
-)
 
 
 def check_stride(output_stride: int | None, stride8: str | None) -> None:

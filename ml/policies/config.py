@@ -136,6 +136,11 @@ class PolicyTrainingConfig(BaseModel):
     nnodes: Machines = 1
     master_addr: MasterAddr = None
     master_port: MasterPort = 29500
+    resume_job_id: RowId | None = Field(
+        default=None,
+        description="Go on from the newest checkpoint of this train_policy job: the same run (config) trained with "
+        "any number of processes, say one cut short. Later attempts of this job resume from their own.",
+    )
 
     @model_validator(mode="before")
     @classmethod

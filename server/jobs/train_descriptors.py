@@ -7,13 +7,11 @@ from typing import Any
 
 from pydantic import Field
 
-from ml.descriptors.config import EXECUTION_FIELDS, DescriptorTrainingConfig
-from server.db.models import Job
-from server.errors import InvalidInputError
+from ml.descriptors.config import DescriptorTrainingConfig
 from server.jobs import preflight
 from server.jobs.distributed_training import train_descriptors_on_ranks
-from server.jobs.training_support import job_device, job_hooks, split_demonstrations
-from server.queue.context import JobContext, checkpoint_folder, newest_checkpoint
+from server.jobs.training_support import checkpoint_to_resume, job_device, job_hooks, split_demonstrations
+from server.queue.context import JobContext
 from server.queue.kinds import JobKind, JobResult
 
 
@@ -36,30 +34,6 @@ class DescriptorResult(JobResult):
     config: dict[str, Any] = Field(description="The config as trained, every preset value filled in.")
 
 
-def checkpoint_to_resume(ctx: JobContext, cfg: DescriptorTrainingConfig) -> tuple[Path, Any] | None:
-    """(file, state) of the checkpoint the job goes on from: its own newest, else `resume_job_id`'s newest (that
-    job must have trained the same config, up to how it ran), else None (a fresh start)."""
-    own = ctx.newest_checkpoint()
-    if own is not None or cfg.resume_job_id is None:
-        return own
-    field = "config.resume_job_id"
-    with ctx.db.read() as session:
-        source = session.get(Job, cfg.resume_job_id)
-        kind, stored = (source.kind, dict(source.config)) if source is not None else (None, {})
-    if kind != "train_descriptors":
-        raise InvalidInputError(field, f"job {cfg.resume_job_id} is {'not there' if kind is None else f'a {kind} job'}")
-    theirs = DescriptorTrainingConfig.model_validate(stored).model_dump(exclude=set(EXECUTION_FIELDS))
-    ours = cfg.model_dump(exclude=set(EXECUTION_FIELDS))
-    differ = sorted(k for k in ours if ours[k] != theirs.get(k))
-    if differ:
-        raise InvalidInputError(field, f"job {cfg.resume_job_id} trained another run: {', '.join(differ)} differ")
-    found = newest_checkpoint(checkpoint_folder(ctx.data_dir, cfg.resume_job_id), ctx.log)
-    if found is None:
-        raise InvalidInputError(field, f"job {cfg.resume_job_id} has no checkpoint to go on from")
-    ctx.log(f"going on from job {cfg.resume_job_id}'s checkpoint {found[0].name}")
-    return found
-
-
 def run(config: DescriptorTrainingConfig, ctx: JobContext) -> DescriptorResult:
     """Train on the selected episodes minus the held-out ones (in this process, or over the config's processes
     under torchrun), register the model and the quality plot."""
@@ -72,7 +46,7 @@ def run(config: DescriptorTrainingConfig, ctx: JobContext) -> DescriptorResult:
     ctx.log(f"training on episodes {[i for i, _ in train]}, evaluating on {[i for i, _ in held_out]}")
     hooks = job_hooks(ctx, cfg.steps or 0, 0.95)
     train_paths, eval_paths = [p for _, p in train], [p for _, p in held_out]
-    resume = checkpoint_to_resume(ctx, cfg)
+    resume = checkpoint_to_resume(ctx, cfg, "train_descriptors")
     if cfg.world_size > 1:
         file = resume[0] if resume is not None else None
         resume = None  # the ranks read the file themselves: the state need not stay in this process

@@ -12,7 +12,7 @@ from ml.policies.config import PolicyTrainingConfig
 from server.errors import InvalidInputError
 from server.jobs import preflight
 from server.jobs.distributed_training import train_policy_on_ranks
-from server.jobs.training_support import job_device, job_hooks, split_demonstrations
+from server.jobs.training_support import checkpoint_to_resume, job_device, job_hooks, split_demonstrations
 from server.queue.context import JobContext
 from server.queue.kinds import JobKind, JobResult
 from server.services import artifacts as artifact_service
@@ -106,16 +106,18 @@ def run(config: PolicyTrainingConfig, ctx: JobContext) -> PolicyResult:
     ctx.log(f"training {cfg.method} on episodes {[i for i, _ in train]}, held out {[i for i, _ in held_out]}")
     hooks = job_hooks(ctx, cfg.steps or 0, 0.98)
     train_paths, eval_paths = [p for _, p in train], [p for _, p in held_out]
+    resume = checkpoint_to_resume(ctx, cfg, "train_policy")
     if cfg.world_size > 1:  # a representation trained on images (the config refuses the others)
-        found = ctx.newest_checkpoint()  # the ranks read the file themselves
-        result = train_policy_on_ranks(ctx, cfg, device, train_paths, eval_paths, hooks, found[0] if found else None)
+        file = resume[0] if resume is not None else None  # the ranks read the file themselves
+        resume = None
+        result = train_policy_on_ranks(ctx, cfg, device, train_paths, eval_paths, hooks, file)
     else:
         result = train_policy(
             cfg,
             train_paths,
             eval_paths,
             ctx.job_dir,
-            ctx.load_checkpoint(),
+            resume[1] if resume is not None else None,
             hooks,
             descriptor_model_path=descriptor_path,
             descriptor_set=None if picked is None else np.asarray(picked, np.float32),

@@ -6,8 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pydantic import BaseModel
+
+from ml.launch_fields import EXECUTION_FIELDS
+from server.db.models import Job
 from server.errors import InvalidInputError
-from server.queue.context import JobContext
+from server.queue.context import JobContext, checkpoint_folder, newest_checkpoint
 from server.services.episode_sets import demo_episode_ids, select_episodes
 
 if TYPE_CHECKING:  # ml.training_loop imports torch; listing the job kinds must not
@@ -69,3 +73,30 @@ def job_hooks(ctx: JobContext, steps: int, share: float) -> TrainingHooks:
         check=lambda checkpoint: ctx.check(checkpoint=checkpoint),
         log=ctx.log,
     )
+
+
+def checkpoint_to_resume(ctx: JobContext, cfg: BaseModel, kind: str) -> tuple[Path, Any] | None:
+    """(file, state) of the checkpoint a training job goes on from: its own newest, else its config's
+    `resume_job_id`'s newest (a `kind` job that trained the same config, up to how it ran: `EXECUTION_FIELDS`),
+    else None (a fresh start)."""
+    own = ctx.newest_checkpoint()
+    source_id = getattr(cfg, "resume_job_id", None)
+    if own is not None or source_id is None:
+        return own
+    field = "config.resume_job_id"
+    with ctx.db.read() as session:
+        source = session.get(Job, source_id)
+        found_kind, stored = (source.kind, dict(source.config)) if source is not None else (None, {})
+    if found_kind != kind:
+        what = "not there" if found_kind is None else f"a {found_kind} job"
+        raise InvalidInputError(field, f"job {source_id} is {what}")
+    theirs = type(cfg).model_validate(stored).model_dump(exclude=set(EXECUTION_FIELDS))
+    ours = cfg.model_dump(exclude=set(EXECUTION_FIELDS))
+    differ = sorted(k for k in ours if ours[k] != theirs.get(k))
+    if differ:
+        raise InvalidInputError(field, f"job {source_id} trained another run: {', '.join(differ)} differ")
+    found = newest_checkpoint(checkpoint_folder(ctx.data_dir, source_id), ctx.log)
+    if found is None:
+        raise InvalidInputError(field, f"job {source_id} has no checkpoint to go on from")
+    ctx.log(f"going on from job {source_id}'s checkpoint {found[0].name}")
+    return found

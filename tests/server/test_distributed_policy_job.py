@@ -73,6 +73,27 @@ def test_two_ranks_train_an_e2e_policy_job_from_the_command_line(settings: Setti
     assert not list((folder / "ranks").glob("checkpoint_*.pkl"))  # taken over into the job's checkpoints
     assert (folder / "ranks" / "prepared.pkl").is_file()  # the frames, loaded once by the job for both ranks
 
+    # The same run goes on in one process from the two-rank job's checkpoint, at its step, to the same held-out
+    # loss (the logged training loss is a mean over the last steps, fewer after a resume).
+    again = {**TINY, "batch_size": 4, "checkpoint_every": 3, "resume_job_id": job_id}
+    ran = vmc(settings, "train", "policy", "--representation", "e2e", "--steps", "6", *_flags(again))
+    resumed = json.loads(ran.stdout.strip().splitlines()[-1])
+    assert ran.returncode == 0, resumed
+    assert (
+        "resumed policy training at step 3"
+        in (settings.data_dir / "jobs" / str(resumed["job"]) / "log.txt").read_text()
+    )
+    assert _metric(db, resumed["job"], "held_out_loss") == pytest.approx(_metric(db, job_id, "held_out_loss"), rel=1e-4)
+    ran = vmc(settings, "train", "policy", "--representation", "e2e", "--steps", "8", *_flags(again))
+    refused = json.loads(ran.stdout.strip().splitlines()[-1])
+    assert ran.returncode != 0 and f"job {job_id} trained another run: steps differ" in refused["message"]
+
+
+def _metric(db: Database, job_id: int, name: str) -> dict[int, float]:
+    with db.read() as s:
+        rows = s.execute(select(Metric.step, Metric.value).where(Metric.job_id == job_id, Metric.name == name))
+        return {int(step): float(value) for step, value in rows}
+
 
 def test_a_representation_not_trained_on_images_is_refused_more_than_one_process(settings: Settings) -> None:
     ran = vmc(settings, "train", "policy", "--representation", "gt_2d", "--nproc-per-node", "2")
