@@ -40,6 +40,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Guide:
+      - Architecture and concepts: guide/architecture.md
       - Teleoperation and recording: guide/teleoperation.md
       - Inspecting correspondence and rollouts: guide/inspection.md
       - Web dashboard: guide/dashboard.md
