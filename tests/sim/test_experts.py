@@ -38,6 +38,22 @@ class Recorder:
         return action
 
 
+def plate_observation(hand: np.ndarray, plate: np.ndarray, yaw: float = 0.0) -> Observation:
+    """What the plate expert sees with the hand pointing down at `hand` (turned by `yaw`) and the plate at `plate`."""
+    from pydrake.math import RigidTransform
+
+    from sim.experts import down_pose
+
+    return Observation(
+        time_s=0.0,
+        q=np.zeros(7),
+        gripper_width_m=0.0,
+        X_WE=down_pose(hand, yaw),
+        o_robot=np.zeros(13),
+        X_WO=RigidTransform([*plate, 0.01]),
+    )
+
+
 @pytest.mark.parametrize("task", list(EPISODES))
 def test_the_expert_succeeds_on_train_configurations(task: str) -> None:
     scenario = scenario_for_task(task, render=False)
@@ -134,9 +150,8 @@ def test_the_box_expert_holds_still_after_its_retreat() -> None:
 def test_the_plate_experts_action_is_a_continuous_function_of_the_state() -> None:
     """Nearby states get nearby actions, everywhere round the plate: a cloned policy has no decision boundary to
     average across (a region switch made one hover just off it, or push the plate away after reaching the goal)."""
-    from pydrake.math import RigidTransform
 
-    from sim.experts import PUSH_HEIGHT_M, down_pose
+    from sim.experts import PUSH_HEIGHT_M
 
     scenario = scenario_for_task("push_plate", render=False)
     expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
@@ -155,14 +170,7 @@ def test_the_plate_experts_action_is_a_continuous_function_of_the_state() -> Non
         nudge *= 0.001 / np.linalg.norm(nudge)  # 1 mm away
         actions = []
         for h in (hand, hand + nudge):
-            obs = Observation(
-                time_s=0.0,
-                q=np.zeros(7),
-                gripper_width_m=0.0,
-                X_WE=down_pose(h, yaw),
-                o_robot=np.zeros(13),
-                X_WO=RigidTransform([*plate, 0.01]),
-            )
+            obs = plate_observation(h, plate, yaw)
             expert.reset()
             actions.append(expert.select_action(obs))
         worst = max(worst, float(np.linalg.norm(actions[0][:3] - actions[1][:3])))
@@ -173,9 +181,8 @@ def test_the_plate_expert_holds_with_the_hand_lifted_over_the_plate_and_pushes_w
     """At the goal the hand lifts off the rim, backs away and, once up, moves in over the plate; a plate 2 cm off is
     pushed with the hand down: holding and pushing lie apart in the hand's own state, so a cloned policy does not
     average them into a nudge."""
-    from pydrake.math import RigidTransform
 
-    from sim.experts import HOLD_CLEAR_M, HOLD_LIFT_M, PUSH_HEIGHT_M, down_pose
+    from sim.experts import HOLD_CLEAR_M, HOLD_LIFT_M, PUSH_HEIGHT_M
 
     scenario = scenario_for_task("push_plate", render=False)
     expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
@@ -184,14 +191,7 @@ def test_the_plate_expert_holds_with_the_hand_lifted_over_the_plate_and_pushes_w
     def step(plate_off_m: float, hand_height_m: float) -> tuple[np.ndarray, float]:
         plate = goal + np.array([plate_off_m, 0.0])
         hand = np.array([plate[0] - expert.contact, plate[1], hand_height_m])  # touching the rim, behind the plate
-        obs = Observation(
-            time_s=0.0,
-            q=np.zeros(7),
-            gripper_width_m=0.0,
-            X_WE=down_pose(hand, 0.0),
-            o_robot=np.zeros(13),
-            X_WO=RigidTransform([*plate, 0.01]),
-        )
+        obs = plate_observation(hand, plate)
         expert.reset()
         target = hand + expert.select_action(obs)[:3]
         return target, float(np.linalg.norm(target[:2] - plate))
@@ -232,9 +232,8 @@ def test_the_plate_expert_comes_to_rest_lifted_over_the_plate_not_at_its_rim() -
 def test_the_plate_expert_goes_round_the_plate_lifted_over_its_rim() -> None:
     """Off the push line the hand is lifted over the rim (a radius a centimetre short passes over the plate
     instead of dragging it), and it comes down before it reaches the line, still outside the rim."""
-    from pydrake.math import RigidTransform
 
-    from sim.experts import ORBIT_LIFT_M, ORBIT_RADIUS_M, PUSH_HEIGHT_M, down_pose
+    from sim.experts import ORBIT_LIFT_M, ORBIT_RADIUS_M, PUSH_HEIGHT_M
 
     scenario = scenario_for_task("push_plate", render=False)
     expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
@@ -243,14 +242,7 @@ def test_the_plate_expert_goes_round_the_plate_lifted_over_its_rim() -> None:
     def target(bearing_deg: float, height_m: float) -> np.ndarray:
         angle = np.pi + np.deg2rad(bearing_deg)  # bearing 0: right behind the plate
         hand = np.array([*(plate + ORBIT_RADIUS_M * np.array([np.cos(angle), np.sin(angle)])), height_m])
-        obs = Observation(
-            time_s=0.0,
-            q=np.zeros(7),
-            gripper_width_m=0.0,
-            X_WE=down_pose(hand, 0.0),
-            o_robot=np.zeros(13),
-            X_WO=RigidTransform([*plate, 0.01]),
-        )
+        obs = plate_observation(hand, plate)
         expert.reset()
         return hand + expert.select_action(obs)[:3]
 
@@ -268,9 +260,8 @@ def test_a_plate_pushed_from_under_the_holding_hand_sends_it_round_whatever_its_
     """The holding hand is over the plate; a push moves the plate off the goal. Wherever the hand then is over the
     plate, it rises and flies towards the ready point behind it, as at the start: an expert that did so from some
     bearings and came down over the plate from others taught a policy to land on the plate and drag it."""
-    from pydrake.math import RigidTransform
 
-    from sim.experts import HOLD_LIFT_M, ORBIT_RADIUS_M, PUSH_HEIGHT_M, down_pose
+    from sim.experts import HOLD_LIFT_M, ORBIT_RADIUS_M, PUSH_HEIGHT_M
 
     scenario = scenario_for_task("push_plate", render=False)
     expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
@@ -279,14 +270,7 @@ def test_a_plate_pushed_from_under_the_holding_hand_sends_it_round_whatever_its_
     ready = plate - ORBIT_RADIUS_M * u
     for angle in np.deg2rad([0.0, 60.0, 120.0, 180.0, 240.0, 300.0]):
         hand = np.array([*(plate + 0.03 * np.array([np.cos(angle), np.sin(angle)])), PUSH_HEIGHT_M + HOLD_LIFT_M])
-        obs = Observation(
-            time_s=0.0,
-            q=np.zeros(7),
-            gripper_width_m=0.0,
-            X_WE=down_pose(hand, 0.0),
-            o_robot=np.zeros(13),
-            X_WO=RigidTransform([*plate, 0.01]),
-        )
+        obs = plate_observation(hand, plate)
         expert.reset()
         target = hand + expert.select_action(obs)[:3]
         assert target[2] > hand[2], f"from {np.rad2deg(angle):.0f} degrees the hand does not rise"
