@@ -62,6 +62,8 @@ ORBIT_RADIUS_M = 0.145  # hand-to-centre distance while going round the plate: r
 ORBIT_LIFT_M = 0.025  # going round, the hand is this far up (tips 1.2 cm over the rim): a radius short by a
 # centimetre passes over the plate instead of dragging it round
 ORBIT_DOWN_RAD, ORBIT_UP_RAD = np.deg2rad(15.0), np.deg2rad(30.0)  # the lift fades in between these bearings
+OVER_RIM_M = (0.005, 0.01, 0.005)  # a hand up past the rim (the second two: lifted this far, fully from the sum)
+# within the first of the rim's outside stays up and moves out beyond it before it comes down
 ORBIT_STEP_M = 0.012  # arc length per step going round (about the 4 degree per-step turn of the hand)
 RADIAL_STEP_M = 0.01  # the most the hand-to-centre distance changes per step
 PUSH_CONE_RAD = np.deg2rad(30.0)  # pushing fades out this far off the push line, going round takes over
@@ -228,15 +230,15 @@ class PushPlateExpert:
       contact minus the push depth (on the push line) and `ORBIT_RADIUS_M` (off it), by how far off the line the
       hand is (`PUSH_CONE_RAD`). Going round, the hand is lifted `ORBIT_LIFT_M` over the rim (it comes down
       between `ORBIT_UP_RAD` and `ORBIT_DOWN_RAD` off the line, still outside the rim): a radius a centimetre short
-      passes over the plate instead of dragging it. Near the goal (`BEARING_FADE_M`), where the push line turns
-      with every millimetre, the hand stops going round and pushes where it is; the push depth falls with d (never
-      below `PUSH_MIN_M`), and from `HOLD_START_M` to `HOLD_FULL_M` the hand lifts `HOLD_LIFT_M` and backs
-      `HOLD_CLEAR_M` off the rim; a lift once begun completes (`HOLD_LATCH_M`: the lifted hand's own height holds
-      it up while the plate is within `HOLD_KEEP_M`), so the hand comes to rest over the plate, never low against
-      its rim. Holding (hand up, clear of the plate) and pushing (hand down, against the rim) lie far apart in the
-      hand's own state, so a cloned policy does not average them into a hand that nudges the plate off the goal.
-      A plate pushed off the goal (or under a hand going round) leaves a lifted hand over it high, whatever its
-      bearing: it flies round to the ready point and comes down again, as at the start.
+      passes over the plate instead of dragging it; a hand up over the rim stays up until it is out past it (a
+      plate pushed under it). Near the goal (`BEARING_FADE_M`), where the push line turns with every millimetre,
+      the hand stops going round and pushes where it is; the push depth falls with d (never below `PUSH_MIN_M`),
+      and from `HOLD_START_M` to `HOLD_FULL_M` the hand lifts `HOLD_LIFT_M` and backs `HOLD_CLEAR_M` off the rim;
+      a lift once begun completes (`HOLD_LATCH_M`: the lifted hand's own height holds it up while the plate is
+      within `HOLD_KEEP_M`), so the hand comes to rest over the plate, never low against its rim. Holding (hand up,
+      clear of the plate) and pushing (hand down, against the rim) lie far apart in the hand's own state, so a
+      cloned policy does not average them into a hand that nudges the plate off the goal. A plate pushed off the
+      goal leaves a lifted hand high: it flies round to the ready point and comes down again, as at the start.
     No region switches beyond high/low (where "low" rises with the lift): a cloned policy has no decision boundary
     to average across.
     `done` once the plate is within `GOAL_TOL_M` of the goal and the hand still for `SETTLE_STEPS` steps.
@@ -289,17 +291,15 @@ class PushPlateExpert:
         r = max(float(np.linalg.norm(rel)), 1e-6)
         bearing = float(np.arctan2(_cross(-u, rel), float(np.dot(-u, rel))))
         # Off the push line (and not near the goal, where the line turns with every millimetre) the hand is lifted
-        # over the rim.
+        # over the rim; a hand up over the rim (a plate pushed under it) stays up until it is out past the rim.
         off_line = float(np.clip((abs(bearing) - ORBIT_DOWN_RAD) / (ORBIT_UP_RAD - ORBIT_DOWN_RAD), 0.0, 1.0))
         fade = min(1.0, dist / BEARING_FADE_M)
-        lift = max(HOLD_LIFT_M * hold, ORBIT_LIFT_M * off_line * fade)
-        # A hand coming down onto the line from going round still counts as low: it goes on down where it is. Over
-        # the plate (a plate pushed from under the holding hand, or under a hand going round) a lifted hand is high
-        # whatever its bearing: it flies round to the ready point, as at the start.
+        over_rim = float(np.clip((self.contact + OVER_RIM_M[0] - r) / OVER_RIM_M[0], 0.0, 1.0))
+        over_rim *= float(np.clip((hand[2] - PUSH_HEIGHT_M - OVER_RIM_M[1]) / OVER_RIM_M[2], 0.0, 1.0))
+        lift = max(HOLD_LIFT_M * hold, ORBIT_LIFT_M * max(off_line * fade, over_rim))
+        # A hand coming down onto the line from going round still counts as low: it goes on down where it is.
         coming_down = float(np.clip(abs(bearing) / ORBIT_DOWN_RAD, 0.0, 1.0))
-        outside = float(np.clip((r - self.radius) / (self.contact - self.radius), 0.0, 1.0))
-        orbiting = ORBIT_LIFT_M * max(off_line, coming_down) * fade * outside
-        if hand[2] >= PUSH_HEIGHT_M + max(HOLD_LIFT_M * hold, orbiting) + LOW_TOL_M:
+        if hand[2] >= PUSH_HEIGHT_M + max(lift, ORBIT_LIFT_M * coming_down * fade) + LOW_TOL_M:
             ready_xy = plate - ORBIT_RADIUS_M * u
             d = float(np.linalg.norm(hand[:2] - ready_xy))
             glide = PUSH_HEIGHT_M + GLIDE_SLOPE * max(0.0, d - DESCEND_TOL_M)
@@ -309,6 +309,7 @@ class PushPlateExpert:
         on_line = max(0.0, 1.0 - abs(bearing) / PUSH_CONE_RAD)
         push = max(min(PUSH_GAIN * dist, PUSH_STEP_MAX_M), PUSH_MIN_M) * (1.0 - hold) - HOLD_CLEAR_M * hold
         r_goal = on_line * (self.contact - push) + (1.0 - on_line) * ORBIT_RADIUS_M
+        r_goal += over_rim * max(0.0, self.contact + OVER_RIM_M[0] - r_goal)  # out past the rim first
         # Holding, the lifted hand moves in over the centre: a plate pushed off the goal then leaves it above the
         # plate, and the way to the ready point behind it turns smoothly with the push's direction (from beside
         # the plate it would flip to the far side with a millimetre across the goal).

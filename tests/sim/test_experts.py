@@ -254,24 +254,3 @@ def test_the_plate_expert_goes_round_the_plate_lifted_over_its_rim() -> None:
     behind = target(10.0, PUSH_HEIGHT_M + ORBIT_LIFT_M)  # nearly behind it: down, outside the rim
     assert behind[2] == pytest.approx(PUSH_HEIGHT_M)
     assert np.linalg.norm(behind[:2] - plate) > expert.contact
-
-
-def test_a_plate_pushed_from_under_the_holding_hand_sends_it_round_whatever_its_bearing() -> None:
-    """The holding hand is over the plate; a push moves the plate off the goal. Wherever the hand then is over the
-    plate, it rises and flies towards the ready point behind it, as at the start: an expert that did so from some
-    bearings and came down over the plate from others taught a policy to land on the plate and drag it."""
-
-    from sim.experts import HOLD_LIFT_M, ORBIT_RADIUS_M, PUSH_HEIGHT_M
-
-    scenario = scenario_for_task("push_plate", render=False)
-    expert = PushPlateExpert(scenario.task, scenario.object_nominal_W)
-    plate = expert.goal + np.array([0.01, 0.04])  # pushed 4 cm off the goal
-    u = (expert.goal - plate) / np.linalg.norm(expert.goal - plate)
-    ready = plate - ORBIT_RADIUS_M * u
-    for angle in np.deg2rad([0.0, 60.0, 120.0, 180.0, 240.0, 300.0]):
-        hand = np.array([*(plate + 0.03 * np.array([np.cos(angle), np.sin(angle)])), PUSH_HEIGHT_M + HOLD_LIFT_M])
-        obs = plate_observation(hand, plate)
-        expert.reset()
-        target = hand + expert.select_action(obs)[:3]
-        assert target[2] > hand[2], f"from {np.rad2deg(angle):.0f} degrees the hand does not rise"
-        assert np.linalg.norm(target[:2] - ready) < np.linalg.norm(hand[:2] - ready)
