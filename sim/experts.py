@@ -238,7 +238,8 @@ class PushPlateExpert:
       within `HOLD_KEEP_M`), so the hand comes to rest over the plate, never low against its rim. Holding (hand up,
       clear of the plate) and pushing (hand down, against the rim) lie far apart in the hand's own state, so a
       cloned policy does not average them into a hand that nudges the plate off the goal. A plate pushed off the
-      goal leaves a lifted hand high: it flies round to the ready point and comes down again, as at the start.
+      goal leaves the lifted hand over it: off the new push line it moves out past the rim at `ORBIT_LIFT_M` and
+      goes round; near the line it counts as high, flies to the ready point and comes down, as at the start.
     No region switches beyond high/low (where "low" rises with the lift): a cloned policy has no decision boundary
     to average across.
     `done` once the plate is within `GOAL_TOL_M` of the goal and the hand still for `SETTLE_STEPS` steps.
