@@ -55,10 +55,14 @@ def _z(representation: nn.Module, features: dict[str, Tensor], device: torch.dev
 
 
 def fit_normalization(
-    data: PolicyDataset, representation: nn.Module, rng: np.random.Generator, device: torch.device | None = None
+    data: PolicyDataset,
+    representation: nn.Module,
+    rng: np.random.Generator,
+    device: torch.device | None = None,
+    z_one_scale: bool = False,
 ) -> Normalization:
     """Mean and std of z (on a sample of frames, computed on `device`, default the representation's), o_robot and
-    the action (on every frame)."""
+    the action (on every frame); with `z_one_scale` all of z's columns share one std (Normalization.fit)."""
     device = device or module_device(representation)
     idx = np.arange(len(data))
     o_robot, action = data.robot_and_action(idx)
@@ -66,7 +70,8 @@ def fit_normalization(
     representation.eval()
     with torch.no_grad():
         z = [representation(features_on(data, sample[i : i + 64], device)).cpu() for i in range(0, len(sample), 64)]
-    return Normalization.fit(o_robot=o_robot, z=torch.cat(z).numpy(), action=action)
+    one_scale = ("z",) if z_one_scale else ()
+    return Normalization.fit(one_scale, o_robot=o_robot, z=torch.cat(z).numpy(), action=action)
 
 
 class PolicyForward(nn.Module):

@@ -50,6 +50,11 @@ class RepresentationConfig(BaseModel):
         return False
 
     @property
+    def z_one_scale(self) -> bool:
+        """z's columns are normalized with one shared scale, not one each (ml.policies.runtime.Normalization)."""
+        return False
+
+    @property
     def image_trained(self) -> bool:
         """An encoder sees camera images while the policy trains (slow on a CPU)."""
         return False
@@ -165,6 +170,12 @@ class DescriptorKeypoints(RepresentationConfig):
     @property
     def three_d(self) -> bool:
         return self.kind == "dd_3d"
+
+    @property
+    def z_one_scale(self) -> bool:
+        # Estimated 3D points of a box on a table: their heights vary by the estimate's noise alone (0.1-11 mm
+        # against 2-8 cm in x and y on reach_tr); a scale per column made that noise as large as the box's motion.
+        return self.three_d
 
     @property
     def camera_views(self) -> int:

@@ -9,7 +9,7 @@ the device asked for (`ml.device`): a policy trained on a GPU runs on a machine 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -66,15 +66,21 @@ class Normalization:
     stats: dict[str, tuple[np.ndarray, np.ndarray]]
 
     @classmethod
-    def fit(cls, **arrays: np.ndarray) -> Normalization:
+    def fit(cls, one_scale: Collection[str] = (), **arrays: np.ndarray) -> Normalization:
         """Statistics of (N, k) arrays. A constant input column gets std 1 (it becomes 0); a constant action
         column gets a tiny std, so the network's output barely moves it off the demonstrated value. "Constant"
-        means a std below 1e-6: float32 rounding (an object that never moved) must not be blown up to unit scale."""
+        means a std below 1e-6: float32 rounding (an object that never moved) must not be blown up to unit scale.
+
+        The columns of an array named in `one_scale` share one std, the root mean square of theirs (estimated 3D
+        points: a coordinate the object never moves along holds only the estimate's noise, which a scale of its
+        own would blow up to the size of the object's motion)."""
         stats = {}
         for name, a in arrays.items():
             a = np.asarray(a, np.float64).reshape(len(a), -1)
             std = a.std(axis=0)
             constant = 1e-4 if name == "action" else 1.0
+            if name in one_scale and (std >= CONSTANT_STD).any():
+                std = np.where(std < CONSTANT_STD, std, np.sqrt(np.mean(np.square(std[std >= CONSTANT_STD]))))
             stats[name] = (a.mean(axis=0), np.where(std < CONSTANT_STD, constant, std))
         return cls(stats)
 

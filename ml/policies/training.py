@@ -263,7 +263,8 @@ def _build(
         representation.load_state_dict(resume["representation"])
         normalization = Normalization.from_json(resume["normalization"], Path("checkpoint"))
     else:
-        normalization = fit_normalization(train, representation, rng, device)  # every rank draws its sample
+        # Every rank draws its sample.
+        normalization = fit_normalization(train, representation, rng, device, cfg.representation.z_one_scale)
         if group is not None and group.ranks.world_size > 1:
             normalization = broadcast_object(normalization)  # rank 0's weights: the ones DDP gives every rank
     net = prepare_module(make_net(cfg, int(normalization.stats["z"][0].shape[0])), device)

@@ -326,6 +326,8 @@ def test_every_representation_trains_and_acts(
     if representation == "dd_3d":
         assert policy.last_keypoints.shape == (16, 3)  # world points, near the table
         assert np.all(np.abs(policy.last_keypoints[:, 2]) < 1.0)
+        z_std = policy.model.normalization.stats["z"][1]
+        assert np.all((z_std == z_std[0]) | (z_std == 1.0))  # one scale for every coordinate that moved
 
 
 def test_a_second_cameras_keypoints_follow_the_first_cameras_in_z(
@@ -486,6 +488,23 @@ def test_normalization_treats_float_rounding_as_constant() -> None:
     norm = Normalization.fit(z=still, o_robot=np.zeros((100, 1)), action=np.zeros((100, 1)))
     moved = torch.tensor([[0.32, 0.32]], dtype=torch.float64)
     assert torch.all(norm.apply("z", moved).abs() < 1.0)  # not 0.0028 / 1.5e-8
+
+
+def test_estimated_3d_points_keep_their_heights_noise_small_where_a_scale_per_column_would_not() -> None:
+    from ml.policies.runtime import Normalization
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-0.1, 0.1, 200)  # the object slides 20 cm in x; its points' heights hold 1 mm of noise
+    points = np.stack([x, 0.02 + 0.001 * rng.standard_normal(200)], 1)
+    rest = {"o_robot": np.zeros((200, 1)), "action": np.zeros((200, 1))}
+    low, high = torch.tensor([[0.0, 0.020]], dtype=torch.float64), torch.tensor([[0.0, 0.021]], dtype=torch.float64)
+
+    def one_mm_up(norm: Normalization) -> float:
+        return float((norm.apply("z", high) - norm.apply("z", low))[0, 1])
+
+    assert one_mm_up(Normalization.fit(z=points, **rest)) > 0.9  # as large as the object's motion
+    assert one_mm_up(Normalization.fit(("z",), z=points, **rest)) < 0.03  # 1 mm against a shared 4 cm
+    assert rc.DescriptorKeypoints(kind="dd_3d").z_one_scale and not rc.DescriptorKeypoints().z_one_scale
 
 
 def test_the_autoencoder_baseline_reports_progress_through_its_pre_training(
