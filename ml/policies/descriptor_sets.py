@@ -13,7 +13,14 @@ from ml.descriptors.descriptor_set import erode_keeping, farthest_point_pixels
 from ml.descriptors.network import DenseDescriptorNet
 from ml.policies.config import PolicyTrainingConfig
 from ml.policies.data import PolicyDataset, PolicyEpisode
-from ml.policies.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
+from ml.policies.keypoint_tracking import (
+    map_to_image,
+    reference_points,
+    tracking_errors_m,
+    tracking_errors_px,
+    tracking_summary,
+    tracking_summary_3d,
+)
 from ml.policies.representation_configs import DescriptorKeypoints
 from ml.training_loop import TrainingHooks
 from sim.episode_reader import EpisodeReader
@@ -63,10 +70,9 @@ def keypoint_tracking(
     `reference` (see ml.policies.keypoint_tracking)."""
     points = reference_points(reference.path, reference.camera.name, uv, frame)
     assert rep.eta is not None, "a resolved config"
-    errors = [
-        tracking_errors_px(e.path, e.des, d_set, rep.eta, points, e.robot) for e in data.episodes if e.des is not None
-    ]
-    return tracking_summary(errors, points.image_hw[1])
+    measure = tracking_errors_m if rep.three_d else tracking_errors_px
+    errors = [measure(e.path, e.des, d_set, rep.eta, points, e.robot) for e in data.episodes if e.des is not None]
+    return tracking_summary_3d(errors) if rep.three_d else tracking_summary(errors, points.image_hw[1])
 
 
 def choose_descriptor_sets(
@@ -106,11 +112,12 @@ def choose_descriptor_sets(
         assert first.second.des is not None, "a second camera goes with a frozen network"
         second_set, _ = reference_descriptor_set(first.second.des[frame], frame, first.second, rep, cfg.seed)
     tracking = None
-    if first.des is not None and not rep.three_d:
+    if first.des is not None:
         check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)
         tracking = keypoint_tracking(rep, check, first, frame, reference_uv, d_set)
+        unit = "mm" if rep.three_d else "px"
         hooks.log(
             f"descriptor-set keypoints vs ground truth on {len(check.episodes)} episode(s): "
-            f"median {tracking['median_px']:.1f} px, 90 % {tracking['p90_px']:.1f} px"
+            f"median {tracking[f'median_{unit}']:.1f} {unit}, 90 % {tracking[f'p90_{unit}']:.1f} {unit}"
         )
     return d_set, second_set, tracking

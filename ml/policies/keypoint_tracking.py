@@ -3,8 +3,9 @@
 Each descriptor d_i was sampled at a pixel of a reference frame. Back-projected through that frame's depth and
 expressed in the object's frame, the pixel is a point on the object; projected with the object's pose at any other
 frame it gives where keypoint i should be. The tracking error is the pixel distance between that and the spatial
-expectation of the correspondence kernel. It says, before any policy is trained, whether DD keypoints can resolve
-the object as finely as the task needs.
+expectation of the correspondence kernel; for DD-3D keypoints it is the distance in metres between the expected
+back-projected point and the object point itself. It says, before any policy is trained, whether DD keypoints can
+resolve the object as finely as the task needs.
 """
 
 from __future__ import annotations
@@ -16,7 +17,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ml.policies.keypoints import spatial_expectation_2d
+from ml.policies.keypoints import (
+    rescale_intrinsics,
+    resize_depth_nearest,
+    spatial_expectation_2d,
+    spatial_expectation_3d,
+)
 from sim.episode_reader import EpisodeReader
 from sim.object_points import project
 
@@ -77,6 +83,43 @@ def tracking_errors_px(
         points_W = (X_WO[t] @ np.c_[reference.points_O, np.ones(len(reference.points_O))].T).T[:, :3]
         errors[t] = np.linalg.norm(keypoints_px[t] - project(points_W, geometry.K, geometry.X_WC), axis=1)
     return errors
+
+
+def tracking_errors_m(
+    path: Path,
+    des: np.ndarray,
+    descriptors: torch.Tensor,
+    eta: float,
+    reference: ReferencePoints,
+    excluded: np.ndarray | None = None,
+) -> np.ndarray:
+    """(T, P) distances in metres between each DD-3D keypoint (through the recorded depth at the cells of `des`)
+    and its object point in the world. `excluded` as in `tracking_errors_px`."""
+    reader = EpisodeReader(path)
+    X_WO = reader.array("ground_truth/X_WO").astype(np.float64)
+    depth = torch.from_numpy(reader.array(f"cameras/{reference.camera}/depth_mm").astype(np.float32) / 1000.0)
+    hw = (int(des.shape[-2]), int(des.shape[-1]))
+    geometries = [reader.camera_geometry(reference.camera, t) for t in range(len(des))]
+    K = rescale_intrinsics(torch.from_numpy(np.stack([g.K for g in geometries])).float(), reference.image_hw, hw)
+    X_WC = torch.from_numpy(np.stack([g.X_WC for g in geometries])).float()
+    left_out = None if excluded is None else torch.from_numpy(np.asarray(excluded, bool))
+    with torch.no_grad():
+        des_t = torch.from_numpy(np.asarray(des, np.float32))
+        depth_cells = resize_depth_nearest(depth, hw)
+        keypoints_W = spatial_expectation_3d(des_t, descriptors.float(), eta, depth_cells, K, X_WC, left_out).numpy()
+    points_O = np.c_[reference.points_O, np.ones(len(reference.points_O))]
+    points_W = np.einsum("tij,pj->tpi", X_WO, points_O)[..., :3]
+    return np.asarray(np.linalg.norm(keypoints_W - points_W, axis=-1))
+
+
+def tracking_summary_3d(errors_m: Sequence[np.ndarray]) -> dict[str, float]:
+    """Median and 90th percentile of 3D tracking errors, in millimetres."""
+    flat = np.concatenate([np.asarray(e).reshape(-1) for e in errors_m]) * 1000.0
+    return {
+        "median_mm": float(np.median(flat)),
+        "p90_mm": float(np.percentile(flat, 90)),
+        "keypoints_measured": float(flat.size),
+    }
 
 
 def tracking_summary(errors: Sequence[np.ndarray], image_width: int) -> dict[str, float]:

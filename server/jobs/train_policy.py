@@ -78,7 +78,9 @@ class PolicyResult(JobResult):
     held_out_loss: float | None
     steps_per_second: float | None
     keypoint_tracking: dict[str, float] | None = Field(
-        default=None, description="How well descriptor keypoints follow the object's ground truth (dd_2d, dd_3d)."
+        default=None,
+        description="How well descriptor keypoints follow the object's ground truth: pixels (dd_2d), millimetres "
+        "(dd_3d).",
     )
     train_episode_ids: list[int]
     held_out_episode_ids: list[int]

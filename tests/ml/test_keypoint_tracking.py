@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ml.policies.keypoint_tracking import map_to_image, reference_points, tracking_errors_px, tracking_summary
+from ml.policies.keypoint_tracking import (
+    map_to_image,
+    reference_points,
+    tracking_errors_m,
+    tracking_errors_px,
+    tracking_summary,
+    tracking_summary_3d,
+)
 from sim.episode_reader import EpisodeReader
 
 CAMERA = "left"
@@ -60,3 +67,21 @@ def test_perfect_descriptors_track_the_object_across_episodes(reach_episodes: li
         [tracking_errors_px(other_path, _oracle_descriptors(other_path), shuffled, 1e-5, points)], 160
     )
     assert wrong["median_px"] > 3 * max(summary["median_px"], 1.0)
+
+
+def test_perfect_descriptors_give_3d_keypoints_on_the_object_and_wrong_ones_do_not(reach_episodes: list[Path]) -> None:
+    ref_path, other_path = reach_episodes[:2]
+    ref_des = _oracle_descriptors(ref_path)
+    reader = EpisodeReader(ref_path)
+    label = reader.frame(0, [f"ground_truth/cameras/{CAMERA}/label"])[f"ground_truth/cameras/{CAMERA}/label"]
+    rows, cols = np.nonzero(label == int(reader.attrs["labels"]["object"]))
+    pick = np.linspace(0, len(rows) - 1, 6).astype(int)
+    descriptors = torch.from_numpy(ref_des[0][:, rows[pick], cols[pick]].T.copy())
+    points = reference_points(ref_path, CAMERA, np.stack([cols[pick], rows[pick]], 1).astype(np.float64))
+    other = _oracle_descriptors(other_path)
+
+    right = tracking_summary_3d([tracking_errors_m(other_path, other, descriptors, 1e-5, points)])
+    assert right["median_mm"] < 3.0 and right["keypoints_measured"] == 6 * len(other)
+    shuffled = descriptors[torch.tensor([1, 2, 3, 4, 5, 0])]
+    wrong = tracking_summary_3d([tracking_errors_m(other_path, other, shuffled, 1e-5, points)])
+    assert wrong["median_mm"] > 10.0  # other points of the box: centimetres away
