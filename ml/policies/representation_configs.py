@@ -174,7 +174,7 @@ class DescriptorKeypoints(RepresentationConfig):
     @property
     def z_one_scale(self) -> bool:
         # Estimated 3D points of a box on a table: their heights vary by the estimate's noise alone (0.1-11 mm
-        # against 2-8 cm in x and y on reach_tr); a scale per column made that noise as large as the box's motion.
+        # against 1.6-9 cm in x and y on reach_tr); a scale per column made that noise as large as the box's motion.
         return self.three_d
 
     @property

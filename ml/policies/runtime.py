@@ -79,8 +79,9 @@ class Normalization:
             a = np.asarray(a, np.float64).reshape(len(a), -1)
             std = a.std(axis=0)
             constant = 1e-4 if name == "action" else 1.0
-            if name in one_scale and (std >= CONSTANT_STD).any():
-                std = np.where(std < CONSTANT_STD, std, np.sqrt(np.mean(np.square(std[std >= CONSTANT_STD]))))
+            moving = std >= CONSTANT_STD
+            if name in one_scale and moving.any():
+                std = np.where(moving, np.sqrt(np.mean(np.square(std[moving]))), std)
             stats[name] = (a.mean(axis=0), np.where(std < CONSTANT_STD, constant, std))
         return cls(stats)
 
