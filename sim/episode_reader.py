@@ -96,9 +96,11 @@ class EpisodeReader:
                 out[key] = rows[key]
         return out
 
-    def camera_names(self) -> list[str]:
-        """Names of the cameras, i.e. of the groups under ``cameras/``."""
-        return sorted({key.split("/")[1] for key in self._specs if key.startswith("cameras/") and key.count("/") >= 2})
+    def camera_names(self, images: bool = True) -> list[str]:
+        """Names of the cameras whose images were recorded; with `images=False`, also of those whose geometry alone
+        was (a simulation run without rendering records each camera's K and X_WC and the projected ground truth)."""
+        cameras = {key.split("/")[1] for key in self._specs if key.startswith("cameras/") and key.count("/") >= 2}
+        return sorted(c for c in cameras if not images or f"cameras/{c}/rgb" in self._specs)
 
     def camera_geometry(self, camera: str, index: int) -> CameraGeometry:
         """Intrinsics ``K`` and pose ``X_WC`` of ``camera`` at frame ``index``."""

@@ -5,7 +5,7 @@ rollouts and teleop): the episode's attributes first, then one frame per control
 
 Keys (per frame):
   time, q, gripper_width_m, o_robot (13), X_WE (4x4), X_WE_cmd (4x4), action (7)
-  cameras/<name>/rgb (H,W,3 uint8), depth_mm (H,W uint16), K (3x3), X_WC (4x4)
+  cameras/<name>/rgb (H,W,3 uint8), depth_mm (H,W uint16) when the camera rendered; K (3x3), X_WC (4x4) always
   ground_truth/X_WO (4x4), ground_truth/object_points_W (N,3),
   ground_truth/cameras/<name>/object_points_uv (N,2), ground_truth/cameras/<name>/label (H,W int16; not
   recorded when the scenario renders no labels, as in policy rollouts)
@@ -23,7 +23,7 @@ from sim.episode_writer import EpisodeWriter
 from sim.object_points import object_points_O, project
 from sim.robot import Robot
 from sim.simulation import Observation
-from sim.station import CameraSpec
+from sim.station import CameraSpec, camera_spec
 from sim.task_runtime import ObjectConfig
 
 GROUND_TRUTH = "ground_truth"
@@ -51,16 +51,16 @@ def step_frame(
         frame[f"{GROUND_TRUTH}/X_WO"] = obs.X_WO.GetAsMatrix4()
         points_W = (obs.X_WO.rotation().matrix() @ object_points_O(object_name).T).T + obs.X_WO.translation()
         frame[f"{GROUND_TRUTH}/object_points_W"] = points_W
-    for cam in cameras:
+    for cam in cameras:  # the geometry and the projected ground truth whether or not the camera rendered
+        frame[f"cameras/{cam.name}/K"] = cam.K
+        frame[f"cameras/{cam.name}/X_WC"] = cam.X_WC
+        if points_W is not None:
+            frame[f"{GROUND_TRUTH}/cameras/{cam.name}/object_points_uv"] = project(points_W, cam.K, cam.X_WC)
         images = obs.cameras.get(cam.name)
         if images is None:
             continue
         frame[f"cameras/{cam.name}/rgb"] = images.rgb
         frame[f"cameras/{cam.name}/depth_mm"] = images.depth_mm
-        frame[f"cameras/{cam.name}/K"] = cam.K
-        frame[f"cameras/{cam.name}/X_WC"] = cam.X_WC
-        if points_W is not None:
-            frame[f"{GROUND_TRUTH}/cameras/{cam.name}/object_points_uv"] = project(points_W, cam.K, cam.X_WC)
         if images.label is not None:
             frame[f"{GROUND_TRUTH}/cameras/{cam.name}/label"] = images.label
     return frame
@@ -82,16 +82,18 @@ class EpisodeRecording:
         self, path: Path, sim: Robot, config: ObjectConfig, seed: int | None, attrs: dict[str, Any] | None = None
     ) -> None:
         task = sim.scenario.task
+        # A simulation knows its cameras exactly whether or not it renders them: gt_2d trains on either recording.
+        cameras = sim.cameras or ([camera_spec(c) for c in sim.scenario.cameras] if sim.simulated else [])
         meta = {
             "task": task.kind,
             "object_config": config.as_dict(),
             "seed": seed,
             "control_rate_hz": sim.scenario.controller.control_rate_hz,
-            **camera_attrs(sim.cameras, sim.station.label_object, sim.station.label_robot),
+            **camera_attrs(cameras, sim.station.label_object, sim.station.label_robot),
             **(attrs or {}),
         }
         self._writer = EpisodeWriter.create(path, meta)
-        self._cameras = sim.cameras
+        self._cameras = cameras
         self._object = task.object
 
     @property

@@ -62,9 +62,10 @@ def camera_from_json(obj: dict[str, object]) -> CameraSpec:
     return CameraSpec(str(obj["name"]), np.asarray(obj["K"], float), np.asarray(obj["X_WC"], float), *map(int, size))
 
 
-def policy_camera(reader: EpisodeReader, camera: str | None) -> str:
-    """The camera a policy sees: `camera`, or the episode's first."""
-    names = reader.camera_names()
+def policy_camera(reader: EpisodeReader, camera: str | None, images: bool = True) -> str:
+    """The camera a policy sees: `camera`, or the episode's first (of those with recorded images, unless `images`
+    is False: gt_2d needs only the camera's geometry)."""
+    names = reader.camera_names(images)
     if camera is None:
         if not names:
             raise PolicyDataError(f"episode {reader.path} has no cameras")
@@ -116,6 +117,15 @@ def _resize_frames(images: np.ndarray, size: tuple[int, int], mode: str) -> np.n
     return out.numpy().astype(images.dtype)
 
 
+def _recorded_size(reader: EpisodeReader, cam: str) -> tuple[int, int]:
+    """(width, height) `cam` recorded at: from the episode's attributes, or its first image."""
+    recorded = reader.attrs.get("cameras", {}).get(cam)
+    if recorded:
+        return int(recorded["width"]), int(recorded["height"])
+    rgb0 = reader.frame(0, [f"cameras/{cam}/rgb"])[f"cameras/{cam}/rgb"]
+    return int(rgb0.shape[1]), int(rgb0.shape[0])
+
+
 def load_policy_episode(
     path: Path, camera: str | None, needs: Collection[str], size: tuple[int, int] | None = None
 ) -> PolicyEpisode:
@@ -131,10 +141,10 @@ def load_policy_episode(
         info = CameraSpec(NO_CAMERA, np.eye(3), np.eye(4), 0, 0)
         cam = NO_CAMERA
     else:
-        cam = policy_camera(reader, camera)
+        cam = policy_camera(reader, camera, images=bool({RGB, DEPTH, MASK} & set(needs)))
         geometry = reader.camera_geometry(cam, 0)
-        rgb0 = reader.frame(0, [f"cameras/{cam}/rgb"])[f"cameras/{cam}/rgb"]
-        info = CameraSpec(cam, geometry.K, geometry.X_WC, int(rgb0.shape[1]), int(rgb0.shape[0]))
+        recorded = _recorded_size(reader, cam)
+        info = CameraSpec(cam, geometry.K, geometry.X_WC, *recorded)
     resize = size is not None and cam != NO_CAMERA and tuple(size) != (info.width, info.height)
     if resize:
         assert size is not None
@@ -155,7 +165,7 @@ def load_policy_episode(
     if GT_2D in needs:
         uv = reader.array(f"ground_truth/cameras/{cam}/object_points_uv")
         if resize:
-            uv = (uv + 0.5) * np.array([info.width / rgb0.shape[1], info.height / rgb0.shape[0]]) - 0.5
+            uv = (uv + 0.5) * np.array([info.width / recorded[0], info.height / recorded[1]]) - 0.5
         episode.gt_2d = normalize_uv(uv, info.width, info.height).astype(np.float32)
     size_now = (info.width, info.height)
     if RGB in needs:

@@ -25,8 +25,10 @@ from ml.policies.training import train_policy
 from ml.training_loop import TrainingHooks
 from sim.commands import setpoint_from_action
 from sim.episode_reader import EpisodeReader
+from sim.object_points import project
 from sim.scenario import scenario_for_task
 from sim.simulation import StationSim
+from sim.station import camera_spec
 from sim.task_runtime import ObjectConfig
 from tests.ml.conftest import record_blind_episode
 
@@ -451,9 +453,20 @@ def test_policies_train_on_resized_images_and_on_recordings_without_cameras(
     recorded = EpisodeReader(reach_episodes[0]).camera_geometry("left", 0).K
     assert camera.K[0, 0] == pytest.approx(recorded[0, 0] / 2)
 
-    # gt_3d needs no camera: episodes recorded without images are enough, and rollouts render nothing.
+    # gt_2d and gt_3d need no images: a simulation run without rendering records each camera's geometry and the
+    # object's points projected into it, so episodes recorded that way are enough, and rollouts render nothing.
     blind = record_blind_episode(tmp_path / "blind.zarr")
-    assert EpisodeReader(blind).camera_names() == []
+    reader = EpisodeReader(blind)
+    assert reader.camera_names() == [] and reader.camera_names(images=False) == ["left", "right"]
+    left = camera_spec(scenario_for_task("reach_tr").cameras[0])
+    np.testing.assert_allclose(reader.camera_geometry("left", 0).K, left.K)
+    truth = project(reader.array("ground_truth/object_points_W")[5], left.K, left.X_WC)
+    np.testing.assert_allclose(reader.array("ground_truth/cameras/left/object_points_uv")[5], truth)
+    flat = train_policy(PolicyTrainingConfig(representation="gt_2d", steps=2), [blind], [], tmp_path / "gt_2d")
+    gt_2d = load_policy(Path(str(flat["model_path"])))
+    assert (gt_2d.model.camera.name, gt_2d.model.camera.width, gt_2d.model.camera.height) == ("left", 640, 480)
+    obs = StationSim(scenario_for_task("reach_tr", render=False)).reset(ObjectConfig(0.0, 0.0, 0.0))
+    assert np.all(np.isfinite(gt_2d.select_action(obs))) and gt_2d.last_keypoints is not None
     result = train_policy(PolicyTrainingConfig(representation="gt_3d", steps=2), [blind], [], tmp_path / "gt")
     from ml.evaluation.rollouts import run_rollouts
 
