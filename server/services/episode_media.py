@@ -59,7 +59,7 @@ def _has(reader: EpisodeReader, key: str) -> bool:
 
 
 def _camera(reader: EpisodeReader, camera: str) -> str:
-    if camera not in reader.camera_names() or not _has(reader, f"cameras/{camera}/rgb"):
+    if camera not in reader.camera_names():
         known = ", ".join(reader.camera_names()) or "none"
         raise InvalidInputError("camera", f"the episode has no images of camera {camera!r} (cameras: {known})", "query")
     return camera
@@ -155,7 +155,7 @@ def rollout_of(session: Session, episode_id: int) -> dict[str, int | None]:
 def replay(reader: EpisodeReader, data_dir: Path) -> dict[str, Any]:
     """What the in-page replay needs: frame count, times, cameras and their sizes, keypoints in pixels, outcome
     (attrs with no server path in them)."""
-    sizes = {c: _camera_size(reader, c) for c in reader.camera_names() if _has(reader, f"cameras/{c}/rgb")}
+    sizes = {c: _camera_size(reader, c) for c in reader.camera_names()}
     cameras = {c: size for c, size in sizes.items() if size is not None}
     times = reader.array("time").astype(float).ravel().tolist() if _has(reader, "time") else []
     attrs = reader.attrs

@@ -62,7 +62,7 @@ class ExplorerState:
 
 def image_cameras(reader: EpisodeReader) -> list[str]:
     """The episode's cameras that recorded colour images."""
-    return [c for c in reader.camera_names() if f"cameras/{c}/rgb" in set(reader.keys())]
+    return reader.camera_names()
 
 
 def read_source(reader: EpisodeReader, episode: EpisodeChoice, index: int, camera: str) -> SourceImage:

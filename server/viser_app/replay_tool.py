@@ -91,7 +91,7 @@ def read_recording(reader: EpisodeReader, episode: EpisodeChoice, station: Kinem
     width = reader.array("gripper_width_m").reshape(T, -1)[:, 0] if "gripper_width_m" in keys else np.zeros(T)
     X_WO = reader.array("ground_truth/X_WO") if "ground_truth/X_WO" in keys else np.tile(np.eye(4), (T, 1, 1))
     poses = [station.poses(q[t], float(width[t]), X_WO[t]) for t in range(T)]
-    cameras = [c for c in reader.camera_names() if f"cameras/{c}/rgb" in keys]
+    cameras = reader.camera_names()
     sizes = {}
     for c in cameras:
         shape = reader.frame(0, [f"cameras/{c}/rgb"])[f"cameras/{c}/rgb"].shape
