@@ -89,24 +89,10 @@ class GroundTruth(RepresentationConfig):
     policy camera's image."""
 
     kind: Literal["gt_3d", "gt_2d"] = "gt_3d"
-    one_scale: bool = Field(
-        default=False,
-        description="z's columns share one normalization scale (the points' x, y and height alike) instead of one "
-        "each: for gt_3d a scale per column blows an object's contact jitter along a height it never leaves up to "
-        "the size of its motion.",
-    )
 
     @property
     def three_d(self) -> bool:
         return self.kind == "gt_3d"
-
-    @property
-    def z_one_scale(self) -> bool:
-        return self.one_scale
-
-    @property
-    def method_name(self) -> str:
-        return f"{self.kind}[one-scale]" if self.one_scale else self.kind
 
     @property
     def uses_camera_images(self) -> bool:

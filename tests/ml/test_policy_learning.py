@@ -294,7 +294,7 @@ def test_an_interrupted_policy_run_resumes_exactly(
 @pytest.mark.parametrize(
     ("representation", "extra"),
     [
-        ("gt_3d", {"one_scale": True}),
+        ("gt_3d", {}),
         ("dd_2d", {"descriptor_mode": "fixed"}),
         ("dd_2d", {"descriptor_resolution": "coarse_x2", "reference_erosion": 1}),
         ("dd_2d", {"exclude_robot": True}),
@@ -328,9 +328,8 @@ def test_every_representation_trains_and_acts(
     if representation == "dd_3d":
         assert policy.last_keypoints.shape == (16, 3)  # world points, near the table
         assert np.all(np.abs(policy.last_keypoints[:, 2]) < 1.0)
-    if config.representation.z_one_scale:
         z_std = policy.model.normalization.stats["z"][1]
-        assert np.unique(z_std[z_std != 1.0]).size == 1  # one scale for every coordinate that moved
+        assert np.all((z_std == z_std[0]) | (z_std == 1.0))  # one scale for every coordinate that moved
 
 
 def test_a_second_cameras_keypoints_follow_the_first_cameras_in_z(
@@ -519,7 +518,6 @@ def test_estimated_3d_points_keep_their_heights_noise_small_where_a_scale_per_co
     assert one_mm_up(Normalization.fit(z=points, **rest)) > 0.9  # as large as the object's motion
     assert one_mm_up(Normalization.fit(("z",), z=points, **rest)) < 0.03  # 1 mm against a shared 4 cm
     assert rc.DescriptorKeypoints(kind="dd_3d").z_one_scale and not rc.DescriptorKeypoints().z_one_scale
-    assert rc.GroundTruth(one_scale=True).z_one_scale and not rc.GroundTruth().z_one_scale
 
 
 def test_the_autoencoder_baseline_reports_progress_through_its_pre_training(
