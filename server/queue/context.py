@@ -217,14 +217,17 @@ class JobContext:
     @contextmanager
     def queue_jobs(self) -> Iterator[Callable[[str, dict[str, Any], list[int]], int]]:
         """Queue further jobs, all in one transaction (all of them or none): yields `submit(kind, config,
-        depends_on) -> job id`, checked like any submission against the worker's catalogue."""
+        depends_on) -> job id`, checked like any submission against the worker's catalogue. They take this job's
+        priority (an evaluation queued first runs its shards first)."""
         if self.catalogue is None:
             raise RuntimeError("this job context has no catalogue to queue jobs from")
         catalogue = self.catalogue
         with self.db.write() as session:
+            parent = session.get(Job, self.job_id)
+            priority = parent.priority if parent is not None else 0
 
             def submit(kind: str, config: dict[str, Any], depends_on: list[int]) -> int:
-                body = JobCreate(kind=kind, config=config, depends_on=depends_on)
+                body = JobCreate(kind=kind, config=config, depends_on=depends_on, priority=priority)
                 return job_service.submit(session, body, catalogue).id
 
             yield submit

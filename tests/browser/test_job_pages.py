@@ -97,8 +97,9 @@ def test_the_config_shows_the_presets_values_and_marks_what_differs(
 def test_an_evaluate_job_reads_as_its_shards_until_the_summary_is_done(
     evaluated_server: EvaluatedServer, page: Page, screenshot_dir: Path
 ) -> None:
-    """One worker; long `count` jobs of higher priority than the shards hold them queued, then hold the second
-    shard while the first is done, so each state is on screen for as long as the test needs it."""
+    """One worker; long `count` jobs hold the shards queued (queued before them at the evaluation's priority, which
+    its shards take), then the second shard while the first is done (at a higher one), so each state is on screen
+    for as long as the test needs it."""
     base = evaluated_server.server.base
     jobs = httpx.get(f"{base}/api/v1/jobs", params={"kind": "train_policy"}, timeout=10).json()["data"]
     policy_job = int(jobs[0]["id"])
@@ -108,7 +109,7 @@ def test_an_evaluate_job_reads_as_its_shards_until_the_summary_is_done(
     first_gate = _submit(base, "count", hold)
     _wait_status(base, first_gate, "running")
     evaluate = _submit(base, "evaluate", {"policy_job_id": policy_job, "rollouts": 2, "shards": 2}, priority=10)
-    second_gate = _submit(base, "count", hold, priority=5)
+    second_gate = _submit(base, "count", hold, priority=10)  # after the evaluation, before its shards
     httpx.post(f"{base}/api/v1/jobs/{first_gate}/cancel", timeout=10)
     _wait_status(base, evaluate, "succeeded")  # its own part: the evaluation row and the queued jobs
 
@@ -124,7 +125,7 @@ def test_an_evaluate_job_reads_as_its_shards_until_the_summary_is_done(
     shards = _job(base, evaluate)["result"]["shard_job_ids"]  # type: ignore[index]
     httpx.post(f"{base}/api/v1/jobs/{second_gate}/cancel", timeout=10)
     _wait_status(base, shards[0], "running")
-    third_gate = _submit(base, "count", hold, priority=5)  # taken before the second shard once the first is done
+    third_gate = _submit(base, "count", hold, priority=11)  # taken before the second shard once the first is done
     _wait_status(base, shards[0], "succeeded")
     page.goto(base + f"/#/jobs/{evaluate}")
     expect(state).to_have_attribute("data-state", "running", timeout=60_000)

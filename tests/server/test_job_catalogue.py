@@ -65,13 +65,13 @@ def test_an_app_and_a_worker_run_the_kinds_of_the_catalogue_they_are_handed(sett
         assert refused.status_code == 422 and "unknown job kind 'echo'" in refused.text
     with TestClient(create_app(settings, catalogue=CATALOGUE)) as client:
         db: Database = client.app.state.db  # type: ignore[attr-defined]
-        job = client.post("/api/v1/jobs", json={"kind": "echo", "config": {"word": "ab"}}).json()
+        job = client.post("/api/v1/jobs", json={"kind": "echo", "config": {"word": "ab"}, "priority": 7}).json()
         assert Worker(settings, db, CATALOGUE).run_one(job["id"])
         done = client.get(f"/api/v1/jobs/{job['id']}").json()
         assert done["status"] == "succeeded" and done["result"] == {"echoed": "abab"}
-        # The handler queued a child through its context, checked against the same catalogue.
+        # The handler queued a child through its context, checked against the same catalogue, at its own priority.
         children = client.get("/api/v1/jobs", params={"kind": "count"}).json()["data"]
-        assert [c["depends_on"] for c in children] == [[job["id"]]]
+        assert [(c["depends_on"], c["priority"]) for c in children] == [([job["id"]], 7)]
         assert Worker(settings, db, CATALOGUE).run_one(children[0]["id"])
         counted = client.get(f"/api/v1/jobs/{children[0]['id']}").json()
         assert BUILTIN.get("count").parse_result(counted["result"]) == CountResult(counted=1, resumed_from=0)
