@@ -10,10 +10,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from ml.policies.representation_configs import representation_of
+
 TASKS = ("reach_t", "reach_tr", "push_box", "push_plate")
 METHODS = ("gt_3d", "gt_2d", "dd_2d", "dd_3d", "ae", "e2e")
-# Methods that never look at a camera image: their demonstrations need not be rendered.
-IMAGE_FREE = frozenset({"gt_3d"})
+# Methods that never look at a camera image (gt_3d, gt_2d): their demonstrations need not be rendered.
+IMAGE_FREE = frozenset(m for m in METHODS if not representation_of(m).uses_camera_images)
 # The paper (Florence et al., RA-L 2019), "Simulation tasks": push box needs an LSTM (a dynamic expert), an
 # MLP suffices elsewhere.
 PAPER_POLICY = {"push_box": "lstm"}

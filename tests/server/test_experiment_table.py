@@ -118,8 +118,8 @@ def test_an_unknown_task_or_method_is_refused_naming_the_flag() -> None:
     assert et.parse_names(None, et.METHODS, "--methods") == list(et.METHODS)
 
 
-def test_only_gt_3d_records_no_images_and_push_box_trains_an_lstm() -> None:
-    assert et.demos_config("reach_t", ["gt_3d"], "cpu", 50, 0)["render"] is False
+def test_ground_truth_methods_record_no_images_and_push_box_trains_an_lstm() -> None:
+    assert et.demos_config("reach_t", ["gt_3d", "gt_2d"], "cpu", 50, 0)["render"] is False
     assert et.demos_config("reach_t", ["gt_3d", "dd_2d"], "cpu", 50, 0)["render"] is True
     assert et.policy_config("push_box", "gt_3d", "cpu", 0, None, 50, 1, None)["policy"] == "lstm"
     assert et.policy_config("push_plate", "dd_2d", "paper", 0, None, 50, 1, 2)["policy"] == "mlp"
