@@ -139,7 +139,7 @@ def load_policy_episode(
         raise PolicyDataError(f"episode {path} has {len(reader)} frame(s); a demonstration needs at least 2")
     if not ({GT_2D, RGB, DEPTH, MASK} & set(needs)) and camera is None:  # gt_3d: no camera involved
         info = CameraSpec(NO_CAMERA, np.eye(3), np.eye(4), 0, 0)
-        cam = NO_CAMERA
+        cam, recorded = NO_CAMERA, (0, 0)
     else:
         cam = policy_camera(reader, camera, images=bool({RGB, DEPTH, MASK} & set(needs)))
         geometry = reader.camera_geometry(cam, 0)

@@ -60,11 +60,6 @@ class ExplorerState:
     last: ClickResult | None = None
 
 
-def image_cameras(reader: EpisodeReader) -> list[str]:
-    """The episode's cameras that recorded colour images."""
-    return reader.camera_names()
-
-
 def read_source(reader: EpisodeReader, episode: EpisodeChoice, index: int, camera: str) -> SourceImage:
     """Frame `index` of `camera` in the episode, as a source image."""
     p = f"cameras/{camera}"

@@ -30,7 +30,7 @@ from server.viser_app.explorer_scene import (
     show_heatmaps,
     update_markers,
 )
-from server.viser_app.explorer_state import ClickResult, ExplorerState, TargetRef, image_cameras, read_source
+from server.viser_app.explorer_state import ClickResult, ExplorerState, TargetRef, read_source
 from server.viser_app.gui_input import set_value
 from server.viser_app.image_board import ImageBoard, pixel_to_W
 from sim.episode_reader import EpisodeReader
@@ -191,7 +191,7 @@ class ExplorerView:
                 self.board.clear()
                 return
             reader = EpisodeReader(self.tool.data_dir / choice.store_path)
-            cameras = image_cameras(reader)
+            cameras = reader.camera_names()  # those with images
             if not cameras:
                 st.source = None
                 self.board.clear()
