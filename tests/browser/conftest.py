@@ -7,6 +7,7 @@ not work here. Screenshots go to `test-artifacts/screenshots/` (or `$VMC_TEST_AR
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -159,8 +160,19 @@ def wait_for_jobs(base: str, timeout_s: float, headers: dict[str, str] | None = 
 
 
 @dataclass
+class EvaluatedData:
+    """A stopped server's data folder holding two recorded expert demonstrations, a policy trained on one, and its
+    evaluation."""
+
+    data_dir: Path
+    demo_episode_ids: list[int]
+    evaluation_id: int
+    rollout_episode_ids: list[int]
+
+
+@dataclass
 class EvaluatedServer:
-    """A live server holding two recorded expert demonstrations, a policy trained on one, and its evaluation."""
+    """A live server on a copy of the evaluated data folder, its own for one test module."""
 
     server: LiveServer
     demo_episode_ids: list[int]
@@ -168,10 +180,11 @@ class EvaluatedServer:
     rollout_episode_ids: list[int]
 
 
-@pytest.fixture(scope="module")
-def evaluated_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EvaluatedServer]:
+@pytest.fixture(scope="session")
+def evaluated_data(tmp_path_factory: pytest.TempPathFactory) -> EvaluatedData:
     """Demonstrations -> policy -> evaluation the cheap way, as a user queues them: 2 expert episodes at 160x120,
-    a gt_2d MLP trained for 40 steps on one (the other held out), 2 recorded rollouts (about 30 s of CPU)."""
+    a gt_2d MLP trained for 40 steps on one (the other held out), 2 recorded rollouts (about 30 s of CPU), once for
+    the session."""
     server = start_server(tmp_path_factory.mktemp("evaluated"))
     base = server.base + "/api/v1"
 
@@ -198,6 +211,23 @@ def evaluated_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Evalu
         rollouts = httpx.get(f"{base}/evaluations/{evaluation['id']}/rollouts", timeout=10).json()["data"]
         demos_job = next(j for j in jobs if j["kind"] == "generate_demos")
         demo_ids = [int(i) for i in demos_job["result"]["episode_ids"]]  # type: ignore[index]
-        yield EvaluatedServer(server, demo_ids, int(evaluation["id"]), [r["episode_id"] for r in rollouts])
+    finally:
+        stop_server(server)
+    return EvaluatedData(server.data_dir, demo_ids, int(evaluation["id"]), [r["episode_id"] for r in rollouts])
+
+
+@pytest.fixture(scope="module")
+def evaluated_server(
+    evaluated_data: EvaluatedData, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[EvaluatedServer]:
+    """`vmc serve` on a copy of the evaluated data folder (database, store and installation marker move together,
+    as a user moves an installation): each module starts from the same state, whatever another one changed."""
+    cwd = tmp_path_factory.mktemp("evaluated_copy")
+    shutil.copytree(evaluated_data.data_dir, cwd / "data")
+    server = start_server(cwd)
+    try:
+        yield EvaluatedServer(
+            server, evaluated_data.demo_episode_ids, evaluated_data.evaluation_id, evaluated_data.rollout_episode_ids
+        )
     finally:
         stop_server(server)
