@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from sim.episodes import run_episode
-from sim.experts import expert_for
+from sim.expert_gains import Visit, VisitRecorder
+from sim.experts import Controller, expert_for
 from sim.scenario import Scenario
 from sim.simulation import StationSim
 from sim.task_runtime import ObjectConfig, configurations
@@ -24,11 +25,16 @@ class ExpertRollout:
     pushes: int
 
 
-def expert_as_policy(scenario: Scenario, seed: int, count: int) -> list[ExpertRollout]:
-    """Test configuration i (and its pushes) from seed + i, as `evaluate` draws them; rendering off."""
+def expert_as_policy(
+    scenario: Scenario, seed: int, count: int, visits: list[Visit] | None = None, every: int = 5
+) -> list[ExpertRollout]:
+    """Test configuration i (and its pushes) from seed + i, as `evaluate` draws them; rendering off. With `visits`,
+    every `every`-th state the expert acts on is appended to it (`sim.expert_gains`)."""
     scenario = scenario.model_copy(update={"render": False})
     sim = StationSim(scenario)
-    expert = expert_for(scenario.task, scenario.object_nominal_W)
+    expert: Controller = expert_for(scenario.task, scenario.object_nominal_W)
+    if visits is not None:
+        expert = VisitRecorder(expert, every, visits)
     results = []
     try:
         for i, config in enumerate(configurations(scenario.task, "test", seed, count)):

@@ -43,7 +43,10 @@ def register(sub: Any) -> None:
     group = add_group(sub, "demos", "scripted-expert demonstrations")
     p = add_verb(group, "generate", cmd_demos_generate, "record expert demonstrations (episode i from seed + i)")
     add_model_flags(p, GenerateDemosConfig, DEMOS_FLAGS, {"resolution": ("WIDTH", "HEIGHT")})
-    check_help = "run the expert as a policy is evaluated (test configurations, never stopped, pushed throughout)"
+    check_help = (
+        "run the expert as a policy is evaluated (test configurations, never stopped, pushed throughout); "
+        "reports its success and its setpoint gain (how sharply it answers the state: sim/expert_gains.py)"
+    )
     p = add_verb(group, "check-expert", cmd_demos_check_expert, check_help)
     add_model_flags(p, GenerateDemosConfig, {"task": None})
     add_model_flags(p, EvaluateConfig, {"rollouts": None, "seed": None, "disturbances": None})

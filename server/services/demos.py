@@ -170,13 +170,18 @@ def _episode_row(
 
 def check_expert(db: Database, task: str, rollouts: int, seed: int, disturbances: bool | None) -> dict[str, Any]:
     """The expert on test configurations i = 0..rollouts-1 (from seed + i), run as a policy is evaluated: its
-    success with a 95 % interval and each failure's errors."""
+    success with a 95 % interval, each failure's errors, and how sharply its setpoint answers the states it visits
+    (`sim.expert_gains`: what a cloned policy has to reproduce)."""
+    from dataclasses import asdict
+
     from ml.evaluation.intervals import wilson_interval
     from sim.expert_check import expert_as_policy
+    from sim.expert_gains import Visit, setpoint_gains
 
     config = GenerateDemosConfig(task=task, episodes=rollouts, disturbances=disturbances, render=False)
     scenario = task_scenario(db, config)
-    results = expert_as_policy(scenario, seed, rollouts)
+    visits: list[Visit] = []
+    results = expert_as_policy(scenario, seed, rollouts, visits)
     successes = sum(r.success for r in results)
     return {
         "task": task,
@@ -193,4 +198,5 @@ def check_expert(db: Database, task: str, rollouts: int, seed: int, disturbances
             for r in results
             if not r.success
         ],
+        "setpoint_gain": asdict(setpoint_gains(visits, scenario.controller, seed)),
     }

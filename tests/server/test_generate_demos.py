@@ -116,3 +116,6 @@ def test_vmc_demos_check_expert_reports_the_expert_on_the_test_configurations(se
     assert report["task"] == "reach_t" and report["method"] == "expert" and report["seed"] == 1000
     assert (report["rollouts"], report["successes"], report["failed"]) == (2, 2, [])
     assert report["ci95"][0] < 1.0 == report["ci95"][1]
+    gain = report["setpoint_gain"]  # the reach expert's setpoint is fixed to the box: it moves as the box does
+    assert gain["states"] > 0 and gain["step_m"] == 0.0005
+    assert abs(gain["object_median"] - 1.0) < 0.05 and gain["object_share_over_2"] == 0.0
