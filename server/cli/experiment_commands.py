@@ -99,10 +99,11 @@ def _table1_command(args: argparse.Namespace, tasks: list[str], methods: list[st
         f"--preset {args.preset}",
         f"--seeds {args.seeds}",
         f"--rollouts {args.rollouts}",
-        f"--demos {args.demos}",
         f"--demo-seed {args.demo_seed}",
         f"--test-seed {args.test_seed}",
     ]
+    if args.demos is not None:
+        parts.append(f"--demos {args.demos}")
     if args.steps is not None:
         parts.append(f"--steps {args.steps}")
     return " ".join(parts)
@@ -209,9 +210,9 @@ def register(sub: Any) -> None:
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
     p.add_argument("--seeds", type=int, default=1, help="policy seeds per cell (demo seed .. demo seed + N - 1)")
     p.add_argument("--rollouts", type=int, default=50, help="test configurations per policy")
-    p.add_argument("--demos", type=int, default=50, help="demonstrations per task")
+    p.add_argument("--demos", type=int, help="demonstrations per task (default: the task's recipe, 50; push_plate 600)")
     p.add_argument("--demo-seed", type=int, default=0, help="demonstration i uses demo seed + i")
     p.add_argument("--test-seed", type=int, default=1000, help="test configuration i uses test seed + i")
-    p.add_argument("--steps", type=int, help="policy training steps (default: the preset's)")
+    p.add_argument("--steps", type=int, help="policy training steps (default: the task's recipe or the preset's)")
     p.add_argument("--shards", type=int, help="parallel rollout jobs per evaluation (default: VMC_WORKERS)")
     p.add_argument("--results", help="results page to write (default docs/results/<date>-table1.md)")

@@ -23,6 +23,35 @@ DEFAULT_POLICY = "mlp"
 # The held-out loss keeps two demonstrations out of training; a run on fewer keeps at least one for training.
 HELD_OUT = 2
 
+
+@dataclass(frozen=True)
+class TaskRecipe:
+    """How a task's cells record and train by default: the settings its ground-truth gate was met with
+    (docs/results/2026-12-18-push-tasks-imitable.md, 2026-12-24-push-plate-resting-expert-600-demonstrations.md).
+    `cpu_policy` applies over the cpu preset only; the paper preset keeps the paper's schedules."""
+
+    demos: int = 50
+    to_time_limit: bool = False  # record each demonstration to the time limit, not only until the expert is done
+    held_out: int = HELD_OUT
+    cpu_policy: Mapping[str, Any] = field(default_factory=dict)
+
+
+RECIPES: dict[str, TaskRecipe] = {
+    "push_box": TaskRecipe(cpu_policy={"steps": 30_000, "lr_decay_every": 10_000}),
+    "push_plate": TaskRecipe(
+        demos=600,
+        to_time_limit=True,
+        held_out=30,
+        cpu_policy={"mlp_hidden": 512, "mlp_dropout": 0.0, "steps": 75_000, "lr_decay_every": 15_000},
+    ),
+}
+
+
+def recipe(task: str) -> TaskRecipe:
+    """`task`'s recipe (the defaults: 50 demonstrations until done, the preset's policy settings)."""
+    return RECIPES.get(task, TaskRecipe())
+
+
 # Florence et al. 2019 (RA-L), Table I (success %, simulation); None where the paper reports no number.
 PAPER_TABLE1: dict[str, dict[str, float | None]] = {
     "gt_3d": {"reach_t": 100.0, "reach_tr": 100.0, "push_box": 100.0, "push_plate": 90.5},
@@ -66,12 +95,16 @@ def policy_kind(task: str) -> str:
     return PAPER_POLICY.get(task, DEFAULT_POLICY)
 
 
-def demos_config(task: str, methods: Sequence[str], preset: str, demos: int, demo_seed: int) -> dict[str, Any]:
-    """The task's generate_demos config: rendered only when some method looks at images."""
+def demos_config(task: str, methods: Sequence[str], preset: str, demos: int | None, demo_seed: int) -> dict[str, Any]:
+    """The task's generate_demos config (`demos` None: its recipe's count): rendered only when some method looks at
+    images."""
     from sim.scenario import POLICY_RESOLUTION
 
     render = any(m not in IMAGE_FREE for m in methods)
-    config: dict[str, Any] = {"task": task, "episodes": demos, "split": "train", "seed": demo_seed, "render": render}
+    episodes = recipe(task).demos if demos is None else demos
+    config: dict[str, Any] = {"task": task, "episodes": episodes, "split": "train", "seed": demo_seed, "render": render}
+    if recipe(task).to_time_limit:
+        config["to_time_limit"] = True
     if render and preset == "cpu":
         config["resolution"] = list(POLICY_RESOLUTION)  # the cpu presets' image size
     return config
@@ -88,11 +121,13 @@ def policy_config(
     preset: str,
     seed: int,
     steps: int | None,
-    demos: int,
+    demos: int | None,
     demos_job_id: int,
     descriptor_job_id: int | None,
 ) -> dict[str, Any]:
-    """One cell's train_policy config with the paper's policy type for the task."""
+    """One cell's train_policy config with the paper's policy type and the task's recipe (`steps` over it)."""
+    cooked = recipe(task)
+    episodes = cooked.demos if demos is None else demos
     config: dict[str, Any] = {
         "task": task,
         "representation": method,
@@ -100,7 +135,8 @@ def policy_config(
         "preset": preset,
         "seed": seed,
         "demos_job_id": demos_job_id,
-        "held_out_episodes": max(0, min(HELD_OUT, demos - 1)),
+        "held_out_episodes": max(0, min(cooked.held_out, episodes - 1)),
+        **(cooked.cpu_policy if preset == "cpu" else {}),
     }
     if steps is not None:
         config["steps"] = steps

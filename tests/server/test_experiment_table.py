@@ -125,6 +125,30 @@ def test_ground_truth_methods_record_no_images_and_push_box_trains_an_lstm() -> 
     assert et.policy_config("push_plate", "dd_2d", "paper", 0, None, 50, 1, 2)["policy"] == "mlp"
 
 
+def test_each_task_trains_by_default_as_its_ground_truth_gate_was_met() -> None:
+    """push_plate: 600 demonstrations to the time limit, 30 held out, a 2 x 512 MLP for 75k steps; push_box: the
+    LSTM for 30k steps. Flags given win; the paper preset keeps the paper's schedules."""
+    from ml.policies.config import PolicyTrainingConfig
+
+    plate = et.demos_config("push_plate", ["gt_3d"], "cpu", None, 0)
+    assert (plate["episodes"], plate["to_time_limit"]) == (600, True)
+    assert et.demos_config("push_plate", ["gt_3d"], "cpu", 20, 0)["episodes"] == 20
+    assert "to_time_limit" not in et.demos_config("reach_t", ["gt_3d"], "cpu", None, 0)
+    trained = PolicyTrainingConfig.model_validate(
+        et.policy_config("push_plate", "gt_3d", "cpu", 0, None, None, 1, None)
+    )
+    assert (trained.steps, trained.lr_decay_every, trained.held_out_episodes) == (75_000, 15_000, 30)
+    assert (trained.mlp_hidden, trained.mlp_dropout) == (512, 0.0)
+    assert et.policy_config("push_plate", "gt_3d", "cpu", 0, 5000, 10, 1, None)["held_out_episodes"] == 9
+    assert et.policy_config("push_plate", "gt_3d", "cpu", 0, 5000, None, 1, None)["steps"] == 5000
+    box = PolicyTrainingConfig.model_validate(et.policy_config("push_box", "dd_2d", "cpu", 0, None, None, 1, 2))
+    assert (box.policy, box.steps, box.lr_decay_every, box.held_out_episodes) == ("lstm", 30_000, 10_000, 2)
+    paper = PolicyTrainingConfig.model_validate(
+        et.policy_config("push_plate", "gt_3d", "paper", 0, None, None, 1, None)
+    )
+    assert paper.steps == 75_000 and paper.lr_decay_every == 10_000
+
+
 @SQLITE
 def test_a_failed_job_is_queued_again_and_a_finished_one_reused(db: Database) -> None:
     demos = _job(db, "generate_demos", JobStatus.succeeded, {"episodes": 2})
