@@ -26,11 +26,10 @@ from server.queue import leases
 from server.settings import Settings
 
 
-def _drain(url: str, worker_id: str, start_at: float, out: Any) -> None:
+def _drain(url: str, worker_id: str, start: Any, out: Any) -> None:
     db = Database.from_url(url)
     latencies: list[float] = []
-    while time.time() < start_at:
-        time.sleep(0.001)
+    start.wait()  # every worker imported and connected: they begin together
     began = time.perf_counter()
     while True:
         t0 = time.perf_counter()
@@ -49,9 +48,8 @@ def _run(url: str, jobs: int, workers: int) -> dict[str, Any]:
         s.execute(text("DELETE FROM jobs"))
         s.execute(insert(Job), [{"kind": "count", "config": {"steps": 0}, "message": "queued"}] * jobs)
     ctx = mp.get_context("spawn")
-    out = ctx.Queue()
-    start_at = time.time() + 2.0
-    procs = [ctx.Process(target=_drain, args=(url, f"bench-{i}", start_at, out)) for i in range(workers)]
+    out, start = ctx.Queue(), ctx.Barrier(workers, timeout=600)
+    procs = [ctx.Process(target=_drain, args=(url, f"bench-{i}", start, out)) for i in range(workers)]
     for p in procs:
         p.start()
     results = [out.get(timeout=600) for _ in procs]
