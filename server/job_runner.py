@@ -19,6 +19,7 @@ from server.settings import Settings
 
 FINISHED = (JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled)
 POLL_S = 1.0
+STOPPED = "stopped by a signal: the job that was running was given back to the queue; the same command resumes"
 
 
 def descendants(db: Database, roots: list[int]) -> list[int]:
@@ -55,7 +56,9 @@ def run_tree(
     helpers: int = 0,
     on_progress: Callable[[int, str, float, str | None], None] | None = None,
 ) -> dict[int, Job]:
-    """Run `roots` and their descendants to the end; returns every job of the tree by id (detached rows)."""
+    """Run `roots` and their descendants to the end; returns every job of the tree by id (detached rows). SIGTERM
+    or SIGINT stop it: the running job checkpoints and is released, nothing more is claimed, and it exits with
+    `STOPPED` (SystemExit)."""
     from server.jobs.catalogue import BUILTIN
     from server.queue import leases
     from server.queue.worker import Worker
@@ -77,6 +80,8 @@ def run_tree(
         pool.start()
     try:
         while True:
+            if worker.stopping:
+                raise SystemExit(STOPPED)
             tree = descendants(db, roots)
             with db.read() as s:
                 jobs = {j.id: j for j in s.scalars(select(Job).where(Job.id.in_(tree)))}

@@ -88,6 +88,11 @@ class Worker:
         if self._current is not None:
             self._current.request_stop(StopReason.shutdown)
 
+    @property
+    def stopping(self) -> bool:
+        """Whether a signal or `stop` asked this worker to stop."""
+        return self._stopping.is_set()
+
     def parent_gone(self) -> bool:
         """Whether the `vmc serve` that started this worker has exited (its orphans are adopted by another pid)."""
         return self.parent_pid is not None and os.getppid() != self.parent_pid
@@ -127,7 +132,10 @@ class Worker:
             self.close()
 
     def run_one(self, job_id: int | None = None) -> bool:
-        """Claim and run one job (or only `job_id`); False when there was nothing runnable."""
+        """Claim and run one job (or only `job_id`); False when there was nothing runnable or the worker is
+        stopping (it claims nothing more)."""
+        if self._stopping.is_set():
+            return False
         if not self._registered:
             self.register()
         claimed = leases.claim_next(

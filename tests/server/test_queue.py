@@ -128,3 +128,44 @@ def test_a_command_line_run_takes_over_a_job_of_its_tree_whose_worker_died(db: D
         signal.alarm(0)
         signal.signal(signal.SIGALRM, previous)
     assert done[job].status is JobStatus.succeeded and done[job].attempts == 2
+
+
+def test_a_command_line_run_stopped_by_sigterm_gives_its_job_back_and_claims_nothing_more(
+    db: Database, settings: Settings
+) -> None:
+    """SIGTERM to `vmc experiment table1` (or any verb that runs jobs here): the running job is released, the
+    jobs after it stay queued for the same command to resume, and the command exits instead of claiming on."""
+    import os
+
+    import pytest
+
+    from server.job_runner import STOPPED, run_tree
+
+    first = submit(db, config={"steps": 100000, "step_seconds": 0.01})
+    with db.write() as s:
+        second = jobs.submit(s, JobCreate(kind="count", config={"steps": 1}, depends_on=[first]), BUILTIN).id
+
+    def terminate_once_running() -> None:
+        wait_for(lambda: status_of(db, first).progress > 0)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    def went_on(_signum: int, _frame: object) -> None:
+        raise AssertionError("the run went on claiming after SIGTERM")
+
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGALRM)}
+    signal.signal(signal.SIGALRM, went_on)
+    signal.alarm(60)
+    killer = threading.Thread(target=terminate_once_running)
+    killer.start()
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            run_tree(settings, db, [first])
+    finally:
+        signal.alarm(0)
+        killer.join(timeout=60)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    assert str(stopped.value) == STOPPED
+    job = status_of(db, first)
+    assert job.status is JobStatus.queued and job.attempts == 0 and job.worker_id is None
+    assert status_of(db, second).status is JobStatus.queued
