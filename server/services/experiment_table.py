@@ -34,10 +34,16 @@ class TaskRecipe:
     to_time_limit: bool = False  # record each demonstration to the time limit, not only until the expert is done
     held_out: int = HELD_OUT
     cpu_policy: Mapping[str, Any] = field(default_factory=dict)
+    cpu_descriptor_keypoints: Mapping[str, Any] = field(default_factory=dict)  # over dd_2d / dd_3d's fields
 
 
 RECIPES: dict[str, TaskRecipe] = {
-    "push_box": TaskRecipe(cpu_policy={"steps": 30_000, "lr_decay_every": 10_000}),
+    # The LSTM unrolls 50-frame windows: optimizing the descriptor set through them ran at 0.4 steps/s on this
+    # 2-core CPU (30k steps: about a day), a fixed set's keypoints are computed once per frame (76 steps/s);
+    # dd_2d with the fixed set 94 % (docs/results/2026-12-24-table1-push-box.md).
+    "push_box": TaskRecipe(
+        cpu_policy={"steps": 30_000, "lr_decay_every": 10_000}, cpu_descriptor_keypoints={"descriptor_mode": "fixed"}
+    ),
     "push_plate": TaskRecipe(
         demos=600,
         to_time_limit=True,
@@ -142,6 +148,10 @@ def policy_config(
         config["steps"] = steps
     if needs_descriptors(method):
         config["descriptor_job_id"] = descriptor_job_id
+        if preset == "cpu" and cooked.cpu_descriptor_keypoints:
+            del config["descriptor_job_id"]  # the nested form holds it
+            rep = {"kind": method, "descriptor_job_id": descriptor_job_id, **cooked.cpu_descriptor_keypoints}
+            config["representation"] = rep
     return config
 
 
