@@ -114,7 +114,6 @@ def _descriptor_keypoints(
         net=net if rep.descriptor_mode == "dense" else None,
         resolution=rep.descriptor_resolution,
         exclude_robot=bool(rep.exclude_robot),  # None in policies saved before the option
-        window=rep.keypoint_window,
     )
 
 

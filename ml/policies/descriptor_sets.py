@@ -71,10 +71,7 @@ def keypoint_tracking(
     points = reference_points(reference.path, reference.camera.name, uv, frame)
     assert rep.eta is not None, "a resolved config"
     measure = tracking_errors_m if rep.three_d else tracking_errors_px
-    window = rep.keypoint_window
-    errors = [
-        measure(e.path, e.des, d_set, rep.eta, points, e.robot, window) for e in data.episodes if e.des is not None
-    ]
+    errors = [measure(e.path, e.des, d_set, rep.eta, points, e.robot) for e in data.episodes if e.des is not None]
     return tracking_summary_3d(errors) if rep.three_d else tracking_summary(errors, points.image_hw[1])
 
 

@@ -65,19 +65,17 @@ def tracking_errors_px(
     eta: float,
     reference: ReferencePoints,
     excluded: np.ndarray | None = None,
-    window: int | None = None,
 ) -> np.ndarray:
     """(T, P) distances in recorded image pixels between each DD keypoint and where its object point is.
 
-    `excluded` (T, h, w) bool: cells of `des` left out of the softmax (the robot's); `window`: the expectation's
-    window round each kernel's peak (`ml.policies.keypoints.spatial_expectation_2d`).
+    `excluded` (T, h, w) bool: cells of `des` left out of the softmax (the robot's).
     """
     reader = EpisodeReader(path)
     X_WO = reader.array("ground_truth/X_WO").astype(np.float64)
     left_out = None if excluded is None else torch.from_numpy(np.asarray(excluded, bool))
     with torch.no_grad():
         des_t = torch.from_numpy(np.asarray(des, np.float32))
-        keypoints = spatial_expectation_2d(des_t, descriptors.float(), eta, left_out, window)
+        keypoints = spatial_expectation_2d(des_t, descriptors.float(), eta, left_out)
     keypoints_px = map_to_image(keypoints.numpy(), (int(des.shape[-2]), int(des.shape[-1])), reference.image_hw)
     errors = np.empty(keypoints_px.shape[:2])
     for t in range(len(des)):
@@ -94,10 +92,9 @@ def tracking_errors_m(
     eta: float,
     reference: ReferencePoints,
     excluded: np.ndarray | None = None,
-    window: int | None = None,
 ) -> np.ndarray:
     """(T, P) distances in metres between each DD-3D keypoint (through the recorded depth at the cells of `des`)
-    and its object point in the world. `excluded` and `window` as in `tracking_errors_px`."""
+    and its object point in the world. `excluded` as in `tracking_errors_px`."""
     reader = EpisodeReader(path)
     X_WO = reader.array("ground_truth/X_WO").astype(np.float64)
     depth = torch.from_numpy(reader.array(f"cameras/{reference.camera}/depth_mm").astype(np.float32) / 1000.0)
@@ -109,9 +106,7 @@ def tracking_errors_m(
     with torch.no_grad():
         des_t = torch.from_numpy(np.asarray(des, np.float32))
         depth_cells = resize_depth_nearest(depth, hw)
-        keypoints_W = spatial_expectation_3d(
-            des_t, descriptors.float(), eta, depth_cells, K, X_WC, left_out, window
-        ).numpy()
+        keypoints_W = spatial_expectation_3d(des_t, descriptors.float(), eta, depth_cells, K, X_WC, left_out).numpy()
     points_O = np.c_[reference.points_O, np.ones(len(reference.points_O))]
     points_W = np.einsum("tij,pj->tpi", X_WO, points_O)[..., :3]
     return np.asarray(np.linalg.norm(keypoints_W - points_W, axis=-1))

@@ -57,35 +57,15 @@ def _keep_out(logits: Tensor, excluded: Tensor | None) -> Tensor:
     return logits.masked_fill(out, float("-inf"))
 
 
-def _near_peak(logits: Tensor, hw: tuple[int, int], window: int | None) -> Tensor:
-    """`logits` (B, P, N) of (h, w) images with every pixel more than `window` rows or columns away from its row's
-    peak set to -inf (`window` None: all kept). A softmax over the whole map lets far matches of similar
-    descriptors (elsewhere on the object, on the table) pull the expectation towards them; one over a window round
-    the peak does not. The peak's choice passes no gradient; the weights inside the window do."""
-    if window is None:
-        return logits
-    h, w = hw
-    peak = logits.argmax(dim=-1, keepdim=True)  # (B, P, 1)
-    u, v = _pixel_grid(h, w, logits)
-    near = ((u - (peak % w).to(u)).abs() <= window) & ((v - (peak // w).to(v)).abs() <= window)
-    return logits.masked_fill(~near, float("-inf"))
-
-
 def spatial_expectation_2d(
-    des: Tensor,
-    descriptors: Tensor,
-    eta: float | Tensor,
-    excluded: Tensor | None = None,
-    window: int | None = None,
+    des: Tensor, descriptors: Tensor, eta: float | Tensor, excluded: Tensor | None = None
 ) -> Tensor:
     """2D keypoints: expected (u, v) under softmax(-||f(u, v) - d_i||^2 / eta). -> (B, P, 2)
 
-    Pixels of `excluded` (B, H, W) bool are left out of the softmax (the robot's, say); with `window` only the
-    pixels within that many rows and columns of each kernel's peak count (`_near_peak`).
+    Pixels of `excluded` (B, H, W) bool are left out of the softmax (the robot's, say).
     """
     h, w = des.shape[-2:]
-    logits = _near_peak(_keep_out(descriptor_logits(des, descriptors, eta), excluded), (h, w), window)
-    weights = torch.softmax(logits, dim=-1)  # (B, P, N)
+    weights = torch.softmax(_keep_out(descriptor_logits(des, descriptors, eta), excluded), dim=-1)  # (B, P, N)
     u, v = _pixel_grid(h, w, weights)
     return torch.stack([weights @ u, weights @ v], dim=-1)
 
@@ -108,23 +88,19 @@ def spatial_expectation_3d(
     K: Tensor,
     X_WC: Tensor | None = None,
     excluded: Tensor | None = None,
-    window: int | None = None,
 ) -> Tensor:
     """3D keypoints: expected back-projected point under the descriptor softmax. -> (B, P, 3)
 
     depth_m (B, H, W) in metres at the descriptor image's resolution, K (B, 3, 3) or (3, 3) its intrinsics. Pixels
     with no depth (<= 0 or not finite) and those of `excluded` (B, H, W) bool are left out of the softmax. Points
     are in the camera frame, or in the world frame when the camera pose X_WC (B, 4, 4) or (4, 4) is given. A
-    keypoint whose image has no depth at all comes out as the camera origin. `window` as in `spatial_expectation_2d`,
-    round the peak among the pixels with depth.
+    keypoint whose image has no depth at all comes out as the camera origin.
     """
     b, _, h, w = des.shape
     if depth_m.shape != (b, h, w):
         raise ValueError(f"depth {tuple(depth_m.shape)} must be (B, H, W) = {(b, h, w)} like the descriptors")
     logits = _keep_out(descriptor_logits(des, descriptors, eta), excluded)  # (B, P, N)
     valid = (torch.isfinite(depth_m) & (depth_m > 0)).reshape(b, 1, -1)
-    if window is not None:
-        logits = _near_peak(logits.masked_fill(~valid, float("-inf")), (h, w), window)
     depth = torch.where(valid.reshape(b, h, w), depth_m, torch.zeros_like(depth_m))
     # A softmax restricted to the valid pixels; an image with none gives all-zero weights instead of NaN.
     shift = logits.masked_fill(~valid, float("-inf")).amax(dim=-1, keepdim=True)

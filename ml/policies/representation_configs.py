@@ -131,13 +131,6 @@ class DescriptorKeypoints(RepresentationConfig):
         description="Frame of the first training episode the descriptor set is sampled from (-1: the last).",
     )
     eta: float | None = Field(default=None, gt=0, description="Kernel width of the correspondence softmax.")
-    keypoint_window: int | None = Field(
-        default=None,
-        ge=0,
-        le=64,
-        description="Take each keypoint's expectation over the cells within this many rows and columns of its "
-        "kernel's peak (None: over the whole map).",
-    )
     exclude_robot: bool | None = Field(
         default=None,
         description="Leave the cells that see the robot (from depth and the hand pose) out of the correspondence "
@@ -191,8 +184,6 @@ class DescriptorKeypoints(RepresentationConfig):
     @property
     def method_name(self) -> str:
         name = self.kind if self.descriptor_mode == "optimize" else f"{self.kind}[{self.descriptor_mode}]"
-        if self.keypoint_window is not None:
-            name += f"[window-{self.keypoint_window}]"
         return name if self.second_camera is None else f"{name}[2-cameras]"
 
     def from_preset(self, values: Mapping[str, object]) -> dict[str, object]:

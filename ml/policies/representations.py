@@ -57,7 +57,7 @@ class DescriptorKeypoints(nn.Module):
     descriptor images come precomputed in the batch's `des`), `dense` (the network trained too: the batch brings
     `rgb` and the network runs here). Keypoints come from the stride-8 map (`coarse`) or from the map upsampled to
     the image (`image`). With `exclude_robot` the cells that see the robot (the batch's `robot`) are left out of
-    the softmax; with `window` each expectation is taken round its kernel's peak (`keypoints._near_peak`).
+    the softmax.
     """
 
     def __init__(
@@ -72,10 +72,9 @@ class DescriptorKeypoints(nn.Module):
         net: DenseDescriptorNet | None = None,
         resolution: str = "coarse",
         exclude_robot: bool = False,
-        window: int | None = None,
     ) -> None:
         super().__init__()
-        self.resolution, self.window = resolution, window
+        self.resolution = resolution
         if exclude_robot and mode == "dense":
             raise ValueError("exclude_robot needs precomputed descriptor images (a fixed or optimized set)")
         self.exclude_robot = exclude_robot
@@ -113,10 +112,10 @@ class DescriptorKeypoints(nn.Module):
         with full_precision(des):
             des = des.float()
             if not self.three_d:
-                return _to_unit(spatial_expectation_2d(des, self.descriptors, self.eta, excluded, self.window), hw)
+                return _to_unit(spatial_expectation_2d(des, self.descriptors, self.eta, excluded), hw)
             depth = resize_depth_nearest(batch[DEPTH], hw)
             K = rescale_intrinsics(self.K, self.image_hw, hw)
-            return spatial_expectation_3d(des, self.descriptors, self.eta, depth, K, self.X_WC, excluded, self.window)
+            return spatial_expectation_3d(des, self.descriptors, self.eta, depth, K, self.X_WC, excluded)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         return self.keypoints(batch).flatten(1)

@@ -114,28 +114,6 @@ def test_excluded_pixels_are_left_out_of_the_softmax() -> None:
         spatial_expectation_2d(des, descriptors, 0.001, excluded[:1])
 
 
-def test_a_window_round_the_peak_keeps_a_far_match_from_pulling_the_keypoint() -> None:
-    """A second, weaker match far from the best one drags the whole-map expectation towards it; within a window
-    of 1 cell round the peak the keypoint stays at the peak's neighbourhood's expectation, in 2D and 3D, and the
-    descriptor set still gets gradients."""
-    des, descriptors = _with_minimum_at([(3, 4)])
-    des[0, :, 4, 4] = 0.2  # a near neighbour of the peak, inside the window: pulls u a little to the right
-    des[0, :, 10, 14] = 0.15  # a far match of about the same strength
-    eta = 0.05
-    whole = spatial_expectation_2d(des, descriptors, eta)[0, 0]
-    near = spatial_expectation_2d(des, descriptors, eta, window=1)[0, 0]
-    assert float(whole[0]) > 4.0 and float(whole[1]) > 5.0  # dragged towards (14, 10)
-    w_peak, w_right = 1.0, math.exp(-3 * 0.2**2 / eta)  # the window's weights: the rest are >= sqrt(3) away
-    assert torch.allclose(near, torch.tensor([(3 * w_peak + 4 * w_right) / (w_peak + w_right), 4.0]), atol=1e-3)
-    points = spatial_expectation_3d(des, descriptors, eta, torch.ones(1, H, W), K, window=1)[0, 0]
-    assert torch.allclose(points[:2], torch.tensor([(float(near[0]) - 7.5) / 100, (4 - 5.5) / 90]), atol=1e-4)
-    # A window as large as the image is the whole map.
-    assert torch.allclose(spatial_expectation_2d(des, descriptors, eta, window=W), whole.unsqueeze(0).unsqueeze(0))
-    learnt = descriptors.clone().requires_grad_(True)
-    spatial_expectation_2d(des, learnt + 0.01, eta, window=1).sum().backward()
-    assert learnt.grad is not None and float(learnt.grad.abs().sum()) > 0
-
-
 def test_gradients_reach_the_descriptor_set_and_the_images() -> None:
     gen = torch.Generator().manual_seed(3)
     des = torch.rand(2, D, H, W, generator=gen, requires_grad=True)

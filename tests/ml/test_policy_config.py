@@ -169,7 +169,6 @@ def test_method_names_say_what_sets_a_run_apart() -> None:
     assert method({"descriptor_mode": "fixed", "second_camera": "right"}) == "dd_2d[fixed][2-cameras]/mlp"
     assert method({"representation": "ae", "ae_masked": True, "ae_finetune": True}) == "ae[mask][e2e]/mlp"
     assert method({"representation": "e2e", "noise": {"enabled": False}}) == "e2e[no-noise]/mlp"
-    assert method({"representation": "dd_3d", "keypoint_window": 1}) == "dd_3d[window-1]/mlp"
 
 
 def test_resolve_fills_the_representations_preset_fields_of_a_copy() -> None:

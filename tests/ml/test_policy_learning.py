@@ -297,11 +297,8 @@ def test_an_interrupted_policy_run_resumes_exactly(
         ("gt_3d", {}),
         ("dd_2d", {"descriptor_mode": "fixed"}),
         ("dd_2d", {"descriptor_resolution": "coarse_x2", "reference_erosion": 1}),
-        ("dd_2d", {"exclude_robot": True, "keypoint_window": 1}),
-        (
-            "dd_3d",
-            {"descriptor_mode": "fixed", "descriptor_resolution": "image", "exclude_robot": True, "keypoint_window": 2},
-        ),
+        ("dd_2d", {"exclude_robot": True}),
+        ("dd_3d", {"descriptor_mode": "fixed", "descriptor_resolution": "image", "exclude_robot": True}),
         ("dd_3d", {"descriptor_resolution": "image"}),  # 160x120: the stride-8 map has only 13 cells on the box
         ("dd_2d", {"descriptor_mode": "dense"}),
         ("dd_2d", {"descriptor_mode": "pretrained_channels"}),
