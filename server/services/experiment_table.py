@@ -107,9 +107,10 @@ def demos_config(task: str, methods: Sequence[str], preset: str, demos: int | No
     from sim.scenario import POLICY_RESOLUTION
 
     render = any(m not in IMAGE_FREE for m in methods)
-    episodes = recipe(task).demos if demos is None else demos
+    cooked = recipe(task)
+    episodes = cooked.demos if demos is None else demos
     config: dict[str, Any] = {"task": task, "episodes": episodes, "split": "train", "seed": demo_seed, "render": render}
-    if recipe(task).to_time_limit:
+    if cooked.to_time_limit:
         config["to_time_limit"] = True
     if render and preset == "cpu":
         config["resolution"] = list(POLICY_RESOLUTION)  # the cpu presets' image size
@@ -134,9 +135,12 @@ def policy_config(
     """One cell's train_policy config with the paper's policy type and the task's recipe (`steps` over it)."""
     cooked = recipe(task)
     episodes = cooked.demos if demos is None else demos
+    representation: str | dict[str, Any] = method
+    if needs_descriptors(method) and preset == "cpu" and cooked.cpu_descriptor_keypoints:
+        representation = {"kind": method, **cooked.cpu_descriptor_keypoints}
     config: dict[str, Any] = {
         "task": task,
-        "representation": method,
+        "representation": representation,
         "policy": policy_kind(task),
         "preset": preset,
         "seed": seed,
@@ -147,11 +151,10 @@ def policy_config(
     if steps is not None:
         config["steps"] = steps
     if needs_descriptors(method):
-        config["descriptor_job_id"] = descriptor_job_id
-        if preset == "cpu" and cooked.cpu_descriptor_keypoints:
-            del config["descriptor_job_id"]  # the nested form holds it
-            rep = {"kind": method, "descriptor_job_id": descriptor_job_id, **cooked.cpu_descriptor_keypoints}
-            config["representation"] = rep
+        if isinstance(representation, dict):
+            representation["descriptor_job_id"] = descriptor_job_id  # the nested form holds its own fields
+        else:
+            config["descriptor_job_id"] = descriptor_job_id
     return config
 
 

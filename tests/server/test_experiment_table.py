@@ -145,7 +145,8 @@ def test_each_task_trains_by_default_as_its_ground_truth_gate_was_met() -> None:
     assert (box.policy, box.steps, box.lr_decay_every, box.held_out_episodes) == ("lstm", 30_000, 10_000, 2)
     assert box.method == "dd_2d[fixed]/lstm"  # the LSTM's windows: a fixed set
     assert box.descriptor_keypoints is not None and box.descriptor_keypoints.descriptor_job_id == 2
-    assert PolicyTrainingConfig.model_validate(et.policy_config("push_box", "gt_2d", "cpu", 0, None, None, 1, None))
+    gt_box = PolicyTrainingConfig.model_validate(et.policy_config("push_box", "gt_2d", "cpu", 0, None, None, 1, None))
+    assert gt_box.method == "gt_2d/lstm" and gt_box.descriptor_keypoints is None  # no descriptor fields for gt
     paper_box = et.policy_config("push_box", "dd_2d", "paper", 0, None, None, 1, 2)
     assert PolicyTrainingConfig.model_validate(paper_box).method == "dd_2d/lstm"
     paper = PolicyTrainingConfig.model_validate(

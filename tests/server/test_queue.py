@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import threading
 import time
+
+import pytest
 
 from server.db.engine import Database
 from server.db.models import Job, JobStatus
@@ -135,10 +138,6 @@ def test_a_command_line_run_stopped_by_sigterm_gives_its_job_back_and_claims_not
 ) -> None:
     """SIGTERM to `vmc experiment table1` (or any verb that runs jobs here): the running job is released, the
     jobs after it stay queued for the same command to resume, and the command exits instead of claiming on."""
-    import os
-
-    import pytest
-
     from server.job_runner import STOPPED, run_tree
 
     first = submit(db, config={"steps": 100000, "step_seconds": 0.01})
