@@ -98,6 +98,7 @@ def _table1_command(args: argparse.Namespace, tasks: list[str], methods: list[st
         f"--methods {','.join(methods)}",
         f"--preset {args.preset}",
         f"--seeds {args.seeds}",
+        f"--first-seed {_first_seed(args)}",
         f"--rollouts {args.rollouts}",
         f"--demo-seed {args.demo_seed}",
         f"--test-seed {args.test_seed}",
@@ -107,6 +108,15 @@ def _table1_command(args: argparse.Namespace, tasks: list[str], methods: list[st
     if args.steps is not None:
         parts.append(f"--steps {args.steps}")
     return " ".join(parts)
+
+
+def _first_seed(args: argparse.Namespace) -> int:
+    return args.demo_seed if args.first_seed is None else args.first_seed
+
+
+def _policy_seeds(args: argparse.Namespace) -> list[int]:
+    """Every cell's policy seeds: first seed .. first seed + N - 1 (the first seed is the demo seed unless given)."""
+    return list(range(_first_seed(args), _first_seed(args) + args.seeds))
 
 
 def _plan_table1(
@@ -128,7 +138,7 @@ def _plan_table1(
         shared += [demos_job] + ([descriptor_job] if descriptor_job is not None else [])
         for method in methods:
             parents = [demos_job] + ([descriptor_job] if et.needs_descriptors(method) and descriptor_job else [])
-            for seed in range(args.demo_seed, args.demo_seed + args.seeds):
+            for seed in _policy_seeds(args):
                 policy_cfg = et.policy_config(
                     task, method, args.preset, seed, args.steps, args.demos, demos_job, descriptor_job
                 )
@@ -167,7 +177,7 @@ def cmd_experiment_table1(args: argparse.Namespace) -> int:
         "preset": args.preset,
         "steps": args.steps,
         "demo_seed": args.demo_seed,
-        "seeds": [args.demo_seed + i for i in range(args.seeds)],
+        "seeds": _policy_seeds(args),
         "test_seed": args.test_seed,
         "rollouts": args.rollouts,
         "machine_reference_ms": {"start": reference_start, "end": reference_ms()},
@@ -208,7 +218,10 @@ def register(sub: Any) -> None:
     p.add_argument("--tasks", help="comma-separated tasks (default reach_t,reach_tr,push_box,push_plate)")
     p.add_argument("--methods", help="comma-separated methods (default gt_3d,gt_2d,dd_2d,dd_3d,ae,e2e)")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu")
-    p.add_argument("--seeds", type=int, default=1, help="policy seeds per cell (demo seed .. demo seed + N - 1)")
+    p.add_argument("--seeds", type=int, default=1, help="policy seeds per cell (first seed .. first seed + N - 1)")
+    p.add_argument(
+        "--first-seed", type=int, help="the first policy seed (default: the demo seed); adds seeds to an earlier run"
+    )
     p.add_argument("--rollouts", type=int, default=50, help="test configurations per policy")
     p.add_argument("--demos", type=int, help="demonstrations per task (default: the task's recipe, 50; push_plate 600)")
     p.add_argument("--demo-seed", type=int, default=0, help="demonstration i uses demo seed + i")

@@ -244,3 +244,15 @@ def test_table1_runs_every_cell_as_jobs_and_a_second_run_reuses_them(
     for artifact_id in links:  # each cell's success map is served by the API
         response = client.get(f"/api/v1/artifacts/{artifact_id}/download")
         assert response.status_code == 200 and response.content.startswith(b"\x89PNG")
+
+
+def test_table1_policy_seeds_start_at_the_demo_seed_unless_a_first_seed_is_given() -> None:
+    from server.cli.experiment_commands import _policy_seeds, _table1_command
+    from server.cli.parser import build_parser
+
+    parse = build_parser().parse_args
+    assert _policy_seeds(parse(["experiment", "table1", "--seeds", "2", "--demo-seed", "5"])) == [5, 6]
+    added = parse(["experiment", "table1", "--seeds", "1", "--first-seed", "2"])  # a third seed beside 0 and 1
+    assert _policy_seeds(added) == [2]
+    command = _table1_command(added, ["reach_t"], ["gt_2d"])
+    assert "--first-seed 2" in command and "--demo-seed 0" in command
