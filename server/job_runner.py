@@ -55,10 +55,13 @@ def run_tree(
     roots: list[int],
     helpers: int = 0,
     on_progress: Callable[[int, str, float, str | None], None] | None = None,
+    children_of: list[int] | None = None,
 ) -> dict[int, Job]:
-    """Run `roots` and their descendants to the end; returns every job of the tree by id (detached rows). SIGTERM
-    or SIGINT stop it: the running job checkpoints and is released, nothing more is claimed, and it exits with
-    `STOPPED` (SystemExit)."""
+    """Run `roots` and their descendants to the end; returns every job of the tree by id (detached rows). With
+    `children_of` the tree is `roots` and the descendants of `children_of` only (the jobs those queue as they run,
+    an evaluation's shards), so that a job someone else made depend on a root is not run here. SIGTERM or SIGINT
+    stop it: the running job checkpoints and is released, nothing more is claimed, and it exits with `STOPPED`
+    (SystemExit)."""
     from server.jobs.catalogue import BUILTIN
     from server.queue import leases
     from server.queue.worker import Worker
@@ -82,7 +85,7 @@ def run_tree(
         while True:
             if worker.stopping:
                 raise SystemExit(STOPPED)
-            tree = descendants(db, roots)
+            tree = descendants(db, roots) if children_of is None else sorted({*roots, *descendants(db, children_of)})
             with db.read() as s:
                 jobs = {j.id: j for j in s.scalars(select(Job).where(Job.id.in_(tree)))}
                 s.expunge_all()

@@ -120,9 +120,11 @@ def submit(db: Any, kind: str, config: dict[str, Any], depends_on: list[int] | N
         return jobs.submit(s, body, BUILTIN).id
 
 
-def run_jobs(settings: Settings, db: Any, roots: list[int], helpers: int = 0) -> dict[int, Any]:
-    """Run `roots` and everything depending on them to the end here, with a progress bar and `helpers` extra
-    worker processes; returns every job of the tree by id."""
+def run_jobs(
+    settings: Settings, db: Any, roots: list[int], helpers: int = 0, children_of: list[int] | None = None
+) -> dict[int, Any]:
+    """Run `roots` and everything depending on them (with `children_of`: `roots` and what those jobs queue) to the
+    end here, with a progress bar and `helpers` extra worker processes; returns every job of the tree by id."""
     from tqdm import tqdm
 
     from server.job_runner import run_tree
@@ -134,7 +136,7 @@ def run_jobs(settings: Settings, db: Any, roots: list[int], helpers: int = 0) ->
             bar.n = int(1000 * fraction)
             bar.set_postfix_str(message or "", refresh=True)
 
-        return run_tree(settings, db, roots, helpers, show)
+        return run_tree(settings, db, roots, helpers, show, children_of)
 
 
 def job_line(job: Any) -> str:

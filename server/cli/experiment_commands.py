@@ -80,7 +80,8 @@ def cmd_experiment_compare(args: argparse.Namespace) -> int:
     roots = [demos_job] if args.demos_job is None else []
     roots += [descriptor_job] if descriptor_job is not None and args.descriptor_job is None else []
     roots += [job for _, policy_job, eval_job in evaluations for job in (policy_job, eval_job)]
-    table = compare_table(db, args.task, evaluations, run_jobs(settings, db, roots, max(0, shards - 1)))
+    ran = run_jobs(settings, db, roots, max(0, shards - 1), [eval_job for _, _, eval_job in evaluations])
+    table = compare_table(db, args.task, evaluations, ran)
     table.update(demos_job_id=demos_job, descriptor_job_id=descriptor_job, preset=args.preset, policy=args.policy)
     table.update(seed=args.seed, test_seed=args.test_seed)
     table["markdown"] += f"\n\nseed {args.seed} (demonstrations, policies), test seed {args.test_seed} (evaluations)"
@@ -168,7 +169,8 @@ def cmd_experiment_table1(args: argparse.Namespace) -> int:
     counts = {"reused": 0, "queued": 0}
     shared, plan = _plan_table1(db, args, tasks, methods, shards, counts)
     print(f"table1: {len(plan)} cells; {counts['reused']} jobs reused, {counts['queued']} queued", flush=True)
-    run_jobs(settings, db, jobs_to_run(db, shared, plan), max(0, shards - 1))
+    evaluations = [row[5] for row in plan]  # the plan's jobs and the shards these queue, nobody else's dependants
+    run_jobs(settings, db, jobs_to_run(db, shared, plan), max(0, shards - 1), evaluations)
     runs = load_cells(db, plan)
     meta = {
         "command": _table1_command(args, tasks, methods),

@@ -133,6 +133,23 @@ def test_a_command_line_run_takes_over_a_job_of_its_tree_whose_worker_died(db: D
     assert done[job].status is JobStatus.succeeded and done[job].attempts == 2
 
 
+def test_a_command_line_run_of_a_plan_leaves_jobs_others_made_depend_on_it_queued(
+    db: Database, settings: Settings
+) -> None:
+    """`vmc experiment table1` runs its plan's jobs and what they queue; a job someone submitted by hand after
+    the table's demonstrations is theirs to run, not the table's."""
+    from server.job_runner import run_tree
+
+    demos = submit(db, config={"steps": 1})
+    with db.write() as s:
+        planned = jobs.submit(s, JobCreate(kind="count", config={"steps": 1}, depends_on=[demos]), BUILTIN).id
+        foreign = jobs.submit(s, JobCreate(kind="count", config={"steps": 2}, depends_on=[demos]), BUILTIN).id
+    done = run_tree(settings, db, [demos, planned], children_of=[planned])
+    assert sorted(done) == [demos, planned]
+    assert {done[demos].status, done[planned].status} == {JobStatus.succeeded}
+    assert status_of(db, foreign).status is JobStatus.queued
+
+
 def test_a_command_line_run_stopped_by_sigterm_gives_its_job_back_and_claims_nothing_more(
     db: Database, settings: Settings
 ) -> None:
