@@ -3,6 +3,7 @@ over the object in a reference frame of the first training episode; and how well
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -21,16 +22,27 @@ from ml.policies.keypoint_tracking import (
     tracking_summary,
     tracking_summary_3d,
 )
+from ml.policies.keypoints import kernel_spread
 from ml.policies.representation_configs import DescriptorKeypoints
 from ml.training_loop import TrainingHooks
 from sim.episode_reader import EpisodeReader
 
+SPREAD_FRAMES = 400  # training frames, spread evenly over the episodes, on which candidate kernels are compared
+
 
 def reference_descriptor_set(
-    des: np.ndarray, frame: int, episode: PolicyEpisode, rep: DescriptorKeypoints, seed: int
+    des: np.ndarray,
+    frame: int,
+    episode: PolicyEpisode,
+    rep: DescriptorKeypoints,
+    seed: int,
+    training: Sequence[PolicyEpisode] = (),
 ) -> tuple[torch.Tensor, np.ndarray]:
     """P descriptors spread over the object in `des` (D, h, w), the descriptor image of frame `frame` of the
-    first training episode (masked by that frame's label), and their pixels in the recorded image (P, 2)."""
+    first training episode (masked by that frame's label), and their pixels in the recorded image (P, 2).
+
+    With `sharpest_fraction` under 1, only the reference cells whose correspondence kernels are the sharpest over
+    frames of `training` (the same camera's views, with their descriptor images) are sampled from."""
     reader = EpisodeReader(episode.path)
     cam = episode.camera.name
     key = f"ground_truth/cameras/{cam}/label"
@@ -44,10 +56,39 @@ def reference_descriptor_set(
         raise ValueError(f"the object is not visible in frame {frame} of {episode.path} (camera {cam})")
     assert rep.reference_erosion is not None, "a resolved config"
     coarse_mask = erode_keeping(coarse_mask, rep.reference_erosion, rep.keypoints)
+    if rep.sharpest_fraction < 1:
+        coarse_mask = sharpest_cells(reference, coarse_mask, rep, training)
     generator = torch.Generator().manual_seed(seed)
     uv = farthest_point_pixels(coarse_mask, rep.keypoints, generator)
     descriptors = reference[:, uv[:, 1], uv[:, 0]].t().contiguous()
     return descriptors, map_to_image(uv.numpy(), (h, w), (int(mask.shape[0]), int(mask.shape[1])))
+
+
+def sharpest_cells(
+    reference: torch.Tensor, mask: torch.Tensor, rep: DescriptorKeypoints, training: Sequence[PolicyEpisode]
+) -> torch.Tensor:
+    """The cells of `mask` (h, w) whose descriptors in `reference` (D, h, w) have the least spread kernels, on
+    average over at most SPREAD_FRAMES frames of `training`: `sharpest_fraction` of them, and at least P."""
+    views = [e for e in training if e.des is not None]
+    if not views:
+        raise ValueError("sharpest_fraction needs the training episodes' descriptor images (a fixed or optimized set)")
+    assert rep.eta is not None, "a resolved config"
+    every = max(1, -(-sum(len(e.des) for e in views if e.des is not None) // SPREAD_FRAMES))
+    cells = torch.nonzero(mask)  # (K, 2) as (row, col)
+    candidates = reference[:, cells[:, 0], cells[:, 1]].t().contiguous()
+    spread = torch.zeros(len(cells))
+    frames = 0
+    for e in views:
+        assert e.des is not None
+        des = torch.from_numpy(np.ascontiguousarray(e.des[::every], dtype=np.float32))
+        robot = None if e.robot is None or not rep.exclude_robot else torch.from_numpy(e.robot[::every])
+        spread += kernel_spread(des, candidates, rep.eta, robot).sum(dim=0)
+        frames += len(des)
+    keep = max(rep.keypoints, int(np.ceil(rep.sharpest_fraction * len(cells))))
+    sharpest = cells[torch.argsort(spread / frames)[:keep]]
+    out = torch.zeros_like(mask)
+    out[sharpest[:, 0], sharpest[:, 1]] = True
+    return out
 
 
 def reference_frame_index(rep: DescriptorKeypoints, frames: int) -> int:
@@ -106,11 +147,12 @@ def choose_descriptor_sets(
     else:  # dense: the network's own descriptor image of the reference frame
         assert first.rgb is not None and descriptor_net is not None
         reference = episode_descriptors(descriptor_net, first.rgb[frame : frame + 1], rep.descriptor_resolution)[0]
-    d_set, reference_uv = reference_descriptor_set(reference, frame, first, rep, cfg.seed)
+    d_set, reference_uv = reference_descriptor_set(reference, frame, first, rep, cfg.seed, train.episodes)
     second_set = None
     if first.second is not None:
         assert first.second.des is not None, "a second camera goes with a frozen network"
-        second_set, _ = reference_descriptor_set(first.second.des[frame], frame, first.second, rep, cfg.seed)
+        seconds = [e.second for e in train.episodes if e.second is not None]
+        second_set, _ = reference_descriptor_set(first.second.des[frame], frame, first.second, rep, cfg.seed, seconds)
     tracking = None
     if first.des is not None:
         check = held_out if held_out is not None else PolicyDataset(train.episodes[1:] or train.episodes)

@@ -70,6 +70,20 @@ def spatial_expectation_2d(
     return torch.stack([weights @ u, weights @ v], dim=-1)
 
 
+def kernel_spread(des: Tensor, descriptors: Tensor, eta: float | Tensor, excluded: Tensor | None = None) -> Tensor:
+    """How far each correspondence kernel spreads about its expectation, in map cells: sqrt(E|uv - E[uv]|^2) under
+    the softmax of `spatial_expectation_2d` (pixels of `excluded` left out). -> (B, P)
+
+    A kernel whose weight lies in one blob gives a keypoint on it; one spread over several places gives their mean,
+    which may lie on none of them."""
+    h, w = des.shape[-2:]
+    weights = torch.softmax(_keep_out(descriptor_logits(des, descriptors, eta), excluded), dim=-1)  # (B, P, N)
+    u, v = _pixel_grid(h, w, weights)
+    mean_u, mean_v = weights @ u, weights @ v
+    second_moment = weights @ (u * u + v * v)
+    return (second_moment - mean_u * mean_u - mean_v * mean_v).clamp_min(0).sqrt()
+
+
 def back_project(depth_m: Tensor, K: Tensor) -> Tensor:
     """Camera-frame points p_C (B, H*W, 3) of every pixel of depth_m (B, H, W) with intrinsics K (B, 3, 3)."""
     b, h, w = depth_m.shape

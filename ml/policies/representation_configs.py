@@ -130,6 +130,14 @@ class DescriptorKeypoints(RepresentationConfig):
         le=100_000,
         description="Frame of the first training episode the descriptor set is sampled from (-1: the last).",
     )
+    sharpest_fraction: float = Field(
+        default=1.0,
+        gt=0,
+        le=1,
+        description="Sample the descriptor set over this fraction of the reference cells: those whose "
+        "correspondence kernels are sharpest (least spread) over the training frames; 1: every cell (fixed or "
+        "optimized descriptor set). Needs no labels: a spread kernel's expectation strays off the object.",
+    )
     eta: float | None = Field(default=None, gt=0, description="Kernel width of the correspondence softmax.")
     exclude_robot: bool | None = Field(
         default=None,
@@ -151,8 +159,10 @@ class DescriptorKeypoints(RepresentationConfig):
     def _check(self) -> DescriptorKeypoints:
         if self.descriptor_mode == "pretrained_channels" and self.kind != "dd_2d":
             raise ValueError("descriptor_mode 'pretrained_channels' goes with representation 'dd_2d'")
-        for name in ("second_camera", "exclude_robot"):
-            if getattr(self, name) and not self.frozen_descriptors:
+        chosen = {"second_camera": self.second_camera, "exclude_robot": self.exclude_robot}
+        chosen["sharpest_fraction"] = self.sharpest_fraction < 1
+        for name, value in chosen.items():
+            if value and not self.frozen_descriptors:
                 raise ValueError(
                     f"{name} goes with dd_2d / dd_3d and a fixed or optimized descriptor set "
                     f"(got {self.kind} with descriptor_mode {self.descriptor_mode!r})"
@@ -184,6 +194,8 @@ class DescriptorKeypoints(RepresentationConfig):
     @property
     def method_name(self) -> str:
         name = self.kind if self.descriptor_mode == "optimize" else f"{self.kind}[{self.descriptor_mode}]"
+        if self.sharpest_fraction < 1:
+            name += f"[sharpest-{self.sharpest_fraction:.0%}]"
         return name if self.second_camera is None else f"{name}[2-cameras]"
 
     def from_preset(self, values: Mapping[str, object]) -> dict[str, object]:

@@ -3,21 +3,28 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from ml.descriptors.descriptor_set import erode_keeping, farthest_point_pixels, sample_descriptor_set
+from ml.policies.data import PolicyEpisode
+from ml.policies.descriptor_sets import sharpest_cells
 from ml.policies.keypoints import (
     back_project,
     channel_spatial_expectation_2d,
     correspondence_weights,
+    kernel_spread,
     rescale_intrinsics,
     rescale_uv,
     resize_depth_nearest,
     spatial_expectation_2d,
     spatial_expectation_3d,
 )
+from ml.policies.representation_configs import DescriptorKeypoints
+from sim.station import CameraSpec
 
 D, H, W = 3, 12, 16
 K = torch.tensor([[100.0, 0.0, 7.5], [0.0, 90.0, 5.5], [0.0, 0.0, 1.0]])
@@ -205,3 +212,44 @@ def test_the_reference_mask_loses_its_border_but_keeps_enough_pixels() -> None:
     assert torch.equal(erode_keeping(mask, 3, at_least=30), inner)
     assert torch.equal(erode_keeping(mask, 1, at_least=100), mask)
     assert torch.equal(erode_keeping(mask, 0, at_least=1), mask)
+
+
+def test_a_kernel_spreads_by_nothing_on_one_match_and_by_half_the_gap_between_two() -> None:
+    des, descriptors = _with_minimum_at([(5, 7)])
+    assert float(kernel_spread(des, descriptors, eta=0.01)[0, 0]) == pytest.approx(0.0, abs=1e-3)
+    des[0, :, 7, 13] = 0.0  # a second, equal match 8 columns to the right: the expectation between them
+    assert float(kernel_spread(des, descriptors, eta=0.01)[0, 0]) == pytest.approx(4.0, abs=1e-3)
+    left_out = torch.zeros(1, H, W, dtype=torch.bool)
+    left_out[0, 7, 13] = True
+    assert float(kernel_spread(des, descriptors, 0.01, left_out)[0, 0]) == pytest.approx(0.0, abs=1e-3)
+
+
+def _episode(des: np.ndarray) -> PolicyEpisode:
+    """An episode with only descriptor images (what choosing the sharpest cells reads)."""
+    t = len(des)
+    camera = CameraSpec("left", np.eye(3), np.eye(4), W, H)
+    eye = np.repeat(np.eye(4)[None], t, axis=0)
+    return PolicyEpisode(Path("demo"), eye, eye, np.zeros(t), np.zeros(t), np.eye(3), camera, des=des)
+
+
+def test_the_sharpest_cells_leave_out_descriptors_that_match_elsewhere_too() -> None:
+    """The left half of the object looks like something else in the training frames: its kernels split between
+    the two, and sampling keeps to the right half."""
+    gen = torch.Generator().manual_seed(6)
+    reference = 1.0 + torch.rand(D, H, W, generator=gen)
+    mask = torch.zeros(H, W, dtype=torch.bool)
+    mask[4:8, 4:12] = True
+    rows, cols = torch.meshgrid(torch.arange(4.0), torch.arange(8.0), indexing="ij")
+    reference[:, 4:8, 4:12] = torch.stack([-3 * rows, -3 * cols, torch.full_like(rows, -10.0)])  # 3 apart
+    frame = reference.clone()
+    frame[:, 8:12, 4:8] = reference[:, 4:8, 4:8]  # a copy of the left half just below the object
+    episodes = [_episode(np.stack([frame.numpy()] * 3)), _episode(reference[None].numpy())]
+    rep = DescriptorKeypoints(descriptor_mode="fixed", keypoints=4, sharpest_fraction=0.5, eta=0.05)
+    kept = sharpest_cells(reference, mask, rep, episodes)
+    expected = torch.zeros_like(mask)
+    expected[4:8, 8:12] = True
+    assert torch.equal(kept, expected)
+    everything = DescriptorKeypoints(descriptor_mode="fixed", keypoints=30, sharpest_fraction=0.5, eta=0.05)
+    assert int(sharpest_cells(reference, mask, everything, episodes).sum()) == 30  # never fewer than P cells
+    with pytest.raises(ValueError, match="descriptor images"):
+        sharpest_cells(reference, mask, rep, [])

@@ -66,6 +66,7 @@ def test_the_default_representation_is_dd_2d_with_the_presets_values() -> None:
         ({"representation": "dd_2d", "image_size": [80, 60]}, "image_size goes with .*e2e.* not 'dd_2d'"),
         ({"second_camera": "right", "representation": "ae"}, "second_camera goes with .* not 'ae'"),
         ({"representation": "e2e", "exclude_robot": True}, "exclude_robot goes with .* not 'e2e'"),  # the preset's
+        ({"descriptor_mode": "dense", "sharpest_fraction": 0.5}, "sharpest_fraction goes with .* 'dense'"),
         ({"representation": {"kind": "gt_3d"}, "eta": 0.1}, "eta: with a nested representation its fields go"),
     ],
 )
@@ -167,6 +168,7 @@ def test_method_names_say_what_sets_a_run_apart() -> None:
 
     assert method({"representation": "gt_3d", "policy": "lstm"}) == "gt_3d/lstm"
     assert method({"descriptor_mode": "fixed", "second_camera": "right"}) == "dd_2d[fixed][2-cameras]/mlp"
+    assert method({"descriptor_mode": "fixed", "sharpest_fraction": 0.5}) == "dd_2d[fixed][sharpest-50%]/mlp"
     assert method({"representation": "ae", "ae_masked": True, "ae_finetune": True}) == "ae[mask][e2e]/mlp"
     assert method({"representation": "e2e", "noise": {"enabled": False}}) == "e2e[no-noise]/mlp"
 

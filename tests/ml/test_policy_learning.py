@@ -295,7 +295,7 @@ def test_an_interrupted_policy_run_resumes_exactly(
     ("representation", "extra"),
     [
         ("gt_3d", {}),
-        ("dd_2d", {"descriptor_mode": "fixed"}),
+        ("dd_2d", {"descriptor_mode": "fixed", "sharpest_fraction": 0.5}),
         ("dd_2d", {"descriptor_resolution": "coarse_x2", "reference_erosion": 1}),
         ("dd_2d", {"exclude_robot": True}),
         ("dd_3d", {"descriptor_mode": "fixed", "descriptor_resolution": "image", "exclude_robot": True}),
