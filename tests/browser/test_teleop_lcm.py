@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests.private_network import run_in_private_network
 
 pytestmark = pytest.mark.slow
 
@@ -21,13 +21,7 @@ def test_the_page_teleoperates_records_and_rearms_the_real_station_over_udp(
     tmp_path: Path, screenshot_dir: Path
 ) -> None:
     script = Path(__file__).with_name("_teleop_lcm_proc.py")
-    inside = f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {sys.executable} {script}"
-    ran = subprocess.run(
-        ["unshare", "-n", "bash", "-c", f"{inside} {tmp_path} {screenshot_dir}"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    ran = run_in_private_network(script, tmp_path, screenshot_dir, timeout=600)
     assert ran.returncode == 0, ran.stderr[-4000:]
     report = json.loads(ran.stdout.strip().splitlines()[-1])
     assert report["page_errors"] == []

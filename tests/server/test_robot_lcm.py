@@ -7,8 +7,6 @@ station, with the simulated cameras in their own process, has each camera's imag
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +16,11 @@ from server.db.engine import Database
 from server.settings import Settings
 from sim.episode_reader import EpisodeReader
 from sim.recorder import GROUND_TRUTH
+from tests.private_network import run_in_private_network
 
 
 def test_the_arm_moves_and_jogs_through_the_simulated_driver_over_udp_multicast() -> None:
-    script = Path(__file__).with_name("_lcm_link_proc.py")
-    inside = f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {sys.executable} {script}"
-    ran = subprocess.run(["unshare", "-n", "bash", "-c", inside], capture_output=True, text=True, timeout=180)
+    ran = run_in_private_network(Path(__file__).with_name("_lcm_link_proc.py"), timeout=180)
     assert ran.returncode == 0, ran.stderr[-3000:]
     report = json.loads(ran.stdout.strip().splitlines()[-1])
     assert report["driver_started"]["status_channel"] == "IIWA_STATUS"
@@ -53,9 +50,7 @@ def test_an_episode_is_teleoperated_and_recorded_through_the_simulated_drivers_a
     settings: Settings, db: Database
 ) -> None:
     script = Path(__file__).with_name("_lcm_recording_proc.py")
-    args = f"{settings.data_dir} {settings.resolved_database_url}"
-    inside = f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {sys.executable} {script} {args}"
-    ran = subprocess.run(["unshare", "-n", "bash", "-c", inside], capture_output=True, text=True, timeout=300)
+    ran = run_in_private_network(script, settings.data_dir, settings.resolved_database_url, timeout=300)
     assert ran.returncode == 0, ran.stderr[-3000:]
     report = json.loads(ran.stdout.strip().splitlines()[-1])
     assert report["driver_started"]["cameras"] is True and report["fault"] is None
