@@ -30,9 +30,11 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.superfences
 
+# Results pages written by `vmc experiment table1` link each success map in the app that ran them
+# (/api/v1/artifacts/N/download, served by `vmc serve` on that data folder): absolute, and not pages of this site.
 validation:
   omitted_files: warn
-  absolute_links: warn
+  absolute_links: info
   unrecognized_links: warn
   anchors: warn
 
