@@ -78,6 +78,11 @@ def check_port_free(host: str, port: int) -> None:
 
 def run_viser_app(settings: Settings) -> int:
     """Serve the viser app until SIGTERM/SIGINT, the parent `vmc serve` exits, or the teleop loop fails."""
+    settings.check_bind()
+    redact_tokens_in_logs()
+    port = settings.viser_port
+    check_port_free(settings.host, port)  # before the imports of Drake and viser: a taken port fails in a moment
+
     from server.db.engine import Database
     from server.robot_station import robot_factory
     from server.services.sessions import session_valid
@@ -88,10 +93,6 @@ def run_viser_app(settings: Settings) -> int:
     from server.viser_app.teleop import TeleopSession
     from server.viser_app.teleop_tool import TeleopTool
 
-    settings.check_bind()
-    redact_tokens_in_logs()
-    port = settings.viser_port
-    check_port_free(settings.host, port)
     db = Database.from_url(settings.resolved_database_url)
     prepare(settings, db)  # a no-op after `vmc serve`'s, except that it recovers what a crashed app left
     tasks = load_tasks(db)
