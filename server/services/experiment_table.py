@@ -45,8 +45,8 @@ RECIPES: dict[str, TaskRecipe] = {
         cpu_policy={"steps": 30_000, "lr_decay_every": 10_000}, cpu_descriptor_keypoints={"descriptor_mode": "fixed"}
     ),
     # A fixed set 81.3 % pooled over three seeds against the optimized set's 56 % on the same descriptors (seed 0;
-    # 71.3 % pooled on earlier ones): optimizing the set moves the keypoints the policy is learning to read
-    # (docs/results/2026-12-25-reach-tr-sharpest-descriptors.md).
+    # 71.3 % pooled on earlier ones): optimizing the set moves the keypoints the policy is learning to read; dd_3d
+    # with it 84 % (seed 0) (docs/results/2026-12-25-reach-tr-sharpest-descriptors.md).
     "reach_tr": TaskRecipe(cpu_descriptor_keypoints={"descriptor_mode": "fixed"}),
     "push_plate": TaskRecipe(
         demos=600,
