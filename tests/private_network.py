@@ -7,6 +7,7 @@ test would see a fault it did not cause. Deliberate stalls are what the fault te
 
 from __future__ import annotations
 
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ NICENESS = -10  # root may raise priority; unshare needs root anyway
 
 def run_in_private_network(script: Path, *args: object, timeout: float) -> subprocess.CompletedProcess[str]:
     """`python script args...` in its own network namespace; its output and return code."""
-    command = " ".join([sys.executable, str(script), *(str(a) for a in args)])
+    command = shlex.join([sys.executable, str(script), *(str(a) for a in args)])
     inside = f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {command}"
     return subprocess.run(
         ["unshare", "-n", "nice", "-n", str(NICENESS), "bash", "-c", inside],

@@ -69,19 +69,18 @@ def sharpest_cells(
 ) -> torch.Tensor:
     """The cells of `mask` (h, w) whose descriptors in `reference` (D, h, w) have the least spread kernels, on
     average over at most SPREAD_FRAMES frames of `training`: `sharpest_fraction` of them, and at least P."""
-    views = [e for e in training if e.des is not None]
+    views = [(e.des, e.robot if rep.exclude_robot else None) for e in training if e.des is not None]
     if not views:
         raise ValueError("sharpest_fraction needs the training episodes' descriptor images (a fixed or optimized set)")
     assert rep.eta is not None, "a resolved config"
-    every = max(1, -(-sum(len(e.des) for e in views if e.des is not None) // SPREAD_FRAMES))
+    every = max(1, -(-sum(len(images) for images, _ in views) // SPREAD_FRAMES))
     cells = torch.nonzero(mask)  # (K, 2) as (row, col)
     candidates = reference[:, cells[:, 0], cells[:, 1]].t().contiguous()
     spread = torch.zeros(len(cells))
     frames = 0
-    for e in views:
-        assert e.des is not None
-        des = torch.from_numpy(np.ascontiguousarray(e.des[::every], dtype=np.float32))
-        robot = None if e.robot is None or not rep.exclude_robot else torch.from_numpy(e.robot[::every])
+    for images, robot_cells in views:
+        des = torch.from_numpy(np.ascontiguousarray(images[::every], dtype=np.float32))
+        robot = None if robot_cells is None else torch.from_numpy(robot_cells[::every])
         spread += kernel_spread(des, candidates, rep.eta, robot).sum(dim=0)
         frames += len(des)
     keep = max(rep.keypoints, int(np.ceil(rep.sharpest_fraction * len(cells))))

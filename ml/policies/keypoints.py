@@ -57,6 +57,11 @@ def _keep_out(logits: Tensor, excluded: Tensor | None) -> Tensor:
     return logits.masked_fill(out, float("-inf"))
 
 
+def _kernel_weights(des: Tensor, descriptors: Tensor, eta: float | Tensor, excluded: Tensor | None) -> Tensor:
+    """Each descriptor's softmax over the pixels of `des` (B, D, H, W), `excluded` left out -> (B, P, H*W)."""
+    return torch.softmax(_keep_out(descriptor_logits(des, descriptors, eta), excluded), dim=-1)
+
+
 def spatial_expectation_2d(
     des: Tensor, descriptors: Tensor, eta: float | Tensor, excluded: Tensor | None = None
 ) -> Tensor:
@@ -64,9 +69,8 @@ def spatial_expectation_2d(
 
     Pixels of `excluded` (B, H, W) bool are left out of the softmax (the robot's, say).
     """
-    h, w = des.shape[-2:]
-    weights = torch.softmax(_keep_out(descriptor_logits(des, descriptors, eta), excluded), dim=-1)  # (B, P, N)
-    u, v = _pixel_grid(h, w, weights)
+    weights = _kernel_weights(des, descriptors, eta, excluded)
+    u, v = _pixel_grid(des.shape[-2], des.shape[-1], weights)
     return torch.stack([weights @ u, weights @ v], dim=-1)
 
 
@@ -76,9 +80,8 @@ def kernel_spread(des: Tensor, descriptors: Tensor, eta: float | Tensor, exclude
 
     A kernel whose weight lies in one blob gives a keypoint on it; one spread over several places gives their mean,
     which may lie on none of them."""
-    h, w = des.shape[-2:]
-    weights = torch.softmax(_keep_out(descriptor_logits(des, descriptors, eta), excluded), dim=-1)  # (B, P, N)
-    u, v = _pixel_grid(h, w, weights)
+    weights = _kernel_weights(des, descriptors, eta, excluded)
+    u, v = _pixel_grid(des.shape[-2], des.shape[-1], weights)
     mean_u, mean_v = weights @ u, weights @ v
     second_moment = weights @ (u * u + v * v)
     return (second_moment - mean_u * mean_u - mean_v * mean_v).clamp_min(0).sqrt()
