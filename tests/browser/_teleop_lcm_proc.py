@@ -39,7 +39,9 @@ def main() -> None:
     )
     assert driver.stdout is not None
     report: dict[str, object] = {"driver_started": json.loads(driver.stdout.readline())}
-    server = start_server(work, ["--robot", "lcm", "--lcm-url", URL, "--workers", "0"], {"VMC_CAMERAS": "none"})
+    server = start_server(
+        work, ["--robot", "lcm", "--lcm-url", URL, "--workers", "0"], {"VMC_CAMERAS": "none"}, viser=True
+    )
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)

@@ -93,16 +93,31 @@ class LiveServer:
     process: subprocess.Popen[bytes]
 
 
-def start_server(cwd: Path, extra_args: list[str] | None = None, env_extra: dict[str, str] | None = None) -> LiveServer:
-    """`vmc serve` on a free port in `cwd` (its data folder is `cwd/data`), with one local worker."""
+def start_server(
+    cwd: Path, extra_args: list[str] | None = None, env_extra: dict[str, str] | None = None, *, viser: bool = False
+) -> LiveServer:
+    """`vmc serve` on a free port in `cwd` (its data folder is `cwd/data`), with one local worker; the viser app
+    only with `viser` (the dashboard's pages do not need it, and its start costs a Drake station's CPU)."""
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("VMC_")}
     env.update({"VMC_WORKER_POLL_SECONDS": "0.1", "VMC_WORKER_HEARTBEAT_SECONDS": "0.5"})
     env["VMC_VISER_PORT"] = str(free_port())  # never the default port a user's own `vmc serve` may hold
     env.update(env_extra or {})
+    viser_args = [] if viser else ["--no-viser"]
     log = (cwd / "serve.log").open("wb")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--workers", "1", *(extra_args or [])],
+        [
+            sys.executable,
+            "-m",
+            "server.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--workers",
+            "1",
+            *viser_args,
+            *(extra_args or []),
+        ],
         cwd=cwd,
         env=env,
         stdout=log,

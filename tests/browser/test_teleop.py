@@ -30,7 +30,7 @@ HAND = re.compile(r"hand x (-?\d+\.\d+) y (-?\d+\.\d+) z (-?\d+\.\d+)")
 
 @pytest.fixture
 def teleop_server(tmp_path: Path) -> Iterator[LiveServer]:
-    server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(free_port())})
+    server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(free_port())}, viser=True)
     yield server
     stop_server(server)
 
@@ -134,7 +134,7 @@ def test_with_a_token_the_app_shows_nothing_until_it_is_given(
     tmp_path: Path, viser_page: Page, screenshot_dir: Path
 ) -> None:
     page = viser_page
-    server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(free_port()), "VMC_API_TOKEN": TOKEN})
+    server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(free_port()), "VMC_API_TOKEN": TOKEN}, viser=True)
     try:
         url = viser_url(server.base, {"Authorization": f"Bearer {TOKEN}"})
         open_app(page, url)

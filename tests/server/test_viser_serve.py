@@ -45,7 +45,7 @@ def viser_answers(url: str) -> bool:
 
 def test_a_crashed_viser_app_leaves_the_api_up_and_comes_back(tmp_path: Path) -> None:
     port = free_port()
-    server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(port)})
+    server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(port)}, viser=True)
     try:
         body = httpx.get(f"{server.base}/api/v1/health").json()
         url = body["viser_url"]
@@ -65,7 +65,7 @@ def test_a_crashed_viser_app_leaves_the_api_up_and_comes_back(tmp_path: Path) ->
 
 
 def test_no_viser_starts_none(tmp_path: Path) -> None:
-    server = start_server(tmp_path, extra_args=["--no-viser"])
+    server = start_server(tmp_path, viser=False)  # vmc serve --no-viser
     try:
         body = httpx.get(f"{server.base}/api/v1/health").json()
         assert body["viser_url"] is None and body["viser"]["status"] == "off"
@@ -85,15 +85,16 @@ def taken_port() -> Iterator[int]:
 
 
 def test_health_names_no_viser_url_while_the_viser_app_is_down(tmp_path: Path, taken_port: int) -> None:
-    server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(taken_port)})
+    server = start_server(tmp_path, env_extra={"VMC_VISER_PORT": str(taken_port)}, viser=True)
     try:
+        seen: list[dict[str, Any]] = []
 
-        def health() -> dict[str, Any]:
-            body: dict[str, Any] = httpx.get(f"{server.base}/api/v1/health").json()
-            return body
+        def down() -> bool:  # one answer is checked whole: between two, the supervisor may start the app again
+            seen.append(httpx.get(f"{server.base}/api/v1/health").json())
+            return bool(seen[-1]["viser"]["status"] != "running")
 
-        wait_for(lambda: health()["viser"]["status"] != "running", "the viser app to fail")
-        body = health()
+        wait_for(down, "the viser app to fail")
+        body = seen[-1]
         assert body["viser_url"] is None
         assert body["viser"]["status"] in ("restarting", "failed")
         assert f"viser port {taken_port}" in body["viser"]["error"] and "is taken" in body["viser"]["error"]
