@@ -213,7 +213,8 @@ def check_train_policy(
         return  # ground-truth points: no images
     w, h = rep.resize_images_to or recorded
     views = frames * rep.camera_views
-    sized_by = "representation.image_size" if rep.image_trained else "representation"  # ae / e2e resize
+    # ae / e2e resize their images; otherwise the frames are held as recorded and fewer episodes is the way down
+    sized_by = "representation.image_size" if rep.image_trained else "max_episodes"
     held = [Estimate(sized_by, f"{views} views held at {w}x{h}", views * w * h * LOADED_BYTES_PER_PIXEL)]
     dd = cfg.descriptor_keypoints
     if dd is not None and dd.frozen_descriptors:

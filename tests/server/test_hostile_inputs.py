@@ -498,6 +498,11 @@ def test_policy_training_batches_too_large_for_memory_are_refused() -> None:
     assert refused.value.field == "config.sequence_length"
     small = PolicyTrainingConfig(representation=DescriptorKeypoints(descriptor_mode="fixed")).resolve()
     preflight.check_train_policy(small, frames=5000, recorded=(320, 240), data_dir=Path("."))
+    # Frames held as recorded (about 576 GB of them here): the refusal names the field that lowers them.
+    many = PolicyTrainingConfig(representation=DescriptorKeypoints(descriptor_mode="dense")).resolve()
+    with pytest.raises(InvalidInputError) as refused:
+        preflight.check_train_policy(many, frames=1_000_000, recorded=(320, 240), data_dir=Path("."))
+    assert refused.value.field == "config.max_episodes" and refused.value.message.endswith("lower max_episodes")
 
 
 def test_an_evaluation_recording_too_large_for_the_disk_is_refused(tmp_path: Path) -> None:
