@@ -103,21 +103,12 @@ def start_server(
     env.update({"VMC_WORKER_POLL_SECONDS": "0.1", "VMC_WORKER_HEARTBEAT_SECONDS": "0.5"})
     env["VMC_VISER_PORT"] = str(free_port())  # never the default port a user's own `vmc serve` may hold
     env.update(env_extra or {})
-    viser_args = [] if viser else ["--no-viser"]
+    command = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--workers", "1"]
+    if not viser:
+        command.append("--no-viser")
     log = (cwd / "serve.log").open("wb")
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "server.cli",
-            "serve",
-            "--port",
-            str(port),
-            "--workers",
-            "1",
-            *viser_args,
-            *(extra_args or []),
-        ],
+        [*command, *(extra_args or [])],
         cwd=cwd,
         env=env,
         stdout=log,

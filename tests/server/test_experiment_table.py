@@ -148,9 +148,8 @@ def test_each_task_trains_by_default_as_its_ground_truth_gate_was_met() -> None:
     assert box.descriptor_keypoints is not None and box.descriptor_keypoints.descriptor_job_id == 2
     reach_tr = PolicyTrainingConfig.model_validate(et.policy_config("reach_tr", "dd_2d", "cpu", 0, None, None, 1, 2))
     assert reach_tr.method == "dd_2d[fixed]/mlp" and reach_tr.steps == 20_000  # a fixed set, the preset's schedule
-    assert PolicyTrainingConfig.model_validate(
-        et.policy_config("reach_t", "dd_2d", "cpu", 0, None, None, 1, 2)
-    ).method == ("dd_2d/mlp")
+    reach_t = PolicyTrainingConfig.model_validate(et.policy_config("reach_t", "dd_2d", "cpu", 0, None, None, 1, 2))
+    assert reach_t.method == "dd_2d/mlp"  # no recipe: the optimized set
     gt_box = PolicyTrainingConfig.model_validate(et.policy_config("push_box", "gt_2d", "cpu", 0, None, None, 1, None))
     assert gt_box.method == "gt_2d/lstm" and gt_box.descriptor_keypoints is None  # no descriptor fields for gt
     paper_box = et.policy_config("push_box", "dd_2d", "paper", 0, None, None, 1, 2)
