@@ -1,4 +1,4 @@
-"""Descriptor images of whole episodes, computed once per (descriptor model, episode, camera, resolution) and kept.
+"""Descriptor images of whole episodes, computed once per (descriptor model, images, resolution) and kept.
 
 With a frozen descriptor network (fixed descriptor set or descriptor-set optimization) a policy step never needs
 the ResNet: the descriptor images are computed here once and stored as .npy files beside the data, either the
@@ -9,6 +9,7 @@ float32 whatever the device, so a cache built on a GPU holds what the CPU would 
 
 from __future__ import annotations
 
+import hashlib
 import io
 from pathlib import Path
 from typing import Protocol
@@ -70,10 +71,14 @@ def cached_descriptors(
     cache_dir: Path | None,
     resolution: str = "coarse",
 ) -> np.ndarray:
-    """`episode_descriptors`, read from / written to `cache_dir/<model hash>/<episode>-<camera>-<size>.npy`."""
+    """`episode_descriptors`, read from / written to `cache_dir/<model hash>/<episode>-<camera>-<size>-<images>.npy`.
+
+    The file is keyed by a digest of the images themselves: episodes of different recordings share names
+    (`ep_00000.zarr` in every batch of demonstrations), and one must never be answered with another's descriptors."""
     if cache_dir is None:
         return episode_descriptors(net, rgb, resolution)
-    name = f"{episode.name}-{camera}-{rgb.shape[2]}x{rgb.shape[1]}-{resolution}.npy"
+    images = hashlib.blake2b(np.ascontiguousarray(rgb).data, digest_size=8).hexdigest()
+    name = f"{episode.name}-{camera}-{rgb.shape[2]}x{rgb.shape[1]}-{resolution}-{images}.npy"
     path = cache_dir / model_sha256[:16] / name
     if path.is_file():
         try:

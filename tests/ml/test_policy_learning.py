@@ -157,6 +157,22 @@ def test_descriptor_images_are_computed_once_and_reused(reach_episodes: list[Pat
     np.testing.assert_array_equal(first, again)
 
 
+def test_episodes_of_two_recordings_with_the_same_name_get_their_own_descriptor_images(
+    reach_episodes: list[Path], tmp_path: Path
+) -> None:
+    # Every batch of demonstrations names its episodes ep_00000.zarr, ep_00001.zarr, ...: a policy trained on a
+    # second batch must get the descriptors of its own images, not those of the first batch's namesake.
+    net = _small_net()
+    first, second = (EpisodeReader(e).array("cameras/left/rgb")[:3] for e in reach_episodes[:2])
+    assert not np.array_equal(first, second)
+    same_name = [tmp_path / batch / "ep_00000.zarr" for batch in ("job_1", "job_2")]
+    cache = tmp_path / "cache"
+    from_first = cached_descriptors(net, "ab" * 32, same_name[0], "left", first, cache)
+    from_second = cached_descriptors(net, "ab" * 32, same_name[1], "left", second, cache)
+    np.testing.assert_allclose(from_second, cached_descriptors(net, "ab" * 32, same_name[1], "left", second, None))
+    assert not np.allclose(from_first, from_second)
+
+
 def test_descriptor_images_come_at_three_resolutions() -> None:
     net = _small_net().eval()
     images = torch.rand(2, 3, 48, 64)
