@@ -3,6 +3,11 @@ against the memory available, refused before anything is written, with an error 
 
 The estimates count the big items only (camera images, descriptor maps, network activations, checkpoints) and
 err on the large side; each check asks for a margin on top and leaves a reserve free for everything else.
+
+A job too large for the machine's whole memory is refused at once (its config must change). One that fits the
+machine but not the memory free at the moment (other jobs hold it) waits for it, up to `MEMORY_WAIT_S`, polling
+every `MEMORY_POLL_S` and answering cancellation and shutdown meanwhile (`wait_for_memory`), and is refused only
+when no memory came free in that time.
 """
 
 from __future__ import annotations
@@ -10,7 +15,8 @@ from __future__ import annotations
 import math
 import os
 import shutil
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,6 +38,8 @@ DISK_MARGIN = 1.25  # ask for a quarter more than estimated
 DISK_RESERVE_BYTES = 1 * GiB  # kept free for the database, logs and the other jobs
 MEMORY_MARGIN = 1.5
 MEMORY_RESERVE_BYTES = GiB // 2
+MEMORY_WAIT_S = 30 * 60.0  # how long a job that fits the machine waits for memory other jobs hold
+MEMORY_POLL_S = 15.0
 
 # Recorded bytes per pixel and camera: rgb 3 + depth_mm 2 (+ label 2). zstd shrinks rendered frames 7.8x at
 # 320 x 240 and 9.6x at 640 x 480 (reach_tr); assume 4x.
@@ -64,16 +72,30 @@ def free_disk_bytes(folder: Path) -> int:
     return shutil.disk_usage(path).free
 
 
-def available_memory_bytes() -> int:
-    """Memory that can be allocated without swapping (Linux `MemAvailable`; free pages elsewhere)."""
+def _meminfo_bytes(name: str, pages: str) -> int:
+    """`name` of /proc/meminfo in bytes (Linux), else the sysconf page count `pages` times the page size."""
     try:
         with open("/proc/meminfo", encoding="ascii") as f:
             for line in f:
-                if line.startswith("MemAvailable:"):
+                if line.startswith(f"{name}:"):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
-    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    return os.sysconf(pages) * os.sysconf("SC_PAGE_SIZE")
+
+
+def available_memory_bytes() -> int:
+    """Memory that can be allocated without swapping (Linux `MemAvailable`; free pages elsewhere)."""
+    return _meminfo_bytes("MemAvailable", "SC_AVPHYS_PAGES")
+
+
+def total_memory_bytes() -> int:
+    """This machine's memory (Linux `MemTotal`)."""
+    return _meminfo_bytes("MemTotal", "SC_PHYS_PAGES")
+
+
+class MemoryBusy(InvalidInputError):
+    """The estimates fit this machine's memory but not what is free now: waiting may help (`wait_for_memory`)."""
 
 
 def human(nbytes: float) -> str:
@@ -85,12 +107,19 @@ def human(nbytes: float) -> str:
     raise AssertionError("unreachable")
 
 
-def _refuse(estimates: Sequence[Estimate], limit: int, place: str, margin: float, reserve: int) -> None:
+def _refuse(
+    estimates: Sequence[Estimate],
+    limit: int,
+    place: str,
+    margin: float,
+    reserve: int,
+    error: type[InvalidInputError] = InvalidInputError,
+) -> None:
     total = sum(e.nbytes for e in estimates)
     if total * margin <= limit - reserve:
         return
     biggest = max(estimates, key=lambda e: e.nbytes)
-    raise InvalidInputError(
+    raise error(
         f"config.{biggest.field}",
         f"{biggest.what} needs about {human(biggest.nbytes)} ({human(total)} in all, {human(total * margin)} with "
         f"the {margin:g}x margin), but {place} has {human(limit)} and {human(reserve)} of it is kept free: "
@@ -105,9 +134,39 @@ def require_disk(data_dir: Path, estimates: Sequence[Estimate]) -> None:
 
 
 def require_memory(estimates: Sequence[Estimate]) -> None:
-    """Refuse when the estimates do not fit in the memory available now."""
+    """Refuse when the estimates do not fit in this machine's memory (InvalidInputError), or fit it but not the
+    memory available now (`MemoryBusy`)."""
     if estimates:
-        _refuse(estimates, available_memory_bytes(), "this machine's memory", MEMORY_MARGIN, MEMORY_RESERVE_BYTES)
+        _refuse(estimates, total_memory_bytes(), "this machine's memory", MEMORY_MARGIN, MEMORY_RESERVE_BYTES)
+        available = available_memory_bytes()
+        place = f"the memory free now ({human(total_memory_bytes())} in all, the rest held by other work)"
+        _refuse(estimates, available, place, MEMORY_MARGIN, MEMORY_RESERVE_BYTES, MemoryBusy)
+
+
+def wait_for_memory(ctx: JobContext, check: Callable[[], None]) -> None:
+    """Run `check`; while it finds memory busy, wait (answering `ctx.check()`) and run it again, up to
+    `MEMORY_WAIT_S`; then refuse with its last answer."""
+    deadline = time.monotonic() + MEMORY_WAIT_S
+    logged = False
+    while True:
+        try:
+            check()
+            if logged:
+                ctx.log("memory came free: starting")
+            return
+        except MemoryBusy as busy:
+            if time.monotonic() >= deadline:
+                raise InvalidInputError(
+                    busy.field, f"{busy.message} (waited {MEMORY_WAIT_S / 60:g} minutes for it)"
+                ) from None
+            if not logged:
+                ctx.log(f"waiting for memory: {busy.message}")
+                ctx.progress(0.0, "waiting for memory other jobs hold")
+                logged = True
+        pause_until = min(deadline, time.monotonic() + MEMORY_POLL_S)
+        while time.monotonic() < pause_until:
+            ctx.check()
+            time.sleep(min(0.5, max(0.0, pause_until - time.monotonic())))
 
 
 def recorded_frame_bytes(cameras: Sequence[tuple[int, int]], labels: bool) -> int:
@@ -279,7 +338,7 @@ def before_generate_demos(ctx: JobContext, config: GenerateDemosConfig) -> None:
             task_config = dict(task_service.get_by_name(s, config.task).config)
         except Exception:
             return  # the job itself reports the missing task
-    check_generate_demos(config, task_config, ctx.data_dir)
+    wait_for_memory(ctx, lambda: check_generate_demos(config, task_config, ctx.data_dir))
 
 
 def _first_camera(path: Path, camera: str | None) -> tuple[int, int] | None:
@@ -296,7 +355,8 @@ def _first_camera(path: Path, camera: str | None) -> tuple[int, int] | None:
 def before_train_descriptors(ctx: JobContext, cfg: DescriptorTrainingConfig, train: Sequence[tuple[int, Path]]) -> None:
     """`check_train_descriptors` for the chosen training episodes."""
     cameras = len(recorded_cameras(train[0][1])) if train else 0
-    check_train_descriptors(cfg, frame_counts(ctx, [i for i, _ in train]), cameras, ctx.data_dir)
+    frames = frame_counts(ctx, [i for i, _ in train])
+    wait_for_memory(ctx, lambda: check_train_descriptors(cfg, frames, cameras, ctx.data_dir))
 
 
 def before_train_policy(
@@ -317,7 +377,8 @@ def before_train_policy(
             artifact = s.get(Artifact, descriptor_artifact_id)
             meta = None if artifact is None else dict(artifact.meta)
     frames = frame_counts(ctx, [i for i, _ in episodes])
-    check_train_policy(cfg, frames, recorded or (0, 0), ctx.data_dir, descriptor_shape(meta))
+    shape = descriptor_shape(meta)
+    wait_for_memory(ctx, lambda: check_train_policy(cfg, frames, recorded or (0, 0), ctx.data_dir, shape))
 
 
 def before_evaluate(ctx: JobContext, rollouts: int, task: str, policy_meta: dict[str, Any]) -> None:

@@ -23,6 +23,7 @@ from server.db.models import Episode, Job, JobStatus
 from server.errors import InvalidInputError
 from server.jobs import preflight
 from server.jobs.catalogue import BUILTIN
+from server.queue.context import checkpoint_folder
 from server.queue.worker import Worker
 from server.schemas.common import MAX_JSON_BYTES, MAX_JSON_DEPTH
 from server.schemas.job_configs import GenerateDemosConfig
@@ -463,6 +464,57 @@ def test_a_demos_job_too_large_for_the_disk_fails_before_writing(settings: Setti
     assert not list(settings.data_dir.rglob("*.zarr*"))
     with db.read() as s:
         assert not s.scalars(select(Episode)).all()
+
+
+def _demos_job(db: Database, **config: object) -> int:
+    with db.write() as s:
+        job = Job(kind="generate_demos", config=GenerateDemosConfig(**config).model_dump(mode="json"))
+        s.add(job)
+        s.flush()
+        return job.id
+
+
+def _outcome(settings: Settings, db: Database, job_id: int) -> tuple[JobStatus, str, str]:
+    with db.read() as s:
+        row = s.get(Job, job_id)
+        assert row is not None
+        status, message = row.status, row.message
+    return status, message, (checkpoint_folder(settings.data_dir, job_id).parent / "log.txt").read_text()
+
+
+def test_a_job_that_fits_the_machine_waits_for_the_memory_other_jobs_hold(
+    settings: Settings, db: Database, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Memory held by other work at the start is a reason to wait, not to fail: the job starts once it is free."""
+    reads = iter([0, 0, 0])  # nothing free for the first three looks, then what the machine has
+    monkeypatch.setattr(preflight, "available_memory_bytes", lambda: next(reads, preflight.total_memory_bytes()))
+    monkeypatch.setattr(preflight, "MEMORY_POLL_S", 0.05)
+    job_id = _demos_job(db, task="reach_tr", episodes=1, render=False)
+    assert Worker(settings, db, BUILTIN).run_one(job_id)
+    status, message, log = _outcome(settings, db, job_id)
+    assert status is JobStatus.succeeded, message
+    assert "waiting for memory: config.resolution" not in log  # the field is named once, in the message
+    assert "waiting for memory: rendering 0 cameras" in log and "the memory free now" in log
+    assert "memory came free: starting" in log
+    with db.read() as s:
+        assert len(s.scalars(select(Episode)).all()) == 1
+
+
+def test_a_job_refused_for_memory_that_never_comes_free_says_how_long_it_waited(
+    settings: Settings, db: Database, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(preflight, "available_memory_bytes", lambda: 0)
+    monkeypatch.setattr(preflight, "MEMORY_POLL_S", 0.05)
+    monkeypatch.setattr(preflight, "MEMORY_WAIT_S", 0.3)
+    job_id = _demos_job(db, task="reach_tr", episodes=1, render=False)
+    assert Worker(settings, db, BUILTIN).run_one(job_id)
+    status, message, _ = _outcome(settings, db, job_id)
+    assert status is JobStatus.failed
+    assert message.startswith("InvalidInputError: config.resolution: ") and "the memory free now" in message
+    assert message.endswith("(waited 0.005 minutes for it)")
+    with db.read() as s:
+        assert not s.scalars(select(Episode)).all()
+    assert not list(settings.data_dir.rglob("*.zarr*"))
 
 
 def test_a_default_demos_job_passes_the_preflight(tmp_path: Path) -> None:
