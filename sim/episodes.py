@@ -94,8 +94,12 @@ def run_episode(
     frame_extras: Callable[[], dict[str, Any]] | None = None,
     hold_after_done_s: float = 0.0,
     execution_noise: ExecutionNoise | None = None,
+    between_steps: Callable[[], None] | None = None,
 ) -> EpisodeResult:
     """Roll out `controller` from `config`; with `record_to`, write every step as an episode.
+
+    `between_steps`, called before each step, may raise to abandon the episode (a job asked to stop): the
+    exception propagates and a recording is removed, as after any error.
 
     `frame_extras`, called right after each action is chosen, adds keys to that step's frame (a policy's
     keypoints, say). With `stop_when_done`, the episode goes on for `hold_after_done_s` after the controller is
@@ -125,6 +129,8 @@ def run_episode(
     done_steps = 0
     try:
         for step in range(1, round(task.time_limit_s / dt) + 1):
+            if between_steps is not None:
+                between_steps()
             steps = step
             frames.begin(obs)
             sim.apply_action(controller.select_action(obs))

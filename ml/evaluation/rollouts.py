@@ -99,9 +99,11 @@ def run_rollouts(
     on_rollout: Callable[[RolloutRecord], None] | None = None,
     precision: Precision = "float32",
     device: str | torch.device = "cpu",
+    between_steps: Callable[[], None] | None = None,
 ) -> list[RolloutRecord]:
     """Roll the policy out from each (index, configuration, seed); record rollout i as an episode at
-    `record_path(i)` (the caller owns where episodes live).
+    `record_path(i)` (the caller owns where episodes live). `between_steps` may raise to stop mid-rollout
+    (`run_episode`): the rollouts finished before it have been handed to `on_rollout`.
     `precision` is how a frozen descriptor network runs, `device` where the policy's networks do
     (`ml.policies.runtime.load_policy`)."""
     policy = load_policy(policy_path, device, precision)
@@ -130,6 +132,7 @@ def run_rollouts(
                 attrs={"source": "rollout", "policy": policy_path.name, KEYPOINT_CAMERAS_ATTR: keypoint_cameras},
                 stop_when_done=False,
                 frame_extras=extras if path is not None else None,
+                between_steps=between_steps,
             )
             record = RolloutRecord(
                 index=index,

@@ -174,7 +174,19 @@ def run_shard(config: RolloutShardConfig, ctx: JobContext) -> ShardResult:
         ctx.check()
 
     record_path = plan.record_path if plan.data_dir is not None else None
-    run_rollouts(plan.policy_path, plan.task, todo, record_path, plan.disturbances, on_rollout, plan.precision, device)
+    # ctx.check between control steps too: a shard asked to stop (cancelled, worker shutting down) does so within
+    # a step, not at the end of a rollout; the one it was in is run again from its seed.
+    run_rollouts(
+        plan.policy_path,
+        plan.task,
+        todo,
+        record_path,
+        plan.disturbances,
+        on_rollout,
+        plan.precision,
+        device,
+        between_steps=ctx.check,
+    )
     return ShardResult(evaluation_id=config.evaluation_id, rollouts=finished, skipped=plan.done)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from sim.episode_reader import EpisodeReader
 from sim.episodes import run_episode
@@ -119,3 +120,28 @@ def test_with_execution_noise_the_expert_is_recorded_correcting_from_where_the_n
         X_WE, X_WO = RigidTransform(poses[k]), RigidTransform(objects[k])
         expected = clamp_setpoint(X_WE, reach_target(X_WO, height), 0.0, scenario.controller).X_WE_cmd
         np.testing.assert_allclose(commands[k][:3, 3], expected.translation(), atol=1e-6)
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_an_episode_stopped_between_steps_leaves_no_recording_and_the_station_runs_on(tmp_path: Path) -> None:
+    """A job asked to stop mid-rollout: the episode is abandoned at once, its partial recording removed."""
+    sim = StationSim(_scenario().model_copy(update={"render": False}))
+    config = configurations(sim.scenario.task, "train", 5, 1)[0]
+    expert = expert_for(sim.scenario.task, sim.scenario.object_nominal_W)
+    calls: list[int] = []
+
+    def stop_at_the_eighth_step() -> None:
+        calls.append(len(calls))
+        if len(calls) == 8:
+            raise _Stop
+
+    path = tmp_path / "stopped.zarr"
+    with pytest.raises(_Stop):
+        run_episode(
+            sim, config, expert, seed=5, record_to=path, stop_when_done=False, between_steps=stop_at_the_eighth_step
+        )
+    assert len(calls) == 8 and not path.exists()
+    assert len(_record(sim, tmp_path / "next.zarr", seed=5)) == 20
