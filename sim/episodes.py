@@ -96,10 +96,8 @@ def run_episode(
     execution_noise: ExecutionNoise | None = None,
     between_steps: Callable[[], None] | None = None,
 ) -> EpisodeResult:
-    """Roll out `controller` from `config`; with `record_to`, write every step as an episode.
-
-    `between_steps`, called before each step, may raise to abandon the episode (a job asked to stop): the
-    exception propagates and a recording is removed, as after any error.
+    """Roll out `controller` from `config`; with `record_to`, write every step as an episode (removed again if the
+    episode raises: `between_steps`, called before each step, may raise to abandon it when a job must stop).
 
     `frame_extras`, called right after each action is chosen, adds keys to that step's frame (a policy's
     keypoints, say). With `stop_when_done`, the episode goes on for `hold_after_done_s` after the controller is
@@ -146,12 +144,8 @@ def run_episode(
                 termination = "expert_done"
                 break
         frames.write_ready(keep=0)
-        height = object_dimensions(task.object)[2]
-        outcome = judge(task, sim.scenario.object_nominal_W, obs.X_WE, obs.object_pose(), height)
-        path = None
-        if writer is not None:
-            path = writer.finalize(_summary(outcome, termination, disturber))
-            writer = None
+        outcome, path = _judged(sim, obs, writer, termination, disturber)
+        writer = None  # finalized
     finally:
         sim.discard_renders()  # none in flight after an error either
         if writer is not None:
@@ -167,6 +161,17 @@ def run_episode(
         termination=termination,
         path=path,
     )
+
+
+def _judged(
+    sim: StationSim, obs: Observation, writer: EpisodeRecording | None, termination: str, disturber: Disturber
+) -> tuple[Outcome, Path | None]:
+    """The episode's outcome, and its recording (if any) finalized with how it ended."""
+    task = sim.scenario.task
+    height = object_dimensions(task.object)[2]
+    outcome = judge(task, sim.scenario.object_nominal_W, obs.X_WE, obs.object_pose(), height)
+    path = None if writer is None else writer.finalize(_summary(outcome, termination, disturber))
+    return outcome, path
 
 
 def _summary(outcome: Outcome, termination: str, disturber: Disturber) -> dict[str, Any]:
