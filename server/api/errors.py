@@ -109,6 +109,7 @@ class _DeclaredPath:
     regex: re.Pattern[str]
     literal: bool
     queries: dict[str, frozenset[str]]  # method -> names of its query parameters
+    lists: dict[str, frozenset[str]]  # method -> those that take several values (`?status=a&status=b`)
 
 
 def _declared_paths(app: FastAPI) -> list[_DeclaredPath]:
@@ -132,7 +133,16 @@ def _declared(path: str, item: dict[str, Any]) -> _DeclaredPath:
         method: frozenset(p["name"] for p in op.get("parameters", []) if p.get("in") == "query")
         for method, op in operations.items()
     }
-    return _DeclaredPath(re.compile("/".join(parts) + "$"), "{" not in path, queries)
+    lists = {
+        method: frozenset(p["name"] for p in op.get("parameters", []) if p.get("in") == "query" and _takes_list(p))
+        for method, op in operations.items()
+    }
+    return _DeclaredPath(re.compile("/".join(parts) + "$"), "{" not in path, queries, lists)
+
+
+def _takes_list(parameter: dict[str, Any]) -> bool:
+    schema = parameter.get("schema", {})
+    return any(s.get("type") == "array" for s in [schema, *schema.get("anyOf", [])])
 
 
 def _declared_for(request: Request) -> list[_DeclaredPath]:
@@ -150,12 +160,18 @@ def allowed_methods(request: Request) -> list[str]:
 
 def reject_undeclared_query(request: Request) -> None:
     """A router dependency: a query parameter the route does not declare is an error (a typo such as
-    `?staus=queued` would otherwise list everything), 422 naming it."""
-    declared = set().union(*(d.queries.get(request.method, frozenset()) for d in _declared_for(request)))
+    `?staus=queued` would otherwise list everything), 422 naming it; so is a one-valued parameter given twice
+    (`?name=a&name=b` would otherwise answer for the last alone)."""
+    paths = _declared_for(request)
+    declared = set().union(*(d.queries.get(request.method, frozenset()) for d in paths))
+    lists = set().union(*(d.lists.get(request.method, frozenset()) for d in paths))
     for name in request.query_params:
         if name not in declared:
             known = ", ".join(sorted(declared)) or "none"
             raise InvalidInputError(name, f"unknown query parameter (this route takes: {known})", location="query")
+        given = len(request.query_params.getlist(name))
+        if given > 1 and name not in lists:
+            raise InvalidInputError(name, f"given {given} times; this parameter takes one value", location="query")
 
 
 DECLARED_QUERY_ONLY = [Depends(reject_undeclared_query)]  # every router's dependencies

@@ -101,6 +101,8 @@ CASES = [
     Case("frame past the bound", "GET", "/episodes/1/image?frame=99999999999", loc=("query", "frame")),
     Case("unknown query parameter", "GET", "/jobs?staus=queued", loc=("query", "staus")),
     Case("nameless query parameter", "GET", "/tasks?=false", loc=("query", "")),
+    Case("one-valued query parameter given twice", "GET", "/bench-runs?name=a&name=b", loc=("query", "name")),
+    Case("paging given twice", "GET", "/jobs?limit=5&limit=500", loc=("query", "limit")),
     Case("NUL in a query filter", "GET", "/jobs?kind=a%00b", loc=("query", "kind")),
     Case("NUL in a metric name", "GET", "/jobs/1/metrics?name=%00", loc=("query", "name")),
     Case(
