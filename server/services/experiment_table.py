@@ -46,8 +46,14 @@ RECIPES: dict[str, TaskRecipe] = {
     ),
     # A fixed set 81.3 % pooled over three seeds against the optimized set's 56 % on the same descriptors (seed 0;
     # 71.3 % pooled on earlier ones): optimizing the set moves the keypoints the policy is learning to read; dd_3d
-    # with it 84 % (seed 0) (docs/results/2026-12-25-reach-tr-sharpest-descriptors.md).
-    "reach_tr": TaskRecipe(cpu_descriptor_keypoints={"descriptor_mode": "fixed"}),
+    # with it 84 % (seed 0) (docs/results/2026-12-25-reach-tr-sharpest-descriptors.md). The preset's 2 x 128 MLP
+    # with dropout, 20k steps, ends short of the goal toward the demonstrations' middle (every translation failure);
+    # 2 x 512 without dropout for 60k steps: dd_2d 86.7 % pooled over three seeds against 78 % for seed 0, the
+    # failures left the yaw's (docs/results/2026-12-25-reach-tr-where-dd-2d-leaves-the-goal.md).
+    "reach_tr": TaskRecipe(
+        cpu_policy={"mlp_hidden": 512, "mlp_dropout": 0.0, "steps": 60_000, "lr_decay_every": 15_000},
+        cpu_descriptor_keypoints={"descriptor_mode": "fixed"},
+    ),
     "push_plate": TaskRecipe(
         demos=600,
         to_time_limit=True,

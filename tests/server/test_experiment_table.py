@@ -126,9 +126,9 @@ def test_ground_truth_methods_record_no_images_and_push_box_trains_an_lstm() -> 
 
 
 def test_each_task_trains_by_default_as_its_ground_truth_gate_was_met() -> None:
-    """push_plate: 600 demonstrations to the time limit, 30 held out, a 2 x 512 MLP for 75k steps; push_box: the
-    LSTM for 30k steps; push_box and reach_tr: a fixed descriptor set. Flags given win; the paper preset keeps the
-    paper's schedules."""
+    """push_plate: 600 demonstrations to the time limit, 30 held out, a 2 x 512 MLP for 75k steps; reach_tr: a 2 x 512
+    MLP for 60k steps; push_box: the LSTM for 30k steps; push_box and reach_tr: a fixed descriptor set. Flags given
+    win; the paper preset keeps the paper's schedules."""
     from ml.policies.config import PolicyTrainingConfig
 
     plate = et.demos_config("push_plate", ["gt_3d"], "cpu", None, 0)
@@ -147,7 +147,13 @@ def test_each_task_trains_by_default_as_its_ground_truth_gate_was_met() -> None:
     assert box.method == "dd_2d[fixed]/lstm"  # the LSTM's windows: a fixed set
     assert box.descriptor_keypoints is not None and box.descriptor_keypoints.descriptor_job_id == 2
     reach_tr = PolicyTrainingConfig.model_validate(et.policy_config("reach_tr", "dd_2d", "cpu", 0, None, None, 1, 2))
-    assert reach_tr.method == "dd_2d[fixed]/mlp" and reach_tr.steps == 20_000  # a fixed set, the preset's schedule
+    assert reach_tr.method == "dd_2d[fixed]/mlp"  # a fixed set, read by a 2 x 512 MLP without dropout for 60k steps
+    assert (reach_tr.mlp_hidden, reach_tr.mlp_dropout, reach_tr.steps, reach_tr.lr_decay_every) == (
+        512,
+        0.0,
+        60_000,
+        15_000,
+    )
     reach_t = PolicyTrainingConfig.model_validate(et.policy_config("reach_t", "dd_2d", "cpu", 0, None, None, 1, 2))
     assert reach_t.method == "dd_2d/mlp"  # no recipe: the optimized set
     gt_box = PolicyTrainingConfig.model_validate(et.policy_config("push_box", "gt_2d", "cpu", 0, None, None, 1, None))
