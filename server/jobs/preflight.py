@@ -137,10 +137,10 @@ def require_memory(estimates: Sequence[Estimate]) -> None:
     """Refuse when the estimates do not fit in this machine's memory (InvalidInputError), or fit it but not the
     memory available now (`MemoryBusy`)."""
     if estimates:
-        _refuse(estimates, total_memory_bytes(), "this machine's memory", MEMORY_MARGIN, MEMORY_RESERVE_BYTES)
-        available = available_memory_bytes()
-        place = f"the memory free now ({human(total_memory_bytes())} in all, the rest held by other work)"
-        _refuse(estimates, available, place, MEMORY_MARGIN, MEMORY_RESERVE_BYTES, MemoryBusy)
+        total = total_memory_bytes()
+        _refuse(estimates, total, "this machine's memory", MEMORY_MARGIN, MEMORY_RESERVE_BYTES)
+        place = f"the memory free now ({human(total)} in all, the rest held by other work)"
+        _refuse(estimates, available_memory_bytes(), place, MEMORY_MARGIN, MEMORY_RESERVE_BYTES, MemoryBusy)
 
 
 def wait_for_memory(ctx: JobContext, check: Callable[[], None]) -> None:

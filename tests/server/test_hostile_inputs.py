@@ -446,28 +446,6 @@ def test_every_stored_task_is_one_the_app_can_run(api: TestClient) -> None:
 # --- pre-flight: estimated bytes against free disk and available memory, before anything is written
 
 
-def test_a_demos_job_too_large_for_the_disk_fails_before_writing(settings: Settings, db: Database) -> None:
-    """10000 episodes at 4096 x 4096 (tens of TB): the job fails naming the field and the limit, writes nothing."""
-    config = {"task": "reach_tr", "episodes": 10_000, "resolution": [4096, 4096], "parallel_render": False}
-    with db.write() as s:
-        job = Job(kind="generate_demos", config=GenerateDemosConfig(**config).model_dump(mode="json"))
-        s.add(job)
-        s.flush()
-        job_id = job.id
-    assert Worker(settings, db, BUILTIN).run_one(job_id)
-    with db.read() as s:
-        row = s.get(Job, job_id)
-        assert row is not None
-        status, message = row.status, row.message
-    assert status is JobStatus.failed
-    # One episode alone fits on most disks (then the count is at fault), not on a nearly full one.
-    assert "config.episodes" in message or "config.resolution" in message, message
-    assert "data folder" in message and "the limit is" in message
-    assert not list(settings.data_dir.rglob("*.zarr*"))
-    with db.read() as s:
-        assert not s.scalars(select(Episode)).all()
-
-
 def _demos_job(db: Database, **config: object) -> int:
     with db.write() as s:
         job = Job(kind="generate_demos", config=GenerateDemosConfig(**config).model_dump(mode="json"))
@@ -482,6 +460,20 @@ def _outcome(settings: Settings, db: Database, job_id: int) -> tuple[JobStatus, 
         assert row is not None
         status, message = row.status, row.message
     return status, message, (checkpoint_folder(settings.data_dir, job_id).parent / "log.txt").read_text()
+
+
+def test_a_demos_job_too_large_for_the_disk_fails_before_writing(settings: Settings, db: Database) -> None:
+    """10000 episodes at 4096 x 4096 (tens of TB): the job fails naming the field and the limit, writes nothing."""
+    job_id = _demos_job(db, task="reach_tr", episodes=10_000, resolution=[4096, 4096], parallel_render=False)
+    assert Worker(settings, db, BUILTIN).run_one(job_id)
+    status, message, _ = _outcome(settings, db, job_id)
+    assert status is JobStatus.failed
+    # One episode alone fits on most disks (then the count is at fault), not on a nearly full one.
+    assert "config.episodes" in message or "config.resolution" in message, message
+    assert "data folder" in message and "the limit is" in message
+    assert not list(settings.data_dir.rglob("*.zarr*"))
+    with db.read() as s:
+        assert not s.scalars(select(Episode)).all()
 
 
 def test_a_job_that_fits_the_machine_waits_for_the_memory_other_jobs_hold(
