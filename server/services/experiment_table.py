@@ -63,6 +63,9 @@ RECIPES: dict[str, TaskRecipe] = {
 }
 
 
+STEPS_BY_RECIPE = "each task's recipe, else the preset's (the runs below list them)"
+
+
 def recipe(task: str) -> TaskRecipe:
     """`task`'s recipe (the defaults: 50 demonstrations until done, the preset's policy settings)."""
     return RECIPES.get(task, TaskRecipe())
@@ -341,7 +344,7 @@ def render_page(runs: Sequence[CellRun], tasks: Sequence[str], methods: Sequence
         f"- command: `{meta.get('command', '')}`",
         f"- commit: `{meta.get('commit', 'unknown')}`",
         f"- date: {meta.get('date', 'unknown')}",
-        f"- preset: {meta.get('preset', '-')}; policy steps: {meta.get('steps') or 'the preset default'}",
+        f"- preset: {meta.get('preset', '-')}; policy steps: {meta.get('steps') or STEPS_BY_RECIPE}",
         f"- demonstration seed: {meta.get('demo_seed')} (episode i uses seed + i); policy seeds: "
         f"{', '.join(str(s) for s in meta.get('seeds', []))}",
         f"- test seed: {meta.get('test_seed')} (test configuration i and its pushes use seed + i); "

@@ -103,6 +103,7 @@ def test_the_page_shows_each_cell_beside_the_paper_and_how_it_was_made(db: Datab
         "policy seeds: 7, 8",
         "test seed: 2000",
         "machine_reference_ms: 61.5 at start, 63.25 at end",
+        "policy steps: each task's recipe, else the preset's",  # no --steps: each run's own count is listed
         "| push_box | gt_2d | lstm | 7 | 50 | 20000 | - |",  # the paper's policy type for push_box
         "rollout crashed",
     ):
