@@ -5,9 +5,8 @@ The estimates count the big items only (camera images, descriptor maps, network 
 err on the large side; each check asks for a margin on top and leaves a reserve free for everything else.
 
 A job too large for the machine's whole memory is refused at once (its config must change). One that fits the
-machine but not the memory free at the moment (other jobs hold it) waits for it, up to `MEMORY_WAIT_S`, polling
-every `MEMORY_POLL_S` and answering cancellation and shutdown meanwhile (`wait_for_memory`), and is refused only
-when no memory came free in that time.
+machine but not the memory free now (held or claimed by other jobs) waits for it up to `MEMORY_WAIT_S`, answering
+cancellation and shutdown (`wait_for_memory`), and is refused only when none came free in that time.
 """
 
 from __future__ import annotations
@@ -25,6 +24,7 @@ from sqlalchemy import select
 
 from server.db.models import Episode
 from server.errors import InvalidInputError
+from server.queue import memory
 from server.queue.context import JobContext
 
 if TYPE_CHECKING:
@@ -134,13 +134,18 @@ def require_disk(data_dir: Path, estimates: Sequence[Estimate]) -> None:
 
 
 def require_memory(estimates: Sequence[Estimate]) -> None:
-    """Refuse when the estimates do not fit in this machine's memory (InvalidInputError), or fit it but not the
-    memory available now (`MemoryBusy`)."""
+    """Refuse when the estimates do not fit this machine's memory (InvalidInputError), or fit it but not what is
+    free now less what starting jobs claimed (`MemoryBusy`); else claim them (`server.queue.memory`)."""
     if estimates:
         total = total_memory_bytes()
         _refuse(estimates, total, "this machine's memory", MEMORY_MARGIN, MEMORY_RESERVE_BYTES)
-        place = f"the memory free now ({human(total)} in all, the rest held by other work)"
-        _refuse(estimates, available_memory_bytes(), place, MEMORY_MARGIN, MEMORY_RESERVE_BYTES, MemoryBusy)
+        with memory.claims_locked():  # two jobs starting together must not both count the same free memory
+            claimed = memory.others_unallocated_bytes()
+            starting = f", {human(claimed)} of it claimed by jobs starting" if claimed else ""
+            place = f"the memory free now ({human(total)} in all, the rest held by other work{starting})"
+            free = available_memory_bytes() - claimed
+            _refuse(estimates, free, place, MEMORY_MARGIN, MEMORY_RESERVE_BYTES, MemoryBusy)
+            memory.claim(sum(e.nbytes for e in estimates))
 
 
 def wait_for_memory(ctx: JobContext, check: Callable[[], None]) -> None:

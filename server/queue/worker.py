@@ -27,7 +27,7 @@ from server.db.models import JobStatus
 from server.queue import leases, offers
 from server.queue.context import RELEASING, JobContext, JobStopped, StopReason
 from server.queue.kinds import JobCatalogue
-from server.queue.memory import release_freed_memory
+from server.queue.memory import release_claim, release_freed_memory
 from server.services import workers
 from server.settings import Settings
 
@@ -174,6 +174,7 @@ class Worker:
             self._execute(claimed, ctx)
         finally:
             self._current = None
+            release_claim()
             release_freed_memory()  # what the job freed goes back to the machine, for the other workers' jobs
         return True
 

@@ -532,9 +532,11 @@ def test_descriptor_training_too_large_for_memory_is_refused_by_field() -> None:
     preflight.check_train_descriptors(DescriptorTrainingConfig().resolve(), frames=1000, cameras=2, data_dir=Path("."))
 
 
-def test_policy_training_batches_too_large_for_memory_are_refused() -> None:
+def test_policy_training_batches_too_large_for_memory_are_refused(monkeypatch: pytest.MonkeyPatch) -> None:
     from ml.policies.config import PolicyTrainingConfig
     from ml.policies.representation_configs import DescriptorKeypoints, EndToEnd
+
+    monkeypatch.setattr(preflight, "available_memory_bytes", preflight.total_memory_bytes)  # whatever else runs
 
     lstm = PolicyTrainingConfig(
         representation=EndToEnd(image_size=(640, 480)), policy="lstm", batch_size=64, sequence_length=1000
