@@ -173,3 +173,13 @@ def one_thread() -> Iterator[None]:
         os.environ.pop("OMP_NUM_THREADS", None)
     else:
         os.environ["OMP_NUM_THREADS"] = env
+
+
+@pytest.fixture(autouse=True)
+def no_memory_claim_left() -> Iterator[None]:
+    """A test that runs a preflight check outside a worker leaves no claim on this machine's memory (the processes
+    of later tests, and job workers beside the suite, would count it as taken until it expires)."""
+    from server.queue.memory import release_claim
+
+    yield
+    release_claim()
