@@ -30,6 +30,8 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from sim.atomic_io import atomic_write_json
+
 CLAIMS_DIR = Path(tempfile.gettempdir()) / "vmc-memory-claims"
 CLAIM_TTL_S = 15 * 60.0
 
@@ -100,7 +102,7 @@ def claim(nbytes: int) -> None:
     }
     with contextlib.suppress(OSError):
         CLAIMS_DIR.mkdir(mode=0o777, exist_ok=True)
-        _claim_path(pid).write_text(json.dumps(record))
+        atomic_write_json(_claim_path(pid), record, indent=None, fsync=False)  # never read half-written
 
 
 def release_claim() -> None:
@@ -118,7 +120,9 @@ def others_unallocated_bytes() -> int:
             record = json.loads(path.read_text())
             pid, nbytes, resident = int(record["pid"]), int(record["nbytes"]), int(record["resident"])
             at = float(record["at"])
-        except (OSError, ValueError, KeyError, TypeError):
+        except (OSError, ValueError, KeyError, TypeError):  # not a claim this code wrote: it counts for nothing
+            with contextlib.suppress(OSError):
+                path.unlink()
             continue
         if pid == os.getpid() or time.time() - at > CLAIM_TTL_S:
             continue

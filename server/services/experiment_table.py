@@ -49,7 +49,9 @@ RECIPES: dict[str, TaskRecipe] = {
     # with it 84 % (seed 0) (docs/results/2026-12-25-reach-tr-sharpest-descriptors.md). The preset's 2 x 128 MLP
     # with dropout, 20k steps, ends short of the goal toward the demonstrations' middle (every translation failure);
     # 2 x 512 without dropout for 60k steps: dd_2d 86.7 % pooled over three seeds against 78 % for seed 0, the
-    # failures left the yaw's (docs/results/2026-12-25-reach-tr-where-dd-2d-leaves-the-goal.md).
+    # failures left the yaw's (docs/results/2026-12-25-reach-tr-where-dd-2d-leaves-the-goal.md). On 200
+    # demonstrations in one run: gt_2d 100 %, dd_2d 88 %, dd_3d 98 %, dd_2d's misses still the yaw
+    # (docs/results/2026-12-25-table1-reach-tr-dd-3d-200-demonstrations.md).
     "reach_tr": TaskRecipe(
         cpu_policy={"mlp_hidden": 512, "mlp_dropout": 0.0, "steps": 60_000, "lr_decay_every": 15_000},
         cpu_descriptor_keypoints={"descriptor_mode": "fixed"},
