@@ -124,11 +124,13 @@ def others_unallocated_bytes() -> int:
             with contextlib.suppress(OSError):
                 path.unlink()
             continue
-        if pid == os.getpid() or time.time() - at > CLAIM_TTL_S:
+        if pid == os.getpid():
             continue
-        if _started(pid) != record.get("started"):
+        if _started(pid) != record.get("started"):  # gone (or its pid taken by another): removed, expired or not
             with contextlib.suppress(OSError):
                 path.unlink()
+            continue
+        if time.time() - at > CLAIM_TTL_S:
             continue
         total += max(0, nbytes - max(0, resident_bytes(pid) - resident))
     return total
